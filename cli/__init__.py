@@ -1,0 +1,1 @@
+"""The ``pcal`` command line: thin Typer wrappers over the ``pcal`` library."""

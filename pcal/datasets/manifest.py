@@ -1,0 +1,116 @@
+"""``pcal.yaml``: the manifest of a converted dataset, written last by ``pcal convert``."""
+
+from __future__ import annotations
+
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
+
+import yaml
+
+from pcal.errors import ManifestError
+from pcal.fileio import atomic_write_text
+
+MANIFEST_NAME = "pcal.yaml"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Manifest:
+    """What a converted dataset holds and how it was made.
+
+    ``classes`` are the unified classes 1..C as ``{"id", "name", "color"}``; ``point_counts``
+    maps split -> class name (and ``"ignored"``) -> points; ``splits`` maps split -> sequences.
+    """
+
+    dataset: str
+    source_format: str
+    source_path: str
+    task: str
+    side: str
+    classes: list[dict]
+    raw_to_unified: dict[int, int]
+    unified_to_raw: dict[int, int]
+    intensity_scale: float
+    splits: dict[str, list[str]]
+    scan_counts: dict[str, int]
+    point_counts: dict[str, dict[str, int]]
+    seed: int = 0
+    format_version: int = FORMAT_VERSION
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def class_names(self) -> list[str]:
+        """Names of classes 1..C, in id order."""
+        return [c["name"] for c in self.classes]
+
+    @property
+    def num_classes(self) -> int:
+        """C."""
+        return len(self.classes)
+
+    def to_yaml(self) -> str:
+        """The manifest as YAML text."""
+        return yaml.safe_dump(asdict(self), sort_keys=False, default_flow_style=None, width=100)
+
+
+def manifest_path(root: str | Path) -> Path:
+    """``ROOT/pcal.yaml``."""
+    return Path(root) / MANIFEST_NAME
+
+
+def write_manifest(root: str | Path, manifest: Manifest) -> Path:
+    """Write ``ROOT/pcal.yaml`` atomically and durably (it marks the dataset complete)."""
+    path = manifest_path(root)
+    atomic_write_text(path, manifest.to_yaml(), fsync=True)
+    return path
+
+
+def read_manifest(root: str | Path) -> Manifest:
+    """Read and check ``ROOT/pcal.yaml``; raises :class:`ManifestError` naming the problem."""
+    path = manifest_path(root)
+    if not path.is_file():
+        raise ManifestError(path, "no such file (not a dataset converted by pcal convert)")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise ManifestError(path, f"cannot read ({e.strerror})") from None
+    except yaml.YAMLError as e:
+        raise ManifestError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ManifestError(path, "expected a YAML mapping")
+    if data.get("format_version") != FORMAT_VERSION:
+        raise ManifestError(path, f"format_version {data.get('format_version')!r} is not "
+                                  f"{FORMAT_VERSION}")
+    known = {f.name: f for f in fields(Manifest)}
+    missing = [k for k, f in known.items()
+               if k not in data and f.default is MISSING and f.default_factory is MISSING]
+    if missing:
+        raise ManifestError(path, f"missing key {missing[0]!r}")
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ManifestError(path, f"unknown key {unknown[0]!r}")
+    try:
+        manifest = Manifest(**data)
+        _check_types(manifest)
+    except (TypeError, ValueError, KeyError) as e:
+        raise ManifestError(path, f"invalid manifest ({e})") from None
+    return manifest
+
+
+def _check_types(m: Manifest) -> None:
+    if not isinstance(m.classes, list) or not all(
+        isinstance(c, dict) and {"id", "name", "color"} <= set(c) for c in m.classes
+    ):
+        raise ValueError("classes must be a list of {id, name, color}")
+    if [c["id"] for c in m.classes] != list(range(1, len(m.classes) + 1)):
+        raise ValueError("class ids must be 1..C in order")
+    if not isinstance(m.splits, dict) or not all(
+        isinstance(v, list) and all(isinstance(s, str) for s in v) for v in m.splits.values()
+    ):
+        raise ValueError("splits must map a split name to a list of sequence names")
+    for key in ("raw_to_unified", "unified_to_raw"):
+        table = getattr(m, key)
+        if not isinstance(table, dict) or not all(
+            isinstance(k, int) and isinstance(v, int) for k, v in table.items()
+        ):
+            raise ValueError(f"{key} must map integers to integers")

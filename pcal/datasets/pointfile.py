@@ -1,0 +1,87 @@
+"""Unlabelled scans for inference: ``.bin`` (x4 or x5), ``.ply``, ``.pcd`` and ``.npy``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pcal.datasets.binfiles import file_size, read_records
+from pcal.datasets.scan import check_points
+from pcal.errors import BadFileError
+
+SUFFIXES = (".bin", ".ply", ".pcd", ".npy")
+
+
+def _bin_columns(path: Path, columns: int | None) -> int:
+    """4 (KITTI) or 5 (nuScenes ``.pcd.bin``) float32 columns per point."""
+    if columns is not None:
+        return columns
+    size = file_size(path)
+    fits = [c for c in (4, 5) if size % (4 * c) == 0]
+    if len(fits) == 1:
+        return fits[0]
+    if not fits:
+        raise BadFileError(path, f"size {size} bytes is neither a multiple of 16 (x, y, z, "
+                                 "intensity) nor of 20 (x, y, z, intensity, ring)")
+    return 5 if path.name.endswith(".pcd.bin") else 4
+
+
+def _read_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    import open3d as o3d  # heavy import, only for PLY / PCD
+
+    cloud = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in cloud.point:
+        raise BadFileError(path, "Open3D read no points (unreadable or empty point cloud)")
+    xyz = cloud.point.positions.numpy()
+    intensity = cloud.point.intensity.numpy().reshape(-1) if "intensity" in cloud.point else None
+    return xyz, intensity
+
+
+def _read_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    try:
+        array = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise BadFileError(path, f"not a readable .npy array ({e})") from None
+    if array.ndim != 2 or array.shape[1] < 3:
+        raise BadFileError(path, f"expected an (N, 3+) array, got shape {array.shape}")
+    return array[:, :3], array[:, 3] if array.shape[1] > 3 else None
+
+
+def read_point_file(path: str | Path, columns: int | None = None,
+                    intensity_scale: float | None = None) -> np.ndarray:
+    """Read an unlabelled scan as float32 (N, 4): x, y, z and intensity in [0, 1].
+
+    ``columns`` forces the float32 columns of a ``.bin`` (else 4 or 5 from its size and name).
+    ``intensity_scale`` multiplies intensity; None means 1 when all values are <= 1, else 1/255.
+    A scan with no intensity gets 0.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "scan.npy"
+    >>> np.save(p, np.array([[1.0, 2.0, 3.0, 128.0]]))
+    >>> read_point_file(p).tolist()
+    [[1.0, 2.0, 3.0, 0.501960813999176]]
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".bin":
+        records = read_records(path, np.float32, _bin_columns(path, columns))
+        xyz, intensity = records[:, :3], records[:, 3]
+    elif suffix in (".ply", ".pcd"):
+        file_size(path)
+        xyz, intensity = _read_open3d(path)
+    elif suffix == ".npy":
+        xyz, intensity = _read_npy(path)
+    else:
+        raise BadFileError(path, f"unknown point file type {suffix!r} "
+                                 f"(pcal reads {', '.join(SUFFIXES)})")
+    check_points(path, xyz)
+    points = np.zeros((len(xyz), 4), dtype=np.float32)
+    points[:, :3] = xyz
+    if intensity is not None:
+        if intensity_scale is None:
+            intensity_scale = 1.0 if float(np.max(intensity)) <= 1.0 else 1.0 / 255.0
+        points[:, 3] = np.clip(np.asarray(intensity, dtype=np.float32) * intensity_scale, 0, 1)
+    return points

@@ -1,0 +1,41 @@
+"""Shared fixtures: the real scans, the spec, and the CLI runner."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+
+REPO = Path(__file__).resolve().parents[1]
+REAL = REPO.parent / "shared" / "data" / "real"
+SPEC = REPO.parent / "shared" / "spec" / "class-maps.md"
+
+
+@pytest.fixture
+def real() -> Path:
+    """The real sample scans beside the repository; skips where they are absent."""
+    if not REAL.is_dir():
+        pytest.skip(f"real sample scans not found at {REAL}")
+    return REAL
+
+
+@pytest.fixture
+def spec() -> Path:
+    """The class-map spec beside the repository; skips where it is absent."""
+    if not SPEC.is_file():
+        pytest.skip(f"class-map spec not found at {SPEC}")
+    return SPEC
+
+
+@pytest.fixture
+def run_cli():
+    """Run ``pcal ARGS`` in process; returns the click Result (exit_code, stdout, stderr)."""
+    runner = CliRunner()
+
+    def run(*args: str):
+        return runner.invoke(app, [str(a) for a in args])
+
+    return run
