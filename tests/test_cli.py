@@ -1,0 +1,111 @@
+"""The pcal command line: every bad input gives one line on stderr and exit code 2."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pcal.datasets import kitti
+from tests.helpers import make_kitti, make_nuscenes
+
+CONVERT = ("convert", "--format", "semantickitti", "--task", "syn2kitti")
+
+
+def assert_one_line_error(result, *fragments):
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("pcal: error: ")
+    for fragment in fragments:
+        assert fragment in lines[0]
+    assert "Traceback" not in result.output
+
+
+def test_convert_and_info(tmp_path, run_cli):
+    src = make_kitti(tmp_path / "src", {"00": 2, "08": 1})
+    result = run_cli(*CONVERT, src, tmp_path / "out")
+    assert result.exit_code == 0, result.output
+    assert "Converted 3 scans, 600 points" in result.stdout
+    info = run_cli("info", tmp_path / "out")
+    assert info.exit_code == 0
+    for text in ("syn2kitti", "split train", "2 scans", "traffic-sign"):
+        assert text in info.stdout
+    assert '"task": "syn2kitti"' in run_cli("info", tmp_path / "out", "--json").stdout
+
+
+def test_convert_nuscenes_and_map_file(tmp_path, run_cli):
+    src = make_nuscenes(tmp_path / "src", {"scene-0001": 2})
+    yaml_text = run_cli("classmap", "nus2kitti", "--yaml").stdout
+    (tmp_path / "map.yaml").write_text(yaml_text)
+    result = run_cli("convert", src, tmp_path / "out", "-f", "nuscenes", "--map",
+                     tmp_path / "map.yaml")
+    assert result.exit_code == 0, result.output
+    assert "manmade" in run_cli("info", tmp_path / "out").stdout
+
+
+def _write_bad(src, kind):
+    velodyne, labels = src / "sequences/00/velodyne", src / "sequences/00/labels"
+    if kind == "bin size":
+        (velodyne / "000001.bin").write_bytes(b"\0" * 18)
+    elif kind == "label count":
+        kitti.write_labels(labels / "000001.label", np.zeros(3, np.uint32))
+    elif kind == "nan":
+        pts = kitti.read_points(velodyne / "000001.bin").copy()
+        pts[5, 1] = np.inf
+        kitti.write_points(velodyne / "000001.bin", pts)
+    elif kind == "empty":
+        (velodyne / "000001.bin").write_bytes(b"")
+        (labels / "000001.label").write_bytes(b"")
+    elif kind == "missing label":
+        (labels / "000001.label").unlink()
+
+
+@pytest.mark.parametrize("kind, fragments", [
+    ("bin size", ["000001.bin", "not a multiple of the 16-byte record"]),
+    ("label count", ["000001.label", "has 3 labels but its scan has 200 points"]),
+    ("nan", ["000001.bin", "NaN or inf coordinates (first at point 5)"]),
+    ("empty", ["000001.bin", "empty scan"]),
+    ("missing label", ["000001.label", "missing label file"]),
+])
+def test_convert_bad_files(tmp_path, run_cli, kind, fragments):
+    src = make_kitti(tmp_path / "src", {"00": 2})
+    _write_bad(src, kind)
+    assert_one_line_error(run_cli(*CONVERT, src, tmp_path / "out"), *fragments)
+    assert not (tmp_path / "out").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+
+
+@pytest.mark.parametrize("args, fragments", [
+    (("--format", "kitti", "--task", "syn2kitti"), ["--format", "unknown format 'kitti'"]),
+    (("--format", "semantickitti", "--task", "k2n"), ["--task", "unknown task 'k2n'"]),
+    (("--format", "semantickitti"), ["--task", "give either --task TASK or --map FILE"]),
+    (("--format", "semantickitti", "--task", "syn2kitti", "--side", "up"), ["unknown side"]),
+])
+def test_convert_bad_options(tmp_path, run_cli, args, fragments):
+    src = make_kitti(tmp_path / "src", {"00": 1})
+    assert_one_line_error(run_cli("convert", src, tmp_path / "out", *args), *fragments)
+
+
+def test_convert_missing_source(tmp_path, run_cli):
+    assert_one_line_error(run_cli(*CONVERT, tmp_path / "nope", tmp_path / "out"),
+                          "nope", "no such folder")
+
+
+def test_info_unreadable_manifest(tmp_path, run_cli):
+    (tmp_path / "pcal.yaml").write_text("classes: [")
+    assert_one_line_error(run_cli("info", tmp_path), "pcal.yaml", "not valid YAML")
+    assert_one_line_error(run_cli("info", tmp_path / "none"), "pcal.yaml", "no such file")
+
+
+def test_every_command_documents_its_options(run_cli):
+    for command in ("convert", "info", "classmap", "demo"):
+        result = run_cli(command, "--help")
+        assert result.exit_code == 0
+        assert "Example: pcal " + command in " ".join(result.stdout.split())
+
+
+def test_console_script_runs():
+    result = subprocess.run([sys.executable, "-m", "cli.main", "--help"], capture_output=True,
+                            text=True, check=True)
+    assert "convert" in result.stdout and "info" in result.stdout

@@ -1,0 +1,164 @@
+"""pcal.datasets.convert: splits, counts, atomicity."""
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pcal.datasets import kitti
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import SUMMARY_NAME, convert
+from pcal.datasets.manifest import read_manifest
+from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import BadFileError, OptionError
+from tests.helpers import make_kitti, make_nuscenes
+
+
+def test_semantickitti_splits_and_counts(tmp_path):
+    src = make_kitti(tmp_path / "src", {"00": 2, "08": 1, "11": 1})
+    (src / "sequences/11/labels").rename(src / "sequences/11/no_labels")  # a test sequence
+    summary = convert(src, tmp_path / "out", "semantickitti", TASKS["syn2kitti"])
+    m = read_manifest(tmp_path / "out")
+    assert m.splits == {"train": ["00"], "val": ["08"]}
+    assert m.scan_counts == {"train": 2, "val": 1}
+    assert m.side == "target" and m.task == "syn2kitti" and m.num_classes == 19
+    assert [why for _, why in summary.skipped] == ["no label files (an unlabelled test sequence)"]
+    lut = TASKS["syn2kitti"].lookup_table("target")
+    expected = np.zeros(20, np.int64)
+    for i in range(2):
+        raw = kitti.read_labels(kitti.label_path(src, "00", i))
+        expected += np.bincount(lut[raw & 0xFFFF], minlength=20)
+    assert list(m.point_counts["train"].values()) == expected.tolist()
+    assert summary.unknown_ids == {}
+    assert json.loads((tmp_path / "out" / SUMMARY_NAME).read_text())["points"] == 600
+
+
+def test_converted_scan_keeps_points_and_instances(tmp_path):
+    src = make_kitti(tmp_path / "src", {"00": 1})
+    convert(src, tmp_path / "out", "semantickitti", TASKS["kitti2nus"])
+    before = kitti.read_labels(kitti.label_path(src, "00", 0))
+    after = kitti.read_labels(kitti.label_path(tmp_path / "out", "00", 0))
+    assert np.array_equal(after >> 16, before >> 16)
+    assert np.array_equal(after & 0xFFFF, TASKS["kitti2nus"].lookup_table("source")[before & 0xFFFF])
+    assert np.array_equal(kitti.read_points(kitti.scan_path(tmp_path / "out", "00", 0)),
+                          kitti.read_points(kitti.scan_path(src, "00", 0)))
+
+
+def test_semanticposs_split_convention(tmp_path):
+    src = make_kitti(tmp_path / "src", {"02": 1, "03": 1}, fmt="semanticposs")
+    convert(src, tmp_path / "out", "semanticposs", TASKS["syn2poss"])
+    assert read_manifest(tmp_path / "out").splits == {"train": ["02"], "val": ["03"]}
+
+
+def test_synlidar_seeded_val_is_ten_percent_and_reproducible(tmp_path):
+    src = make_kitti(tmp_path / "src", {"00": 20, "01": 10}, fmt="synlidar", points=10)
+    convert(src, tmp_path / "a", "synlidar", TASKS["syn2kitti"], seed=3)
+    convert(src, tmp_path / "b", "synlidar", TASKS["syn2kitti"], seed=3)
+    convert(src, tmp_path / "c", "synlidar", TASKS["syn2kitti"], seed=4)
+    a, b, c = (UnifiedDataset(tmp_path / x) for x in "abc")
+    assert a.manifest.splits == {"train": ["00", "01"], "val": ["00-val", "01-val"]}
+    assert a.manifest.scan_counts == {"train": 27, "val": 3}
+    assert a.scan_ids("val") == b.scan_ids("val") != c.scan_ids("val")
+    train_idx = {i.replace("-val", "") for i in a.scan_ids("train")}
+    val_idx = {i.replace("-val", "") for i in a.scan_ids("val")}
+    assert not train_idx & val_idx and len(train_idx | val_idx) == 30
+
+
+def test_nuscenes_with_tables_uses_scenes_and_official_split(tmp_path):
+    src = make_nuscenes(tmp_path / "src", {"scene-0001": 2, "scene-0003": 1})
+    summary = convert(src, tmp_path / "out", "nuscenes", TASKS["nus2kitti"])
+    ds = UnifiedDataset(tmp_path / "out")
+    assert ds.manifest.splits == {"train": ["scene-0001"], "val": ["scene-0003"]}
+    assert ds.scan_ids() == ["scene-0001/000000", "scene-0001/000001", "scene-0003/000000"]
+    scan = ds.load("scene-0001/000000")
+    assert scan.points.shape == (100, 4) and scan.points[:, 3].max() <= 1
+    assert ds.manifest.intensity_scale == pytest.approx(1 / 255)
+    assert summary.intensity_clipped == 0
+
+
+def test_nuscenes_without_tables_needs_pairs(tmp_path):
+    src = make_nuscenes(tmp_path / "src", {"scene-0001": 3}, tables=False)
+    with pytest.raises(BadFileError, match="no nuScenes tables"):
+        convert(src, tmp_path / "out", "nuscenes", TASKS["nus2kitti"])
+    scans = sorted((src / "samples/LIDAR_TOP").glob("*.pcd.bin"))
+    labels = sorted((src / "lidarseg/v1.0-trainval").glob("*.bin"))
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("".join(f"{s.relative_to(src)},{lab.relative_to(src)}\n"
+                             for s, lab in zip(scans, labels)))
+    convert(src, tmp_path / "out", "nuscenes", TASKS["nus2kitti"], pairs=pairs)
+    assert UnifiedDataset(tmp_path / "out").manifest.scan_counts == {"train": 3}
+
+
+def test_unknown_raw_ids_are_counted_and_ignored(tmp_path):
+    src = make_kitti(tmp_path / "src", {"00": 1}, points=10)
+    labels = np.array([10, 10, 7, 7, 7, 40, 300, 0, 0, 0], np.uint32)
+    kitti.write_labels(kitti.label_path(src, "00", 0), labels)
+    summary = convert(src, tmp_path / "out", "semantickitti", TASKS["syn2kitti"])
+    assert summary.unknown_ids == {7: 3, 300: 1}
+    assert summary.point_counts()["train"]["ignored"] == 7
+
+
+@pytest.mark.parametrize("breakage, message", [
+    (lambda s: (s / "sequences/00/velodyne/000001.bin").write_bytes(b"\0" * 20),
+     "not a multiple of the 16-byte record"),
+    (lambda s: (s / "sequences/00/labels/000001.label").write_bytes(b"\0" * 8),
+     "has 2 labels but its scan has 50 points"),
+    (lambda s: (s / "sequences/00/labels/000001.label").unlink(), "missing label file"),
+    (lambda s: (s / "sequences/00/velodyne/000001.bin").write_bytes(b""), "empty scan"),
+    (lambda s: kitti.write_points(s / "sequences/00/velodyne/000001.bin",
+                                  np.full((50, 4), np.nan)), "NaN or inf"),
+])
+def test_bad_input_leaves_nothing_behind(tmp_path, breakage, message):
+    src = make_kitti(tmp_path / "src", {"00": 3}, points=50)
+    breakage(src)
+    with pytest.raises(BadFileError, match=message):
+        convert(src, tmp_path / "out", "semantickitti", TASKS["syn2kitti"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+
+
+def test_out_must_be_new_empty_or_overwritten(tmp_path):
+    src = make_kitti(tmp_path / "src", {"00": 1})
+    (tmp_path / "empty").mkdir()
+    convert(src, tmp_path / "empty", "semantickitti", TASKS["syn2kitti"])
+    with pytest.raises(OptionError, match="pass --overwrite"):
+        convert(src, tmp_path / "empty", "semantickitti", TASKS["syn2kitti"])
+    convert(src, tmp_path / "empty", "semantickitti", TASKS["kitti2nus"], overwrite=True)
+    assert read_manifest(tmp_path / "empty").task == "kitti2nus"
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(OptionError, match="not a pcal dataset"):
+        convert(src, tmp_path / "other", "semantickitti", TASKS["syn2kitti"], overwrite=True)
+
+
+def test_side_must_match_the_format(tmp_path):
+    src = make_kitti(tmp_path / "src", {"00": 1})
+    with pytest.raises(OptionError, match="the source side of task syn2kitti is synlidar"):
+        convert(src, tmp_path / "out", "semantickitti", TASKS["syn2kitti"], side="source")
+    with pytest.raises(OptionError, match="maps synlidar and semanticposs, not semantickitti"):
+        convert(src, tmp_path / "out", "semantickitti", TASKS["syn2poss"])
+
+
+def test_sequences_filter_and_workers(tmp_path):
+    src = make_kitti(tmp_path / "src", {"00": 3, "01": 2, "08": 1})
+    summary = convert(src, tmp_path / "out", "semantickitti", TASKS["syn2kitti"],
+                      sequences=["01", "08"], workers=3)
+    assert dict(summary.scans) == {"train": 2, "val": 1}
+    with pytest.raises(OptionError, match="no labelled sequence '05'"):
+        convert(src, tmp_path / "o2", "semantickitti", TASKS["syn2kitti"], sequences=["05"])
+
+
+@settings(max_examples=25, deadline=None)
+@given(raw=st.lists(st.sampled_from([0, 1, 10, 40, 44, 52, 60, 81, 252, 259, 999]),
+                    min_size=1, max_size=60))
+def test_counts_equal_the_lookup_of_the_raw_histogram(tmp_path_factory, raw):
+    root = tmp_path_factory.mktemp("prop")
+    n = len(raw)
+    kitti.write_scan(root / "src", "00", 0, np.zeros((n, 4), np.float32),
+                     np.array(raw, np.uint32))
+    summary = convert(root / "src", root / "out", "semantickitti", TASKS["syn2kitti"])
+    lut = TASKS["syn2kitti"].lookup_table("target")
+    assert summary.class_counts["train"].tolist() == np.bincount(lut[raw], minlength=20).tolist()
+    assert summary.points == n
+    assert sum(summary.unknown_ids.values()) == raw.count(999)
