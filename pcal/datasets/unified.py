@@ -19,12 +19,10 @@ class UnifiedDataset:
     Nothing is read until asked for: the manifest on first use, each scan's files (memory-mapped)
     by :meth:`load`.
 
-    Examples
-    --------
-    >>> ds = UnifiedDataset("converted/semantickitti")        # doctest: +SKIP
-    >>> scan = ds.load(ds.scan_ids("train")[0])               # doctest: +SKIP
-    >>> scan.points.shape, scan.labels.dtype                  # doctest: +SKIP
-    ((124668, 4), dtype('int64'))
+    Example (on a dataset made by ``pcal convert``)::
+
+        ds = UnifiedDataset("kitti_u")
+        scan = ds.load(ds.scan_ids("train")[0])   # scan.points: (N, 4) float32, memory-mapped
     """
 
     def __init__(self, root: str | Path) -> None:
