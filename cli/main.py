@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import data, demo
+from cli import data, demo, sim
 
 app = typer.Typer(
     name="pcal",
@@ -15,6 +15,7 @@ app = typer.Typer(
     rich_markup_mode="rich",
 )
 app.add_typer(data.app)
+app.add_typer(sim.app)
 app.add_typer(demo.app)
 
 if __name__ == "__main__":

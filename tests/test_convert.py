@@ -41,7 +41,8 @@ def test_converted_scan_keeps_points_and_instances(tmp_path):
     before = kitti.read_labels(kitti.label_path(src, "00", 0))
     after = kitti.read_labels(kitti.label_path(tmp_path / "out", "00", 0))
     assert np.array_equal(after >> 16, before >> 16)
-    assert np.array_equal(after & 0xFFFF, TASKS["kitti2nus"].lookup_table("source")[before & 0xFFFF])
+    lut = TASKS["kitti2nus"].lookup_table("source")
+    assert np.array_equal(after & 0xFFFF, lut[before & 0xFFFF])
     assert np.array_equal(kitti.read_points(kitti.scan_path(tmp_path / "out", "00", 0)),
                           kitti.read_points(kitti.scan_path(src, "00", 0)))
 
@@ -88,7 +89,7 @@ def test_nuscenes_without_tables_needs_pairs(tmp_path):
     pairs.write_text("".join(f"{s.relative_to(src)},{lab.relative_to(src)}\n"
                              for s, lab in zip(scans, labels)))
     convert(src, tmp_path / "out", "nuscenes", TASKS["nus2kitti"], pairs=pairs)
-    assert UnifiedDataset(tmp_path / "out").manifest.scan_counts == {"train": 3}
+    assert UnifiedDataset(tmp_path / "out").manifest.scan_counts == {"train": 2, "val": 1}
 
 
 def test_unknown_raw_ids_are_counted_and_ignored(tmp_path):

@@ -41,7 +41,7 @@ def test_nuscenes_sample_converts_as_source(real, tmp_path):
     assert counts == {"ignored": 9, "vehicle": 2, "person": 0, "road": 15, "sidewalk": 0,
                       "terrain": 1, "manmade": 12, "vegetation": 1}
     points = UnifiedDataset(tmp_path / "out").load("00/000000").points
-    assert points.shape == (40, 4) and 0 <= points[:, 3].min() and points[:, 3].max() <= 1
+    assert points.shape == (40, 4) and points[:, 3].min() >= 0 and points[:, 3].max() <= 1
 
 
 def test_tiny_scan_is_a_subset_of_the_full_scan(real):

@@ -144,9 +144,13 @@ def _nuscenes_groups(src: Path, pairs: Path | None, skipped: list) -> list[_Grou
 
 
 def _seeded_val(sequence: str, n: int, seed: int) -> set[int]:
-    """Positions of the seeded VAL_SHARE of a sequence's n scans that become val."""
+    """Positions of the seeded VAL_SHARE of a sequence's n scans that become val.
+
+    A sequence of two or more scans gives at least one, so small samples have a val split.
+    """
+    size = max(1, round(VAL_SHARE * n)) if n >= 2 else 0
     rng = np.random.default_rng([seed, zlib.crc32(sequence.encode())])
-    return set(rng.choice(n, size=round(VAL_SHARE * n), replace=False).tolist())
+    return set(rng.choice(n, size=size, replace=False).tolist())
 
 
 def _assign_splits(groups: list[_Group], fmt: NativeFormat, seed: int) -> list[PlannedScan]:

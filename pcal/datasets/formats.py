@@ -31,7 +31,8 @@ class NativeFormat:
         return "val" if sequence in self.val else "test"
 
 
-#: Share of each sequence's scans that goes to val where a format has no split convention.
+#: Share of each sequence's scans that goes to val where a format has no split convention
+#: (at least one scan of a sequence with two or more).
 VAL_SHARE = 0.1
 
 FORMATS: dict[str, NativeFormat] = {
