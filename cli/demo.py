@@ -22,10 +22,15 @@ REAL_DATA = REPO.parent / "shared" / "data" / "real"
 #: Scans committed with pcal.
 SAMPLE_DATA = REPO / "data_samples"
 
-# (sub-folder, native format, task, side) of each dataset the demo converts when present.
+# (sub-folder, native format, task, side) of each dataset the demo converts when present:
+# the real samples' folders, then data_samples/'s.
 _DEMO_DATASETS = [
     ("semantickitti", "semantickitti", "syn2kitti", "target"),
     ("nuscenes", "nuscenes", "nus2kitti", "source"),
+    ("synthetic", "synlidar", "syn2kitti", "source"),
+    ("kitti64", "semantickitti", "syn2kitti", "target"),
+    ("nuscenes32", "nuscenes", "nus2kitti", "source"),
+    ("poss40", "semanticposs", "syn2poss", "target"),
 ]
 
 
@@ -45,7 +50,8 @@ def run_demo(out: Path, data_root: Path) -> None:
     """Convert each sample dataset under ``data_root`` into ``out`` and print its info."""
     found = [d for d in _DEMO_DATASETS if (data_root / d[0]).is_dir()]
     if not found:
-        raise BadFileError(data_root, "holds no sample dataset (semantickitti/ or nuscenes/)")
+        raise BadFileError(data_root, "holds none of the sample datasets "
+                                      f"({', '.join(d[0] for d in _DEMO_DATASETS)})")
     for folder, fmt, task, side in found:
         src, dest = data_root / folder, out / f"{folder}_{task}"
         console.rule(f"[bold]pcal convert {src} {dest} --format {fmt} --task {task} "

@@ -340,10 +340,8 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
                 if on_scan is not None:
                     on_scan(result.bytes_read)
         summary.seconds = time.perf_counter() - start
-        splits: dict[str, list[str]] = {}
-        for p in planned:
-            if p.sequence not in splits.setdefault(p.split, []):
-                splits[p.split].append(p.sequence)
+        splits = {split: sorted({p.sequence for p in planned if p.split == split})
+                  for split in ("train", "val", "test") if summary.scans[split]}
         atomic_write_text(staging / SUMMARY_NAME, json.dumps(summary.to_dict(), indent=2))
         write_manifest(staging, _manifest(src, native, class_map, side, splits, summary, seed))
         _put_in_place(staging, out)

@@ -94,7 +94,7 @@ def _token(seed: int, sensor: str, sequence: str, index: int) -> str:
 
 
 def _nuscenes_files(out: Path, seed: int, sensor: str, job: Job) -> tuple[str, str, int]:
-    timestamp = _TIME0 + zlib.crc32(job.sequence.encode()) * 10**6 + job.index * 500_000
+    timestamp = _TIME0 + zlib.crc32(job.sequence.encode()) % 100_000 * 10**6 + job.index * 500_000
     return f"pcal-sim-{job.sequence}__LIDAR_TOP__{timestamp}", \
         _token(seed, sensor, job.sequence, job.index), timestamp
 
