@@ -29,7 +29,7 @@ def test_demo_runs_on_the_samples(tmp_path, capsys):
     for name in ("synthetic_syn2kitti", "kitti64_syn2kitti", "nuscenes32_nus2kitti",
                  "poss40_syn2poss"):
         assert (tmp_path / name / "pcal.yaml").is_file()
-        assert name in out
+    assert out.count("Converted ") == 4
 
 
 def test_demo_command(tmp_path, run_cli):
