@@ -32,6 +32,7 @@ demo: install
 
 bench: install
 	$(BIN)/python benchmarks/convert.py
+	$(BIN)/python benchmarks/simulate.py
 
 lint: install
 	$(BIN)/ruff check .
