@@ -93,7 +93,7 @@ def _token(seed: int, sensor: str, sequence: str, index: int) -> str:
     return hashlib.md5(f"pcal-sim/{seed}/{sensor}/{sequence}/{index}".encode()).hexdigest()
 
 
-def _nuscenes_files(out: Path, seed: int, sensor: str, job: Job) -> tuple[str, str, int]:
+def _nuscenes_files(seed: int, sensor: str, job: Job) -> tuple[str, str, int]:
     timestamp = _TIME0 + zlib.crc32(job.sequence.encode()) % 100_000 * 10**6 + job.index * 500_000
     return f"pcal-sim-{job.sequence}__LIDAR_TOP__{timestamp}", \
         _token(seed, sensor, job.sequence, job.index), timestamp
@@ -101,7 +101,7 @@ def _nuscenes_files(out: Path, seed: int, sensor: str, job: Job) -> tuple[str, s
 
 def _label_file(out: Path, domain: Domain, seed: int, job: Job) -> Path:
     if domain.dataset == "nuscenes":
-        _, token, _ = _nuscenes_files(out, seed, domain.name, job)
+        _, token, _ = _nuscenes_files(seed, domain.name, job)
         return out / "lidarseg" / "v1.0-trainval" / f"{token}_lidarseg.bin"
     return kitti.label_path(out, job.sequence, job.index)
 
@@ -111,7 +111,7 @@ def _write(out: Path, domain: Domain, seed: int, job: Job, scan: SimScan,
     keep = raw != NO_POINT
     xyz, intensity, raw = scan.xyz[keep], scan.intensity[keep], raw[keep]
     if domain.dataset == "nuscenes":
-        name, token, _ = _nuscenes_files(out, seed, domain.name, job)
+        name, token, _ = _nuscenes_files(seed, domain.name, job)
         points = np.column_stack([xyz, np.round(intensity * 255), scan.beam[keep]])
         nuscenes.write_sample(out, name, token, points, raw.astype(np.uint8))
         return
@@ -195,7 +195,7 @@ def simulate(out: str | Path, sensor: str, scans: int, sequences: int = 1, seed:
 def _write_tables(out: Path, domain: Domain, seed: int, jobs: list[Job]) -> None:
     records = []
     for job in jobs:
-        name, token, timestamp = _nuscenes_files(out, seed, domain.name, job)
+        name, token, timestamp = _nuscenes_files(seed, domain.name, job)
         records.append((token, out / "samples" / "LIDAR_TOP" / f"{name}.pcd.bin",
                         _label_file(out, domain, seed, job), job.sequence, timestamp))
     nuscenes.write_tables(out, records)
