@@ -1,0 +1,152 @@
+"""Sparse tensors and their kernel maps.
+
+A :class:`SparseTensor` holds voxel coordinates ``(N, 4)`` int64 = (batch, x, y, z) in units of
+the finest grid (at stride ``s`` every coordinate is a multiple of ``s``), features ``(N, C)`` and
+the stride. Kernel maps (which input voxel feeds which output voxel through which kernel offset)
+come from int64 keys, a sort and ``searchsorted``; they live in a :class:`KernelMaps` cache that
+every tensor of one forward pass shares, so each map is built once and reused by every layer at
+the same stride.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import torch
+
+COORD_BITS = 18
+_OFFSET = 1 << (COORD_BITS - 1)
+_MASK = (1 << COORD_BITS) - 1
+
+
+def pack(coords: torch.Tensor) -> torch.Tensor:
+    """(N, 4) int64 (batch, x, y, z) -> (N,) int64 keys, monotonic in (batch, x, y, z)."""
+    c = coords[:, 1:] + _OFFSET
+    b = coords[:, 0]
+    return (((b << COORD_BITS | c[:, 0]) << COORD_BITS | c[:, 1]) << COORD_BITS) | c[:, 2]
+
+
+def unpack(keys: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`pack`."""
+    return torch.stack([keys >> (3 * COORD_BITS),
+                        ((keys >> (2 * COORD_BITS)) & _MASK) - _OFFSET,
+                        ((keys >> COORD_BITS) & _MASK) - _OFFSET,
+                        (keys & _MASK) - _OFFSET], dim=1)
+
+
+def kernel_offsets(kernel: int) -> torch.Tensor:
+    """(kernel**3, 3) offsets in the order of a dense weight's (x, y, z) kernel axes."""
+    r = range(-(kernel // 2), kernel // 2 + 1) if kernel % 2 else range(kernel)
+    return torch.tensor(list(itertools.product(r, r, r)), dtype=torch.int64)
+
+
+@dataclass(frozen=True)
+class OffsetPairs:
+    """Per kernel offset, the input and output voxel indices it connects."""
+
+    inputs: list[torch.Tensor]
+    outputs: list[torch.Tensor]
+
+
+@dataclass(frozen=True)
+class Downsample:
+    """How the voxels at one stride fold into their parents at twice the stride.
+
+    ``parent`` (N,) is each fine voxel's coarse voxel; ``pairs`` groups fine voxels by their
+    position in the 2 x 2 x 2 cell (the kernel offset of a stride-2 convolution).
+    """
+
+    coarse_coords: torch.Tensor
+    parent: torch.Tensor
+    pairs: OffsetPairs
+
+
+@dataclass
+class KernelMaps:
+    """The cache of one forward pass: coordinates per stride and the maps built on them."""
+
+    coords: dict[int, torch.Tensor] = field(default_factory=dict)
+    submanifold: dict[tuple[int, int], OffsetPairs] = field(default_factory=dict)
+    downsample: dict[int, Downsample] = field(default_factory=dict)
+
+
+def submanifold_pairs(coords: torch.Tensor, stride: int, kernel: int) -> OffsetPairs:
+    """Pairs (input j, output i) with coord_j = coord_i + offset * stride, for every offset.
+
+    Offsets o and -o give mirrored pairs, so only the half of the offsets after the centre are
+    looked up. Keys are sorted with z in the lowest bits, so the offsets (dx, dy, z0..z1) of one
+    column land on consecutive sorted positions: one ``searchsorted`` per column of offsets finds
+    the first, and each next one is a step and a comparison. The centre pairs each voxel with
+    itself.
+    """
+    device = coords.device
+    keys = pack(coords)
+    sorted_keys, order = torch.sort(keys)
+    n, last = len(keys), max(len(keys) - 1, 0)
+    offsets = kernel_offsets(kernel).tolist()
+    center = len(offsets) // 2
+    origin = pack(torch.zeros(1, 4, dtype=torch.int64, device=device))
+    found: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    for column in sorted({(o[0], o[1]) for o in offsets[center + 1:]}):
+        dzs = [o[2] for o in offsets[center + 1:] if (o[0], o[1]) == column]
+        start = torch.tensor([[0, column[0] * stride, column[1] * stride, dzs[0] * stride]],
+                             device=device)
+        query = sorted_keys + (pack(start) - origin)
+        pos = torch.searchsorted(sorted_keys, query) if n else query
+        for dz in dzs:
+            hit = sorted_keys[pos.clamp(max=last)] == query if n else query.bool()
+            rows = hit.nonzero().flatten()
+            k = offsets.index([column[0], column[1], dz])
+            found[k] = (order[rows], order[pos[rows]])  # (output i, input j)
+            pos = pos + hit
+            query = query + stride
+    everyone = torch.arange(n, device=device)
+    inputs, outputs = [everyone] * len(offsets), [everyone] * len(offsets)
+    for k, (out_i, in_j) in found.items():
+        inputs[k], outputs[k] = in_j, out_i
+        inputs[2 * center - k], outputs[2 * center - k] = out_i, in_j  # offset -o: mirrored
+    return OffsetPairs(inputs, outputs)
+
+
+def downsample(coords: torch.Tensor, stride: int) -> Downsample:
+    """Fold voxels at ``stride`` into their parents at ``2 * stride``."""
+    parent_coords = coords.clone()
+    parent_coords[:, 1:] = torch.div(coords[:, 1:], 2 * stride, rounding_mode="floor") * (
+        2 * stride)
+    unique_keys, parent = torch.unique(pack(parent_coords), return_inverse=True)
+    cell = torch.remainder(torch.div(coords[:, 1:], stride, rounding_mode="floor"), 2)
+    offset_index = cell[:, 0] * 4 + cell[:, 1] * 2 + cell[:, 2]
+    inputs = [torch.nonzero(offset_index == k).flatten() for k in range(8)]
+    return Downsample(unpack(unique_keys), parent,
+                      OffsetPairs(inputs, [parent[i] for i in inputs]))
+
+
+@dataclass
+class SparseTensor:
+    """Sparse voxels: coordinates (N, 4) int64, features (N, C), stride, shared map cache."""
+
+    coords: torch.Tensor
+    feats: torch.Tensor
+    stride: int = 1
+    maps: KernelMaps = field(default_factory=KernelMaps)
+
+    def __post_init__(self) -> None:
+        self.maps.coords.setdefault(self.stride, self.coords)
+
+    def with_feats(self, feats: torch.Tensor) -> SparseTensor:
+        """The same voxels with other features."""
+        return SparseTensor(self.coords, feats, self.stride, self.maps)
+
+    def submanifold_pairs(self, kernel: int) -> OffsetPairs:
+        """The (cached) submanifold kernel map of this tensor's voxels."""
+        key = (self.stride, kernel)
+        if key not in self.maps.submanifold:
+            self.maps.submanifold[key] = submanifold_pairs(self.coords, self.stride, kernel)
+        return self.maps.submanifold[key]
+
+    def downsample(self) -> Downsample:
+        """The (cached) map from this stride to twice it."""
+        if self.stride not in self.maps.downsample:
+            self.maps.downsample[self.stride] = downsample(self.coords, self.stride)
+        return self.maps.downsample[self.stride]

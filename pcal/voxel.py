@@ -1,0 +1,92 @@
+"""Point -> voxel maps on a regular grid: floor(xyz / d) coordinates, int64 keys, inverse map.
+
+Vectorized with numpy (no loop over points or voxels). Used for the training grid (d = 0.05 m)
+and the selection grid (d = 0.25 m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Bits per packed coordinate; coordinates must lie in [-2**(BITS-1), 2**(BITS-1)).
+COORD_BITS = 18
+_OFFSET = 1 << (COORD_BITS - 1)
+_MASK = (1 << COORD_BITS) - 1
+
+
+def voxel_coords(xyz: np.ndarray, size: float) -> np.ndarray:
+    """Integer voxel coordinates ``floor(xyz / size)`` as int64 (N, 3)."""
+    return np.floor(np.asarray(xyz, dtype=np.float64) / size).astype(np.int64)
+
+
+def pack(coords: np.ndarray, batch: np.ndarray | int = 0) -> np.ndarray:
+    """Pack (N, 3) int coordinates (and a batch index) into one int64 key per row.
+
+    Keys are monotonic in (batch, x, y, z) and adding ``pack(offset) - pack(0)`` to a key moves
+    it by ``offset`` as long as coordinates stay in range.
+
+    Examples
+    --------
+    >>> keys = pack(np.array([[0, 0, 0], [0, 0, 1], [-1, 2, 3]]))
+    >>> (keys[1] - keys[0]).item(), unpack(keys)[1][2].tolist()
+    (1, [-1, 2, 3])
+    """
+    c = np.asarray(coords, dtype=np.int64) + _OFFSET
+    if c.size and (c.min() < 0 or c.max() > _MASK):
+        raise ValueError(f"voxel coordinates outside +-{_OFFSET} cannot be packed")
+    b = np.asarray(batch, dtype=np.int64)
+    return (((b << COORD_BITS | c[:, 0]) << COORD_BITS | c[:, 1]) << COORD_BITS) | c[:, 2]
+
+
+def unpack(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`pack`: (batch (N,), coords (N, 3))."""
+    keys = np.asarray(keys, dtype=np.int64)
+    coords = np.stack([(keys >> (2 * COORD_BITS)) & _MASK, (keys >> COORD_BITS) & _MASK,
+                       keys & _MASK], axis=1) - _OFFSET
+    return keys >> (3 * COORD_BITS), coords
+
+
+@dataclass(frozen=True)
+class VoxelMap:
+    """The voxels of one scan on a grid of ``size``.
+
+    ``coords`` (V, 3) int64 are the occupied voxels in key order, ``inverse`` (N,) the voxel of
+    each point, ``counts`` (V,) the points per voxel.
+    """
+
+    size: float
+    coords: np.ndarray
+    inverse: np.ndarray
+    counts: np.ndarray
+
+    @property
+    def num_voxels(self) -> int:
+        """V."""
+        return len(self.coords)
+
+    def mean(self, values: np.ndarray) -> np.ndarray:
+        """Per-voxel mean of per-point ``values`` (N,) or (N, F)."""
+        values = np.asarray(values, dtype=np.float64)
+        flat = values.reshape(len(values), -1)
+        sums = np.stack([np.bincount(self.inverse, weights=flat[:, k],
+                                     minlength=self.num_voxels) for k in range(flat.shape[1])],
+                        axis=1)
+        means = sums / self.counts[:, None]
+        return means.reshape((self.num_voxels, *values.shape[1:]))
+
+
+def voxelize(xyz: np.ndarray, size: float) -> VoxelMap:
+    """Map each point to its voxel: floor(xyz / size), one voxel per occupied cell.
+
+    Examples
+    --------
+    >>> vm = voxelize(np.array([[0.01, 0.0, 0.0], [0.04, 0.02, 0.0], [-0.01, 0.0, 0.0]]), 0.05)
+    >>> vm.coords.tolist(), vm.inverse.tolist(), vm.counts.tolist()
+    ([[-1, 0, 0], [0, 0, 0]], [1, 1, 0], [1, 2])
+    """
+    coords = voxel_coords(xyz, size)
+    keys = pack(coords)
+    unique_keys, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return VoxelMap(size, unpack(unique_keys)[1], inverse.reshape(-1), counts)
