@@ -13,17 +13,17 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import statistics  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
 
-from pcal.sim.domains import DOMAINS  # noqa: E402
-from pcal.sim.lidar import cast  # noqa: E402
-from pcal.sim.scene import build_scene, make_street  # noqa: E402
-from pcal.sim.simulate import Job, _rng, _run_job  # noqa: E402
+from pcal.sim.domains import DOMAINS
+from pcal.sim.lidar import cast
+from pcal.sim.scene import build_scene, make_street
+from pcal.sim.simulate import Job, _rng, _run_job
 
 
 def main() -> None:

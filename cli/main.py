@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import data, demo, sim
+from cli import data, demo, sim, train
 
 app = typer.Typer(
     name="pcal",
@@ -16,6 +16,7 @@ app = typer.Typer(
 )
 app.add_typer(data.app)
 app.add_typer(sim.app)
+app.add_typer(train.app)
 app.add_typer(demo.app)
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -57,13 +59,21 @@ def atomic_write_text(path: str | Path, text: str, *, fsync: bool = False) -> No
     atomic_write_bytes(path, text.encode("utf-8"), fsync=fsync)
 
 
-def atomic_write_array(path: str | Path, array: np.ndarray) -> None:
-    """Write ``array`` as raw C-order bytes (``ndarray.tofile``) atomically."""
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; renamed to ``path`` when the block ends
+    without an error, removed otherwise."""
     path = Path(path)
     tmp = _temp_beside(path)
     try:
-        np.ascontiguousarray(array).tofile(tmp)
+        yield tmp
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_array(path: str | Path, array: np.ndarray) -> None:
+    """Write ``array`` as raw C-order bytes (``ndarray.tofile``) atomically."""
+    with atomic_path(path) as tmp:
+        np.ascontiguousarray(array).tofile(tmp)

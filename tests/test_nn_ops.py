@@ -124,3 +124,19 @@ def test_kernel_maps_are_cached_and_shared():
     y = b(a(x))
     assert y.maps is x.maps and len(x.maps.submanifold) == 1
     assert x.submanifold_pairs(3) is y.submanifold_pairs(3)
+
+
+@pytest.mark.cuda
+def test_ops_on_cuda_equal_cpu():
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device: torch.cuda.is_available() is False")
+    coords = random_voxels(2, 8, 0.3, seed=3)
+    feats = torch.randn(len(coords), 4)
+    layers = [SubmanifoldConv3d(4, 6), DownConv3d(6, 5), UpConv3d(5, 3)]
+    x = SparseTensor(coords, feats)
+    y = SparseTensor(coords.cuda(), feats.cuda())
+    for layer in layers:
+        x = layer(x)
+        y = layer.to("cuda")(y)
+        layer.to("cpu")
+    assert torch.allclose(x.feats, y.feats.cpu(), atol=1e-4)

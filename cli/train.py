@@ -1,0 +1,162 @@
+"""Network commands: ``pcal train``, ``pcal evaluate``, ``pcal predict``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from cli.common import console, reports_errors
+
+app = typer.Typer()
+
+
+@app.command("train", epilog="Example: pcal train --setting target-only --data kitti_u "
+                            "--out runs/target --width 0.5 --epochs 20 --batch-size 2")
+@reports_errors
+def train_cmd(
+    setting: Annotated[str, typer.Option(help="source-only or target-only (supervised on "
+                                         "--data). E.g. --setting source-only.")],
+    data: Annotated[Path, typer.Option(help="Converted dataset to train on (its train split). "
+                                       "E.g. --data syn_u.")],
+    out: Annotated[Path, typer.Option(help="Run folder: config, checkpoints last.pt / best.pt, "
+                                      "metrics.jsonl. E.g. --out runs/src.")],
+    val: Annotated[Path | None, typer.Option(help="Dataset whose val split is evaluated each "
+                                             "epoch (default: --data's own val split). E.g. "
+                                             "--val kitti_u.")] = None,
+    model: Annotated[str, typer.Option(help="minkunet or spvcnn. E.g. --model spvcnn.")
+                     ] = "minkunet",
+    width: Annotated[float, typer.Option(help="Channel width multiplier; 0.5 or 0.25 for CPU. "
+                                         "E.g. --width 0.5.")] = 1.0,
+    epochs: Annotated[int, typer.Option(help="Epochs. E.g. --epochs 50.")] = 50,
+    batch_size: Annotated[int, typer.Option(help="Scans per step. E.g. --batch-size 16.")] = 16,
+    lr: Annotated[float, typer.Option(help="Peak learning rate (SGD, cosine). E.g. --lr 0.01.")
+                  ] = 0.01,
+    loss: Annotated[str, typer.Option(help="ce or ce+lovasz. E.g. --loss ce+lovasz.")] = "ce",
+    voxel_size: Annotated[float, typer.Option(help="Training grid in metres. E.g. "
+                                              "--voxel-size 0.05.")] = 0.05,
+    device: Annotated[str, typer.Option(help="cpu or cuda. E.g. --device cuda.")] = "cpu",
+    amp: Annotated[bool, typer.Option(help="Mixed precision (float16 on CUDA, bfloat16 on "
+                                      "CPU).")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of weights, order and augmentation. E.g. "
+                                      "--seed 0.")] = 0,
+    workers: Annotated[int, typer.Option(min=0, help="Data-loader processes. E.g. "
+                                         "--workers 2.")] = 0,
+    augment: Annotated[bool, typer.Option(help="Random rotation, scaling, flips and "
+                                          "translation of training scans.")] = True,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out from last.pt.")
+                      ] = False,
+) -> None:
+    """Train a MinkUNet / SPVCNN fully supervised (the paper's Source-only and Target-only bounds)."""  # noqa: E501
+    from pcal.train.config import TrainConfig
+    from pcal.train.loop import fit
+
+    cfg = TrainConfig(setting=setting, data=str(data), out=str(out),
+                      val=str(val) if val else None, model=model, width=width, epochs=epochs,
+                      batch_size=batch_size, lr=lr, loss=loss, voxel_size=voxel_size,
+                      device=device, amp=amp, seed=seed, workers=workers, augment=augment)
+    progress = Progress(TextColumn("epoch {task.fields[epoch]}"), BarColumn(),
+                        MofNCompleteColumn(),
+                        TextColumn("loss {task.fields[loss]:.3f} lr {task.fields[lr]:.4f}"),
+                        TimeElapsedColumn(), console=console)
+    bar = progress.add_task("train", total=None, epoch=0, loss=0.0, lr=0.0)
+
+    def on_step(s: dict) -> None:  # the run has started: show the bar
+        progress.start()
+        progress.update(bar, completed=s["step"], total=s["total_steps"], epoch=s["epoch"] + 1,
+                        loss=s["loss"], lr=s["lr"])
+
+    def on_epoch(m: dict) -> None:
+        val_text = f", val mIoU {100 * m['val_miou']:.1f}" if "val_miou" in m else ""
+        progress.console.print(f"epoch {m['epoch']}: loss {m['loss']:.4f}, "
+                               f"{m['scans_per_s']:.2f} scans/s{val_text}")
+
+    try:
+        metrics = fit(cfg, resume=resume, on_step=on_step, on_epoch=on_epoch)
+    finally:
+        if progress.live.is_started:
+            progress.stop()
+    console.print(f"Run in {out}: last.pt, best.pt, metrics.jsonl ({json.dumps(metrics)})")
+
+
+def iou_table(evaluation, title: str) -> Table:
+    """Per-class IoU (n/a where a class is in neither truth nor prediction) and mIoU."""
+    table = Table("class", "IoU %", title=title)
+    for name, iou in zip(evaluation.class_names, evaluation.ious):
+        table.add_row(name, "n/a" if iou != iou else f"{100 * iou:.1f}")
+    table.add_row("[bold]mIoU[/]", f"[bold]{100 * evaluation.miou:.1f}[/]")
+    return table
+
+
+@app.command("evaluate", epilog="Example: pcal evaluate --checkpoint runs/src/best.pt "
+                               "--data kitti_u --split val --write-labels preds/")
+@reports_errors
+def evaluate_cmd(
+    checkpoint: Annotated[Path, typer.Option(help="A checkpoint of pcal train. E.g. "
+                                             "--checkpoint runs/src/best.pt.")],
+    data: Annotated[Path, typer.Option(help="Converted dataset with ground truth. E.g. "
+                                       "--data kitti_u.")],
+    split: Annotated[str, typer.Option(help="Split to evaluate. E.g. --split val.")] = "val",
+    write_labels: Annotated[Path | None, typer.Option(help="Also write native predictions "
+                                                      "(raw ids) as DIR/sequences/SS/"
+                                                      "predictions/NNNNNN.label. E.g. "
+                                                      "--write-labels preds.")] = None,
+    device: Annotated[str, typer.Option(help="cpu or cuda. E.g. --device cuda.")] = "cpu",
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as JSON "
+                                                  "here. E.g. --json eval.json.")] = None,
+) -> None:
+    """Evaluate a checkpoint on a split: confusion matrix, per-class IoU and mIoU over all points."""  # noqa: E501
+    from pcal.datasets.unified import UnifiedDataset
+    from pcal.fileio import atomic_write_text
+    from pcal.train.checkpoint import check_same_classes, load_checkpoint, model_from_checkpoint
+    from pcal.train.inference import evaluate_split, resolve_device
+
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, device=str(torch_device))
+    dataset = UnifiedDataset(data)
+    check_same_classes(checkpoint, ckpt, dataset.manifest.class_names)
+    scans = len(dataset.scan_ids(split))
+    with Progress(TextColumn("evaluating"), BarColumn(), MofNCompleteColumn(),
+                  console=console, transient=True) as progress:
+        bar = progress.add_task("eval", total=scans)
+        result = evaluate_split(model_from_checkpoint(ckpt, torch_device), dataset, split,
+                                ckpt["config"]["voxel_size"], torch_device, write_labels,
+                                on_scan=lambda: progress.advance(bar))
+    console.print(iou_table(result, f"{data} {split} ({result.scans} scans)"))
+    missing = [n for n, v in zip(result.class_names, result.ious) if v != v]
+    if missing:
+        console.print(f"n/a (in neither ground truth nor predictions, left out of the mean): "
+                      f"{', '.join(missing)}")
+    if json_out is not None:
+        atomic_write_text(json_out, json.dumps(result.to_dict(), indent=2))
+
+
+@app.command("predict", epilog="Example: pcal predict --checkpoint runs/src/best.pt "
+                              "scans/*.bin --out preds --native --save-probs")
+@reports_errors
+def predict_cmd(
+    inputs: Annotated[list[Path], typer.Argument(help="Unlabelled scans: .bin (x4 or x5), "
+                                                 ".ply, .pcd, .npy. E.g. scans/*.pcd.")],
+    checkpoint: Annotated[Path, typer.Option(help="A checkpoint of pcal train. E.g. "
+                                             "--checkpoint runs/src/best.pt.")],
+    out: Annotated[Path, typer.Option(help="Output folder for NAME.label files. E.g. "
+                                      "--out preds.")],
+    native: Annotated[bool, typer.Option(help="Write the training dataset's raw ids instead "
+                                         "of unified train ids.")] = False,
+    save_probs: Annotated[bool, typer.Option(help="Also write NAME.probs.npy, (N, C) "
+                                             "float32 class probabilities.")] = False,
+    device: Annotated[str, typer.Option(help="cpu or cuda. E.g. --device cuda.")] = "cpu",
+) -> None:
+    """Predict per-point classes of unlabelled scans (no labels needed)."""
+    from pcal.train.predict import predict_files
+
+    with Progress(TextColumn("predicting"), BarColumn(), MofNCompleteColumn(),
+                  console=console, transient=True) as progress:
+        bar = progress.add_task("predict", total=len(inputs))
+        written = predict_files(checkpoint, inputs, out, native=native, save_probs=save_probs,
+                                device=device, on_file=lambda _: progress.advance(bar))
+    console.print(f"Wrote {len(written)} files to {out}")

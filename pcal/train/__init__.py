@@ -1,0 +1,1 @@
+"""Supervised training, evaluation and inference (the active loop builds on them)."""

@@ -1,0 +1,46 @@
+"""Losses on labelled points: cross-entropy and the Lovász-softmax (Berman et al., CVPR 2018)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+IGNORE = -1  # target of unlabelled / ignored points (unified id 0)
+
+
+def _lovasz_gradient(ground_truth_sorted: torch.Tensor) -> torch.Tensor:
+    """Gradient of the Lovász extension of the Jaccard loss w.r.t. sorted errors."""
+    gts = ground_truth_sorted.sum()
+    intersection = gts - ground_truth_sorted.cumsum(0)
+    union = gts + (1 - ground_truth_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    jaccard[1:] = jaccard[1:] - jaccard[:-1]
+    return jaccard
+
+
+def lovasz_softmax(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Lovász-softmax over the classes present in ``target`` (IGNORE points left out)."""
+    keep = target != IGNORE
+    probs, target = F.softmax(logits[keep].float(), dim=1), target[keep]
+    losses = []
+    for c in torch.unique(target):
+        foreground = (target == c).float()
+        errors = (foreground - probs[:, c]).abs()
+        errors_sorted, perm = torch.sort(errors, descending=True)
+        losses.append(torch.dot(errors_sorted, _lovasz_gradient(foreground[perm])))
+    return torch.stack(losses).mean() if losses else logits.sum() * 0.0
+
+
+def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce"
+                      ) -> torch.Tensor:
+    """Loss of per-point ``logits`` (P, C) against unified ``labels`` (P,) with 0 = ignored.
+
+    ``kind`` is "ce" or "ce+lovasz".
+    """
+    target = labels - 1  # unified 1..C -> 0..C-1; 0 (ignored) -> IGNORE
+    if not (target != IGNORE).any():
+        return logits.sum() * 0.0
+    loss = F.cross_entropy(logits.float(), target, ignore_index=IGNORE)
+    if kind == "ce+lovasz":
+        loss = loss + lovasz_softmax(logits, target)
+    return loss

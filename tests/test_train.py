@@ -1,0 +1,184 @@
+"""Supervised training, checkpoints, evaluation and prediction."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cli.demo import SAMPLE_DATA
+from pcal.datasets import kitti
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import convert
+from pcal.datasets.unified import UnifiedDataset
+from pcal.nn.models import SPVCNN, VoxelInput
+from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
+from pcal.train.config import TrainConfig
+from pcal.train.data import ScanDataset, augment, collate
+from pcal.train.inference import evaluate_split
+from pcal.train.loop import fit
+from pcal.train.losses import lovasz_softmax, segmentation_loss
+from pcal.train.metrics import confusion_matrix, iou_per_class, mean_iou
+
+SAMPLE = SAMPLE_DATA / "kitti64" / "sequences" / "00"
+
+
+def small_dataset(root, points: int, sequences=("00",), radius: float = 20.0):
+    """A converted dataset of one cropped, subsampled kitti64 sample scan per sequence."""
+    xyz = kitti.read_points(SAMPLE / "velodyne" / "000000.bin")
+    labels = kitti.read_labels(SAMPLE / "labels" / "000000.label")
+    near = np.flatnonzero(np.linalg.norm(xyz[:, :2], axis=1) < radius)
+    keep = np.sort(np.random.default_rng(0).choice(near, points, replace=False))
+    for seq in sequences:
+        kitti.write_scan(root / "native", seq, 0, xyz[keep], labels[keep])
+    convert(root / "native", root / "u", "semantickitti", TASKS["syn2kitti"])
+    return root / "u"
+
+
+def config(data, out, **kw):
+    base = dict(setting="target-only", data=str(data), out=str(out), width=0.25, epochs=4,
+                batch_size=1, lr=0.1, voxel_size=0.1, augment=False)
+    return TrainConfig(**{**base, **kw})
+
+
+def test_training_overfits_one_scan(tmp_path):
+    data = small_dataset(tmp_path, 10_000)
+    losses = []
+    fit(config(data, tmp_path / "run", epochs=40), on_epoch=lambda m: losses.append(m["loss"]))
+    assert losses[0] / losses[-1] > 5, losses  # the loss falls by more than 5x
+    model = model_from_checkpoint(load_checkpoint(tmp_path / "run/last.pt"), torch.device("cpu"))
+    result = evaluate_split(model, UnifiedDataset(data), "train", 0.1, torch.device("cpu"))
+    assert result.miou > 0.3, result.to_dict()["iou"]
+    lines = (tmp_path / "run/metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 40 and json.loads(lines[-1])["epoch"] == 40
+    assert (tmp_path / "run/best.pt").is_file() and (tmp_path / "run/config.json").is_file()
+
+
+def test_resume_continues_the_same_loss_curve(tmp_path):
+    data = small_dataset(tmp_path, 3_000, sequences=("00", "01"))
+    straight, resumed = [], []
+    fit(config(data, tmp_path / "a", augment=True), on_epoch=lambda m: straight.append(m))
+    with pytest.raises(KeyboardInterrupt):
+        fit(config(data, tmp_path / "b", augment=True), on_step=_stop_after(5))
+    fit(config(data, tmp_path / "b", augment=True), resume=True,
+        on_epoch=lambda m: resumed.append(m))
+    a = [json.loads(x) for x in (tmp_path / "a/metrics.jsonl").read_text().splitlines()]
+    b = [json.loads(x) for x in (tmp_path / "b/metrics.jsonl").read_text().splitlines()]
+    assert [m["epoch"] for m in b] == [1, 2, 3, 4] and len(resumed) == 2
+    assert np.allclose([m["loss"] for m in a], [m["loss"] for m in b], rtol=1e-5)
+
+
+def _stop_after(steps):
+    def on_step(s):
+        if s["step"] == steps:
+            raise KeyboardInterrupt
+
+    return on_step
+
+
+def test_resume_refuses_other_options(tmp_path):
+    data = small_dataset(tmp_path, 2_000)
+    fit(config(data, tmp_path / "run", epochs=1))
+    with pytest.raises(Exception, match="other options"):
+        fit(config(data, tmp_path / "run", epochs=1, lr=0.5), resume=True)
+
+
+def test_confusion_and_miou_by_hand():
+    truth = np.array([1, 1, 1, 2, 2, 3, 0, 0])
+    pred = np.array([1, 1, 2, 2, 3, 3, 1, 2])
+    cm = confusion_matrix(truth, pred, 4)
+    assert cm[:3, :3].tolist() == [[2, 1, 0], [0, 1, 1], [0, 0, 1]]
+    # IoU: car 2/(2+0+1), class 2 1/(1+1+1), class 3 1/(1+1+0); class 4 n/a
+    ious = iou_per_class(cm)
+    assert np.allclose(ious[:3], [2 / 3, 1 / 3, 1 / 2]) and np.isnan(ious[3])
+    assert mean_iou(cm) == pytest.approx((2 / 3 + 1 / 3 + 1 / 2) / 3)
+
+
+class _ByHeight(torch.nn.Module):
+    """Predicts class 9 (road) for points below z = -1.5 m, else class 13 (building)."""
+
+    def forward(self, batch: VoxelInput) -> torch.Tensor:
+        logits = torch.zeros(len(batch.point_feats), 19)
+        low = batch.point_feats[:, 2] < -1.5
+        logits[low, 8] = 1.0
+        logits[~low, 12] = 1.0
+        return logits
+
+
+def test_evaluate_split_matches_a_hand_computed_miou(tmp_path):
+    data = small_dataset(tmp_path, 2_000)
+    ds = UnifiedDataset(data)
+    scan = ds.load("00/000000")
+    pred = np.where(scan.points[:, 2] < -1.5, 9, 13)
+    expected = mean_iou(confusion_matrix(scan.labels, pred, 19))
+    result = evaluate_split(_ByHeight(), ds, "train", 0.1, torch.device("cpu"),
+                            write_labels=tmp_path / "preds")
+    assert result.miou == pytest.approx(expected)
+    native = kitti.read_labels(tmp_path / "preds/sequences/00/predictions/000000.label")
+    assert set(np.unique(native).tolist()) <= {40, 50}  # road, building in SemanticKITTI ids
+
+
+def test_spvcnn_and_lovasz_train_a_step(tmp_path):
+    data = small_dataset(tmp_path, 3_000)
+    metrics = fit(config(data, tmp_path / "run", model="spvcnn", loss="ce+lovasz", epochs=2))
+    assert np.isfinite(metrics["loss"])
+    batch = collate([ScanDataset(UnifiedDataset(data), ["00/000000"], 0.1)[0]])
+    logits = SPVCNN(4, 19, 0.25)(batch.inputs)
+    assert logits.shape == (3_000, 19)
+
+
+def test_losses_ignore_unlabelled_points():
+    logits = torch.randn(6, 3, requires_grad=True)
+    labels = torch.tensor([1, 2, 0, 0, 3, 1])
+    loss = segmentation_loss(logits, labels, "ce+lovasz")
+    loss.backward()
+    assert torch.all(logits.grad[2:4] == 0)
+    assert segmentation_loss(logits, torch.zeros(6, dtype=torch.int64)).item() == 0
+    perfect = torch.tensor([[10.0, -10], [-10, 10]])
+    assert lovasz_softmax(perfect, torch.tensor([0, 1])).item() < 1e-6
+
+
+def test_augment_and_collate():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(50, 4)).astype(np.float32)
+    a = augment(points, np.random.default_rng(1))
+    assert a.shape == points.shape and np.array_equal(a[:, 3], points[:, 3])
+    assert np.allclose(np.linalg.norm(a[:, :2] - a[:, :2].mean(0), axis=1).std(),
+                       np.linalg.norm(points[:, :2] - points[:, :2].mean(0), axis=1).std(),
+                       rtol=0.15)
+    assert np.array_equal(a, augment(points, np.random.default_rng(1)))
+
+
+def test_collate_offsets(tmp_path):
+    data = small_dataset(tmp_path, 1_000, sequences=("00", "01"))
+    ds = ScanDataset(UnifiedDataset(data), ["00/000000", "01/000000"], 0.1)
+    batch = collate([ds[0], ds[1]])
+    assert batch.point_offsets == [0, 1000, 2000]
+    assert set(batch.inputs.coords[:, 0].tolist()) == {0, 1}
+    n0 = len(ds[0].coords)
+    assert batch.inputs.inverse[1000:].min() >= n0
+
+
+def test_predict_on_the_real_unlabelled_sweep(real, tmp_path):
+    from pcal.train.predict import predict_files
+
+    data = small_dataset(tmp_path, 2_000)
+    fit(config(data, tmp_path / "run", epochs=1))
+    sweep = next((real / "nuscenes/sweeps_unlabeled").glob("*.pcd.bin"))
+    written = predict_files(tmp_path / "run/last.pt", [sweep], tmp_path / "out", native=True,
+                            save_probs=True)
+    labels = kitti.read_labels(written[0])
+    assert len(labels) == 34_688
+    assert set(np.unique(labels).tolist()) <= set(TASKS["syn2kitti"].inverse("target").values())
+    probs = np.load(written[1])
+    assert probs.shape == (34_688, 19) and np.allclose(probs.sum(1), 1, atol=1e-4)
+
+
+@pytest.mark.cuda
+def test_cuda_training_step_matches_cpu(tmp_path):
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device: torch.cuda.is_available() is False")
+    data = small_dataset(tmp_path, 3_000)
+    cpu = fit(config(data, tmp_path / "cpu", epochs=1))
+    gpu = fit(config(data, tmp_path / "gpu", epochs=1, device="cuda"))
+    assert gpu["loss"] == pytest.approx(cpu["loss"], rel=1e-3)

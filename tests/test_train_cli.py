@@ -1,0 +1,80 @@
+"""pcal train / evaluate / predict through the CLI, and their one-line errors."""
+
+import pytest
+import torch
+
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import convert
+from tests.helpers import make_kitti
+from tests.test_cli import assert_one_line_error
+from tests.test_train import small_dataset
+
+TRAIN = ("train", "--setting", "target-only", "--width", "0.25", "--epochs", "1",
+         "--batch-size", "1", "--voxel-size", "0.1")
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("trained")
+    data = small_dataset(root, 2_000, sequences=("00", "08"))
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    result = CliRunner().invoke(app, [*TRAIN, "--data", str(data), "--out", str(root / "run")])
+    assert result.exit_code == 0, result.output
+    return data, root / "run"
+
+
+def test_train_evaluate_predict(trained, tmp_path, run_cli):
+    data, run = trained
+    assert (run / "best.pt").is_file() and (run / "metrics.jsonl").is_file()
+    result = run_cli("evaluate", "--checkpoint", run / "best.pt", "--data", data,
+                     "--json", tmp_path / "e.json")
+    assert result.exit_code == 0, result.output
+    assert "mIoU" in result.stdout and (tmp_path / "e.json").is_file()
+    scan = data / "sequences/08/velodyne/000000.bin"
+    result = run_cli("predict", scan, "--checkpoint", run / "last.pt", "--out", tmp_path / "p")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "p/000000.label").stat().st_size == 4 * 2_000
+
+
+def test_checkpoint_of_another_task(trained, tmp_path, run_cli):
+    _, run = trained
+    other = make_kitti(tmp_path / "src", {"08": 1})
+    convert(other, tmp_path / "nus7", "semantickitti", TASKS["kitti2nus"])
+    assert_one_line_error(run_cli("evaluate", "--checkpoint", run / "best.pt", "--data",
+                                  tmp_path / "nus7"),
+                          "best.pt", "trained for task syn2kitti with 19 classes", "has 7")
+
+
+def test_missing_and_corrupt_checkpoints(trained, tmp_path, run_cli):
+    data, _ = trained
+    assert_one_line_error(run_cli("evaluate", "--checkpoint", tmp_path / "none.pt", "--data",
+                                  data), "none.pt", "no such checkpoint")
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    assert_one_line_error(run_cli("predict", data / "sequences/00/velodyne/000000.bin",
+                                  "--checkpoint", tmp_path / "bad.pt", "--out", tmp_path / "o"),
+                          "bad.pt", "not a readable checkpoint")
+    assert not (tmp_path / "o").exists()
+
+
+def test_cuda_asked_for_where_there_is_none(trained, tmp_path, run_cli):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    data, run = trained
+    assert_one_line_error(run_cli(*TRAIN, "--data", data, "--out", tmp_path / "r2",
+                                  "--device", "cuda"), "--device", "no CUDA device")
+    assert_one_line_error(run_cli("evaluate", "--checkpoint", run / "best.pt", "--data", data,
+                                  "--device", "cuda"), "--device", "no CUDA device")
+
+
+def test_empty_split_and_bad_options(trained, tmp_path, run_cli):
+    data, run = trained
+    assert_one_line_error(run_cli("evaluate", "--checkpoint", run / "best.pt", "--data", data,
+                                  "--split", "test"), "no split 'test'")
+    only_val = make_kitti(tmp_path / "src", {"08": 1})
+    convert(only_val, tmp_path / "v", "semantickitti", TASKS["syn2kitti"])
+    assert_one_line_error(run_cli(*TRAIN, "--data", tmp_path / "v", "--out", tmp_path / "r"),
+                          "no scans in split 'train'")
+    assert_one_line_error(run_cli(*TRAIN, "--data", data, "--out", tmp_path / "r3",
+                                  "--model", "pointnet"), "--model", "unknown value")
