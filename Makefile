@@ -33,6 +33,7 @@ demo: install
 bench: install
 	$(BIN)/python benchmarks/convert.py
 	$(BIN)/python benchmarks/simulate.py
+	$(BIN)/python benchmarks/sparse_conv.py
 
 lint: install
 	$(BIN)/ruff check .
