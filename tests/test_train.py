@@ -182,3 +182,9 @@ def test_cuda_training_step_matches_cpu(tmp_path):
     cpu = fit(config(data, tmp_path / "cpu", epochs=1))
     gpu = fit(config(data, tmp_path / "gpu", epochs=1, device="cuda"))
     assert gpu["loss"] == pytest.approx(cpu["loss"], rel=1e-3)
+
+
+def test_mixed_precision_on_cpu_trains(tmp_path):
+    data = small_dataset(tmp_path, 2_000)
+    metrics = fit(config(data, tmp_path / "run", epochs=1, amp=True))
+    assert np.isfinite(metrics["loss"])
