@@ -23,7 +23,9 @@ _FILE_MODE = 0o666 & ~_read_umask()
 
 def _temp_beside(path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    # the temporary name keeps the suffix: writers such as Open3D choose the format by it
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.",
+                                suffix=f".tmp{path.suffix}")
     os.fchmod(fd, _FILE_MODE)
     os.close(fd)
     return Path(name)

@@ -66,6 +66,15 @@ class VoxelMap:
         """V."""
         return len(self.coords)
 
+    @property
+    def keys(self) -> np.ndarray:
+        """Packed int64 keys of the voxels (sorted)."""
+        return pack(self.coords)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each voxel's (min corner, max corner), (V, 3) float64 in metres."""
+        return self.coords * self.size, (self.coords + 1) * self.size
+
     def mean(self, values: np.ndarray) -> np.ndarray:
         """Per-voxel mean of per-point ``values`` (N,) or (N, F)."""
         values = np.asarray(values, dtype=np.float64)
@@ -75,6 +84,35 @@ class VoxelMap:
                         axis=1)
         means = sums / self.counts[:, None]
         return means.reshape((self.num_voxels, *values.shape[1:]))
+
+    def points_of(self, voxels: np.ndarray) -> np.ndarray:
+        """Indices of the points in ``voxels`` (voxel indices), ascending."""
+        return np.flatnonzero(np.isin(self.inverse, voxels))
+
+
+def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(keys, return_inverse=True)``, faster for scans in sensor order: runs of equal
+    keys (neighbouring points share a voxel) are collapsed before the sort."""
+    if len(keys) == 0:
+        return keys, np.zeros(0, dtype=np.int64)
+    is_start = np.empty(len(keys), dtype=bool)
+    is_start[0] = True
+    np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
+    run_unique, run_inverse = np.unique(keys[is_start], return_inverse=True)
+    return run_unique, run_inverse.reshape(-1)[np.cumsum(is_start) - 1]
+
+
+def voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
+    """``pack(voxel_coords(xyz, size))``, computed column by column without the (N, 3) copy."""
+    keys = np.zeros(len(xyz), dtype=np.int64)
+    for axis in range(3):
+        column = np.asarray(xyz[:, axis], dtype=np.float64) / size
+        np.floor(column, out=column)
+        if len(column) and (column.min() < -_OFFSET or column.max() > _MASK - _OFFSET):
+            raise ValueError(f"voxel coordinates outside +-{_OFFSET} cannot be packed")
+        keys <<= COORD_BITS
+        keys |= column.astype(np.int64) + _OFFSET
+    return keys
 
 
 def voxelize(xyz: np.ndarray, size: float) -> VoxelMap:
@@ -86,7 +124,23 @@ def voxelize(xyz: np.ndarray, size: float) -> VoxelMap:
     >>> vm.coords.tolist(), vm.inverse.tolist(), vm.counts.tolist()
     ([[-1, 0, 0], [0, 0, 0]], [1, 1, 0], [1, 2])
     """
-    coords = voxel_coords(xyz, size)
-    keys = pack(coords)
-    unique_keys, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    return VoxelMap(size, unpack(unique_keys)[1], inverse.reshape(-1), counts)
+    keys = voxel_keys(xyz, size)
+    unique_keys, inverse = _unique_inverse(keys)
+    counts = np.bincount(inverse, minlength=len(unique_keys))
+    return VoxelMap(size, unpack(unique_keys)[1], inverse, counts)
+
+
+def open3d_voxel_grid(xyz: np.ndarray, size: float):
+    """The scan's voxels as an Open3D ``VoxelGrid`` on pcal's grid (origin a multiple of
+    ``size``, so that ``grid_index + origin / size`` is pcal's voxel coordinate).
+
+    Open3D's own ``VoxelGrid.create_from_point_cloud`` puts the origin at the points' minimum
+    minus half a voxel; pcal's grid starts at multiples of ``size`` (floor(xyz / size)).
+    """
+    import open3d as o3d  # heavy: loaded on first use
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    lo = np.floor(xyz.min(axis=0) / size) * size
+    hi = (np.floor(xyz.max(axis=0) / size) + 1) * size
+    return o3d.geometry.VoxelGrid.create_from_point_cloud_within_bounds(cloud, size, lo, hi)

@@ -1,0 +1,172 @@
+"""Selection commands: ``pcal select``, ``pcal annotate``, ``pcal export-queries``,
+``pcal store-info``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+from rich.table import Table
+
+from cli.common import console, reports_errors
+from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import OptionError
+from pcal.select.store import LabelStore
+
+app = typer.Typer()
+
+
+def _progress(what: str, total: int) -> tuple[Progress, callable]:
+    progress = Progress(TextColumn(what), BarColumn(), MofNCompleteColumn(), console=console,
+                        transient=True)
+    bar = progress.add_task(what, total=total)
+    return progress, lambda: progress.advance(bar)
+
+
+def print_totals(totals: dict, title: str) -> None:
+    """The store's totals: scans, voxels, points, share, per-class labelled points."""
+    console.print(f"{title}: {totals['annotated_voxels']:,} voxels annotated "
+                  f"({totals['voxels_per_scan']:.2f} per scan, at most "
+                  f"{totals['voxels_per_scan_max']}), {totals['open_voxels']:,} open; "
+                  f"{totals['labelled_points']:,} of {totals['points']:,} points labelled "
+                  f"({100 * totals['labelled_share']:.3f}%)")
+    table = Table("class", "labelled points", title="Labelled points per class")
+    for name, count in totals["class_counts"].items():
+        table.add_row(name, f"{count:,}")
+    console.print(table)
+
+
+@app.command("select", epilog="Example: pcal select --data kitti_u --store labels/ --strategy "
+                             "vcd --checkpoint runs/src/best.pt --per-round 1")
+@reports_errors
+def select_cmd(
+    data: Annotated[Path, typer.Option(help="Converted dataset (the pool). E.g. --data kitti_u.")],
+    store: Annotated[Path, typer.Option(help="Label store folder (made on first use). E.g. "
+                                        "--store labels.")],
+    strategy: Annotated[str, typer.Option(help="random, entropy, margin or vcd. E.g. "
+                                          "--strategy vcd.")],
+    checkpoint: Annotated[Path | None, typer.Option(help="Score with this network's "
+                                                    "predictions. E.g. --checkpoint "
+                                                    "runs/src/best.pt.")] = None,
+    probs: Annotated[Path | None, typer.Option(help="Or read probabilities DIR/SS/NNNNNN.npy, "
+                                               "(N, C) in class order 1..C. E.g. --probs "
+                                               "probs/.")] = None,
+    per_round: Annotated[int, typer.Option(help="Voxels chosen per scan this round. E.g. "
+                                           "--per-round 1.")] = 1,
+    voxel_size: Annotated[float, typer.Option(help="Selection voxel size in metres. E.g. "
+                                              "--voxel-size 0.25.")] = 0.25,
+    reduce: Annotated[str, typer.Option(help="Reduction of point scores per voxel: max or "
+                                        "mean. E.g. --reduce mean.")] = "max",
+    split: Annotated[str, typer.Option(help="Split to select in. E.g. --split train.")
+                     ] = "train",
+    seed: Annotated[int, typer.Option(help="Seed of random scores and tie breaks. E.g. "
+                                      "--seed 0.")] = 0,
+    device: Annotated[str, typer.Option(help="cpu or cuda, for --checkpoint. E.g. --device "
+                                        "cuda.")] = "cpu",
+) -> None:
+    """Score every scan's voxels and record a new round of queries (one voxel per scan by default) in the label store."""  # noqa: E501
+    from pcal.select.rounds import (probabilities_from_dir, probabilities_from_model,
+                                    select_round)
+
+    if checkpoint is not None and probs is not None:
+        raise OptionError("--probs", "give --checkpoint or --probs, not both")
+    dataset = UnifiedDataset(data)
+    source = None
+    if probs is not None:
+        source = probabilities_from_dir(probs)
+    elif checkpoint is not None:
+        from pcal.train.checkpoint import (check_same_classes, load_checkpoint,
+                                           model_from_checkpoint)
+        from pcal.train.inference import resolve_device
+
+        torch_device = resolve_device(device)
+        ckpt = load_checkpoint(checkpoint, device=str(torch_device))
+        check_same_classes(checkpoint, ckpt, dataset.manifest.class_names)
+        source = probabilities_from_model(model_from_checkpoint(ckpt, torch_device),
+                                          ckpt["config"]["voxel_size"], torch_device)
+    progress, advance = _progress("selecting", len(dataset.scan_ids(split)))
+    with progress:
+        entry = select_round(dataset, LabelStore(store), strategy, source, per_round,
+                             voxel_size, reduce, split, seed, on_scan=advance)
+    console.print(f"Round {entry['round']} ({strategy}, reduce {reduce}): "
+                  f"{entry['queried_voxels']:,} voxels queried, "
+                  f"{entry['queried_points']:,} points, in {entry['seconds']:.1f} s. "
+                  f"Next: pcal annotate --data {data} --store {store} --oracle")
+
+
+@app.command("annotate", epilog="Example: pcal annotate --data kitti_u --store labels/ --oracle")
+@reports_errors
+def annotate_cmd(
+    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
+    store: Annotated[Path, typer.Option(help="Label store folder. E.g. --store labels.")],
+    oracle: Annotated[bool, typer.Option("--oracle", help="Label the open queries from the "
+                                         "ground truth (the simulated annotator).")] = False,
+    import_dir: Annotated[Path | None, typer.Option("--import", help="Or take a human "
+                                                    "annotator's DIR/SS/NNNNNN.label files "
+                                                    "(unified ids; only queried points). E.g. "
+                                                    "--import annotated/.")] = None,
+) -> None:
+    """Label the open queries of the label store, from the ground truth or from imported files."""  # noqa: E501
+    from pcal.select import rounds
+
+    if oracle == (import_dir is not None):
+        raise OptionError("--oracle", "give either --oracle or --import DIR")
+    dataset = UnifiedDataset(data)
+    label_store = LabelStore(store)
+    label_store.check(dataset)
+    source = rounds.oracle if oracle else rounds.labels_from_dir(
+        import_dir, dataset.manifest.num_classes)
+    progress, advance = _progress("annotating", len(dataset.scan_ids(label_store.split)))
+    with progress:
+        totals = rounds.annotate_round(dataset, label_store, source, on_scan=advance)
+    print_totals(totals, f"Store {store}")
+
+
+@app.command("export-queries", epilog="Example: pcal export-queries --data kitti_u --store "
+                                     "labels/ --out queries/")
+@reports_errors
+def export_cmd(
+    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
+    store: Annotated[Path, typer.Option(help="Label store folder. E.g. --store labels.")],
+    out: Annotated[Path, typer.Option(help="Folder for SS/NNNNNN.json and .ply. E.g. "
+                                      "--out queries.")],
+) -> None:
+    """Export the open queries for a labelling tool: per scan a JSON (voxel keys, bounds, point indices) and a PLY with the queried voxels in red."""  # noqa: E501
+    from pcal.select.export import export_queries
+
+    dataset = UnifiedDataset(data)
+    label_store = LabelStore(store)
+    label_store.check(dataset)
+    progress, advance = _progress("exporting", len(dataset.scan_ids(label_store.split)))
+    with progress:
+        written = export_queries(dataset, label_store, out, on_scan=advance)
+    console.print(f"Exported the open queries of {written} scans to {out}; label the queried "
+                  f"points, then: pcal annotate --data {data} --store {store} --import DIR")
+
+
+@app.command("store-info", epilog="Example: pcal store-info labels/")
+@reports_errors
+def store_info_cmd(
+    store: Annotated[Path, typer.Argument(help="Label store folder, e.g. labels.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the index as JSON.")] = False,
+) -> None:
+    """Show a label store: rounds, budget spent, labelled share, per-class counts."""
+    index = LabelStore(store).index
+    if as_json:
+        print(json.dumps(index, indent=2))
+        return
+    made_for = index["dataset"]
+    console.print(f"Label store {store}: task {made_for['task']}, {made_for['source_path']} "
+                  f"split {made_for['split']} ({made_for['scans']} scans), voxel size "
+                  f"{index['voxel_size']} m")
+    table = Table("round", "strategy", "per scan", "voxels", "points", "annotated")
+    for r in index["rounds"]:
+        table.add_row(str(r["round"]), f"{r['strategy']} ({r['reduce']})", str(r["per_round"]),
+                      f"{r['queried_voxels']:,}", f"{r['queried_points']:,}",
+                      "yes" if r["annotated"] else "open")
+    console.print(table)
+    if index.get("totals"):
+        print_totals(index["totals"], "Totals")

@@ -1,0 +1,1 @@
+"""Voxel-centric selection: scoring strategies, the label store, selection and annotation rounds."""

@@ -1,0 +1,210 @@
+"""Selection and annotation rounds over a dataset split, recorded in a label store."""
+
+from __future__ import annotations
+
+import time
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from pcal.datasets import kitti
+from pcal.datasets.scan import Scan
+from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import BadFileError, OptionError
+from pcal.select.store import LabelStore, ScanLabels, Totals
+from pcal.select.strategies import NEEDS_NO_PROBS, REDUCTIONS, STRATEGIES, select_top_k
+from pcal.voxel import VoxelMap, pack, voxelize
+
+#: scan -> (N, C) probabilities (unified classes 1..C in column order).
+ProbabilitySource = Callable[[Scan], np.ndarray]
+
+
+def scan_rng(seed: int, round_: int, scan_id: str) -> np.random.Generator:
+    """The generator of one scan's selection: the same whatever order scans are visited in."""
+    return np.random.default_rng([seed, round_, zlib.crc32(scan_id.encode())])
+
+
+def voxels_of_queries(voxels: VoxelMap, queries: np.ndarray) -> np.ndarray:
+    """Voxel indices (into ``voxels``) of query rows (round, i, j, k, ...)."""
+    if len(queries) == 0:
+        return np.zeros(0, dtype=np.int64)
+    keys = voxels.keys
+    wanted = pack(queries[:, 1:4])
+    index = np.searchsorted(keys, wanted)
+    if np.any(index >= len(keys)) or np.any(keys[np.minimum(index, len(keys) - 1)] != wanted):
+        raise OptionError("--store", "a stored query names a voxel the scan does not have "
+                                     "(was the dataset converted again?)")
+    return index
+
+
+def taken_voxels(voxels: VoxelMap, record: ScanLabels) -> np.ndarray:
+    """(V,) bool: voxels holding a labelled point or already queried."""
+    taken = np.bincount(voxels.inverse, weights=record.labelled,
+                        minlength=voxels.num_voxels) > 0
+    taken[voxels_of_queries(voxels, record.queries)] = True
+    return taken
+
+
+def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
+                 probabilities: ProbabilitySource | None, per_round: int = 1,
+                 voxel_size: float = 0.25, reduce: str = "max", split: str = "train",
+                 seed: int = 0, on_scan: Callable[[], None] | None = None) -> dict:
+    """Choose ``per_round`` new voxels in every scan of ``split`` and record them as a round.
+
+    Returns the round's record (also appended to the store's index).
+    """
+    if strategy not in STRATEGIES:
+        raise OptionError("--strategy", f"unknown strategy {strategy!r} (choose from "
+                                        f"{', '.join(STRATEGIES)})")
+    if reduce not in REDUCTIONS:
+        raise OptionError("--reduce", f"unknown reduction {reduce!r} (choose max or mean)")
+    if per_round < 1:
+        raise OptionError("--per-round", f"must be at least 1, got {per_round}")
+    if probabilities is None and strategy not in NEEDS_NO_PROBS:
+        raise OptionError("--strategy", f"{strategy} needs --checkpoint or --probs")
+    scan_ids = dataset.scan_ids(split)
+    if not scan_ids:
+        raise OptionError("--split", f"{dataset.root} has no scans in split {split!r}")
+    store.create_or_check(dataset, split, voxel_size)
+    if store.open_round() is not None:
+        raise OptionError(store.root, f"round {store.open_round()['round']} has open queries: "
+                                      "annotate them (pcal annotate) before the next round")
+    round_ = len(store.rounds) + 1
+    start = time.perf_counter()
+    queried, queried_points = 0, 0
+    totals = Totals(dataset.manifest.class_names)
+    for scan_id in scan_ids:
+        scan = dataset.load(scan_id, with_labels=False)
+        voxels = voxelize(scan.points[:, :3], voxel_size)
+        record = store.load_scan(scan_id, scan.num_points)
+        probs = None if strategy in NEEDS_NO_PROBS else _checked(probabilities(scan), scan,
+                                                                  dataset)
+        rng = scan_rng(seed, round_, scan_id)
+        scores = STRATEGIES[strategy](voxels, probs, record.labelled, rng, reduce)
+        chosen = select_top_k(scores, ~taken_voxels(voxels, record), per_round, rng)
+        record.add_queries(round_, voxels.coords[chosen])
+        store.save_scan(record)
+        totals.add(record)
+        queried += len(chosen)
+        queried_points += int(voxels.counts[chosen].sum())
+        if on_scan is not None:
+            on_scan()
+    entry = {"round": round_, "strategy": strategy, "per_round": per_round, "reduce": reduce,
+             "seed": seed, "queried_voxels": queried, "queried_points": queried_points,
+             "annotated": False, "seconds": round(time.perf_counter() - start, 3)}
+    store.index["rounds"].append(entry)
+    store.index["totals"] = totals.to_dict()
+    store.write_index()
+    return entry
+
+
+def _checked(probs: np.ndarray, scan: Scan, dataset: UnifiedDataset) -> np.ndarray:
+    num_classes = dataset.manifest.num_classes
+    if probs.ndim != 2 or probs.shape != (scan.num_points, num_classes):
+        raise BadFileError(scan.scan_id, f"probabilities have shape {probs.shape}, expected "
+                                         f"({scan.num_points}, {num_classes})")
+    return probs
+
+
+def probabilities_from_dir(root: Path) -> ProbabilitySource:
+    """Probabilities saved as ``ROOT/SS/NNNNNN.npy`` (N, C) float."""
+
+    def read(scan: Scan) -> np.ndarray:
+        path = Path(root) / f"{scan.scan_id}.npy"
+        try:
+            probs = np.load(path, allow_pickle=False)
+        except FileNotFoundError:
+            raise BadFileError(path, "no such probabilities file") from None
+        except (OSError, ValueError) as e:
+            raise BadFileError(path, f"not a readable .npy array ({e})") from None
+        if probs.ndim != 2:
+            raise BadFileError(path, f"expected (N, C) probabilities, got shape {probs.shape}")
+        if not np.isfinite(probs).all():
+            raise BadFileError(path, "probabilities hold NaN or inf")
+        return probs.astype(np.float32, copy=False)
+
+    return read
+
+
+def probabilities_from_model(model, voxel_size: float, device) -> ProbabilitySource:
+    """Probabilities of a trained network (eval mode, no augmentation)."""
+    import torch
+
+    from pcal.train.inference import predict_logits
+
+    def infer(scan: Scan) -> np.ndarray:
+        logits = predict_logits(model, scan.points, voxel_size, device)
+        return torch.softmax(logits, dim=1).cpu().numpy()
+
+    return infer
+
+
+#: A source of annotations: (scan, its record, (N,) bool "in an open queried voxel") ->
+#: (N,) unified labels, or None where it has none for this scan.
+LabelSource = Callable[[Scan, ScanLabels, np.ndarray], np.ndarray | None]
+
+
+def oracle(scan: Scan, record: ScanLabels, inside: np.ndarray) -> np.ndarray:
+    """The simulated annotator: ground truth."""
+    return scan.labels
+
+
+def labels_from_dir(root: Path, num_classes: int) -> LabelSource:
+    """A human annotator's ``ROOT/SS/NNNNNN.label`` files (uint32, unified ids in the low 16
+    bits, one per point of the scan). Only the queried points are taken; a label on any other
+    point (other than the same label it already has) is refused."""
+
+    def read(scan: Scan, record: ScanLabels, inside: np.ndarray) -> np.ndarray | None:
+        path = Path(root) / f"{scan.scan_id}.label"
+        if not path.is_file():
+            return None
+        labels = kitti.semantic(kitti.read_labels(path)).astype(np.int64)
+        if len(labels) != scan.num_points:
+            raise BadFileError(path, f"has {len(labels)} labels but scan {scan.scan_id} has "
+                                     f"{scan.num_points} points")
+        if labels.max(initial=0) > num_classes:
+            raise BadFileError(path, f"holds label {labels.max()} outside 0..{num_classes}")
+        known = record.labelled & (labels == record.labels)
+        outside = np.flatnonzero((labels != 0) & ~inside & ~known)
+        if len(outside):
+            raise BadFileError(path, f"scan {scan.scan_id}: {len(outside)} labels outside the "
+                                     f"queried voxels (first at point {outside[0]})")
+        return labels
+
+    return read
+
+
+def annotate_round(dataset: UnifiedDataset, store: LabelStore, source: LabelSource,
+                   on_scan: Callable[[], None] | None = None) -> dict:
+    """Label the open queries of the store from ``source``; returns the store's totals.
+
+    Imported labels outside the queried voxels are refused (naming the scan). A scan whose
+    source has no labels keeps its queries open.
+    """
+    store.check(dataset)
+    split, voxel_size = store.split, store.voxel_size
+    totals = Totals(dataset.manifest.class_names)
+    for scan_id in dataset.scan_ids(split):
+        scan = dataset.load(scan_id)
+        record = store.load_scan(scan_id, scan.num_points)
+        open_rows = record.open_queries
+        if len(open_rows):
+            voxels = voxelize(scan.points[:, :3], voxel_size)
+            queried = voxels_of_queries(voxels, open_rows)
+            labels = source(scan, record, np.isin(voxels.inverse, queried))
+            if labels is not None:
+                for row, voxel in zip(open_rows, queried):
+                    points = np.flatnonzero(voxels.inverse == voxel)
+                    record.annotate(int(row[0]), row[1:4], points, labels[points])
+                store.save_scan(record)
+        totals.add(record)
+        if on_scan is not None:
+            on_scan()
+    if store.rounds and totals.open_voxels == 0:
+        for entry in store.rounds:
+            entry["annotated"] = True
+    store.index["totals"] = totals.to_dict()
+    store.write_index()
+    return store.index["totals"]
