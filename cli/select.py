@@ -68,8 +68,7 @@ def select_cmd(
                                         "cuda.")] = "cpu",
 ) -> None:
     """Score every scan's voxels and record a new round of queries (one voxel per scan by default) in the label store."""  # noqa: E501
-    from pcal.select.rounds import (probabilities_from_dir, probabilities_from_model,
-                                    select_round)
+    from pcal.select.rounds import probabilities_from_dir, probabilities_from_model, select_round
 
     if checkpoint is not None and probs is not None:
         raise OptionError("--probs", "give --checkpoint or --probs, not both")
@@ -78,8 +77,7 @@ def select_cmd(
     if probs is not None:
         source = probabilities_from_dir(probs)
     elif checkpoint is not None:
-        from pcal.train.checkpoint import (check_same_classes, load_checkpoint,
-                                           model_from_checkpoint)
+        from pcal.train.checkpoint import check_same_classes, load_checkpoint, model_from_checkpoint
         from pcal.train.inference import resolve_device
 
         torch_device = resolve_device(device)
@@ -109,7 +107,7 @@ def annotate_cmd(
                                                     "(unified ids; only queried points). E.g. "
                                                     "--import annotated/.")] = None,
 ) -> None:
-    """Label the open queries of the label store, from the ground truth or from imported files."""  # noqa: E501
+    """Label the open queries of the label store, from the ground truth or from imported files."""
     from pcal.select import rounds
 
     if oracle == (import_dir is not None):
