@@ -1,0 +1,197 @@
+"""Selection and annotation rounds, the label store, export and import, through API and CLI."""
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pcal.datasets import kitti
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import convert
+from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import OptionError
+from pcal.select import rounds
+from pcal.select.store import LabelStore
+from pcal.voxel import voxelize
+from tests.test_cli import assert_one_line_error
+
+
+@pytest.fixture(scope="module")
+def pool(tmp_path_factory):
+    """Three small train scans (cropped simulated kitti64 scans) and one val scan."""
+    from pcal.sim.simulate import simulate
+
+    root = tmp_path_factory.mktemp("pool")
+    simulate(root / "sim", "kitti64", 4, sequences=2)
+    for path in sorted((root / "sim").rglob("velodyne/*.bin")):
+        points = kitti.read_points(path)
+        labels = kitti.read_labels(kitti.find_label(path))
+        keep = np.linalg.norm(points[:, :2], axis=1) < 8
+        kitti.write_points(path, points[keep])
+        kitti.write_labels(kitti.find_label(path), labels[keep])
+    kitti.write_scan(root / "sim", "01", 0, *_read(root / "sim", "00", 0))
+    convert(root / "sim", root / "u", "semantickitti", TASKS["syn2kitti"])
+    return UnifiedDataset(root / "u")
+
+
+def _read(root, seq, index):
+    return (kitti.read_points(kitti.scan_path(root, seq, index)).copy(),
+            kitti.read_labels(kitti.label_path(root, seq, index)).copy())
+
+
+def random_probs(dataset):
+    def probs(scan):
+        rng = np.random.default_rng(abs(hash(scan.scan_id)) % 1000)
+        p = rng.random((scan.num_points, dataset.manifest.num_classes)).astype(np.float32)
+        return p / p.sum(1, keepdims=True)
+
+    return probs
+
+
+def run_rounds(dataset, store, strategy, rounds_, k, probs=None, seed=0):
+    for _ in range(rounds_):
+        rounds.select_round(dataset, store, strategy, probs, per_round=k, seed=seed)
+        rounds.annotate_round(dataset, store, rounds.oracle)
+
+
+def test_rounds_spend_exactly_the_budget_and_label_whole_voxels(pool, tmp_path):
+    store = LabelStore(tmp_path / "store")
+    run_rounds(pool, store, "vcd", 3, 2, probs=random_probs(pool))
+    for scan_id in pool.scan_ids("train"):
+        scan = pool.load(scan_id)
+        record = store.load_scan(scan_id, scan.num_points)
+        keys = [tuple(q) for q in record.queries[:, 1:4]]
+        assert len(keys) == len(set(keys)) == 6  # 3 rounds x 2, never a voxel twice
+        assert sorted(record.queries[:, 0].tolist()) == [1, 1, 2, 2, 3, 3]
+        vm = voxelize(scan.points[:, :3], 0.25)
+        selected = rounds.voxels_of_queries(vm, record.queries)
+        in_selected = np.isin(vm.inverse, selected)
+        assert np.array_equal(record.labelled, in_selected)  # every point of them, no other
+        assert np.array_equal(record.labels[record.labelled], scan.labels[record.labelled])
+    totals = store.index["totals"]
+    assert totals["annotated_voxels"] == 18 and totals["voxels_per_scan"] == 6
+    assert totals["open_voxels"] == 0 and all(r["annotated"] for r in store.rounds)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(k=st.integers(1, 4), n_rounds=st.integers(1, 3), seed=st.integers(0, 9))
+def test_budget_is_never_exceeded(pool, tmp_path_factory, k, n_rounds, seed):
+    store = LabelStore(tmp_path_factory.mktemp("store") / "s")
+    run_rounds(pool, store, "random", n_rounds, k, seed=seed)
+    for scan_id in pool.scan_ids("train"):
+        record = store.load_scan(scan_id, pool.load(scan_id).num_points)
+        assert len(record.queries) <= k * n_rounds
+        assert len({tuple(q) for q in record.queries[:, 1:4]}) == len(record.queries)
+
+
+def test_selection_is_reproducible_and_interrupted_rounds_leave_no_trace(pool, tmp_path):
+    a, b = LabelStore(tmp_path / "a"), LabelStore(tmp_path / "b")
+    run_rounds(pool, a, "entropy", 1, 1, probs=random_probs(pool))
+    run_rounds(pool, b, "entropy", 1, 1, probs=random_probs(pool))
+
+    def crash_after_one():
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):  # round 2 dies after its first scan
+        rounds.select_round(pool, b, "random", None, seed=1, on_scan=crash_after_one)
+    b = LabelStore(tmp_path / "b")
+    assert len(b.rounds) == 1
+    rounds.select_round(pool, b, "random", None, seed=1)
+    rounds.select_round(pool, a, "random", None, seed=1)
+    for scan_id in pool.scan_ids("train"):
+        n = pool.load(scan_id).num_points
+        assert np.array_equal(a.load_scan(scan_id, n).queries, b.load_scan(scan_id, n).queries)
+
+
+def test_store_refuses_another_dataset_or_voxel_size(pool, tmp_path):
+    store = LabelStore(tmp_path / "s")
+    rounds.select_round(pool, store, "random", None)
+    with pytest.raises(OptionError, match="voxel size 0.25, not 0.5"):
+        rounds.select_round(pool, LabelStore(tmp_path / "s"), "random", None, voxel_size=0.5)
+    with pytest.raises(OptionError, match="round 1 has open queries"):
+        rounds.select_round(pool, LabelStore(tmp_path / "s"), "random", None)
+    other = kitti.write_scan(tmp_path / "n", "00", 0, np.ones((5, 4), np.float32),
+                             np.full(5, 10, np.uint32)).parents[3]
+    convert(other, tmp_path / "o", "semantickitti", TASKS["syn2kitti"])
+    with pytest.raises(OptionError, match="was made for another dataset"):
+        LabelStore(tmp_path / "s").check(UnifiedDataset(tmp_path / "o"))
+
+
+def test_export_then_import_equals_the_oracle(pool, tmp_path, run_cli):
+    from pcal.select.export import export_queries
+
+    human, machine = LabelStore(tmp_path / "human"), LabelStore(tmp_path / "machine")
+    for store in (human, machine):
+        rounds.select_round(pool, store, "random", None, per_round=2, seed=4)
+    written = export_queries(pool, human, tmp_path / "queries")
+    assert written == 3
+    for scan_id in pool.scan_ids("train"):
+        doc = json.loads((tmp_path / "queries" / f"{scan_id}.json").read_text())
+        scan = pool.load(scan_id)
+        assert doc["scan"] == scan_id and len(doc["queries"]) == 2
+        answer = np.zeros(scan.num_points, np.uint32)
+        for q in doc["queries"]:
+            lo, hi = np.array(q["bounds"])
+            pts = scan.points[q["point_indices"], :3]
+            assert np.all((pts >= lo - 1e-6) & (pts < hi + 1e-6))
+            assert q["num_points"] == len(q["point_indices"])
+            answer[q["point_indices"]] = scan.labels[q["point_indices"]]
+        kitti.write_labels(tmp_path / "answers" / f"{scan_id}.label", answer)
+        cloud = o3d.io.read_point_cloud(str(tmp_path / "queries" / f"{scan_id}.ply"))
+        red = np.asarray(cloud.colors)[:, 0] > 0.9
+        assert len(cloud.points) == scan.num_points
+        assert red.sum() == sum(q["num_points"] for q in doc["queries"])
+    result = run_cli("annotate", "--data", pool.root, "--store", human.root, "--import",
+                     tmp_path / "answers")
+    assert result.exit_code == 0, result.output
+    rounds.annotate_round(pool, machine, rounds.oracle)
+    for scan_id in pool.scan_ids("train"):
+        n = pool.load(scan_id).num_points
+        h = LabelStore(human.root).load_scan(scan_id, n)
+        m = machine.load_scan(scan_id, n)
+        assert np.array_equal(h.labels, m.labels) and np.array_equal(h.queries, m.queries)
+
+
+def test_import_refuses_labels_outside_the_queries(pool, tmp_path, run_cli):
+    store = LabelStore(tmp_path / "s")
+    rounds.select_round(pool, store, "random", None)
+    scan_id = pool.scan_ids("train")[0]
+    scan = pool.load(scan_id)
+    kitti.write_labels(tmp_path / "answers" / f"{scan_id}.label", scan.labels.astype(np.uint32))
+    assert_one_line_error(run_cli("annotate", "--data", pool.root, "--store", store.root,
+                                  "--import", tmp_path / "answers"),
+                          scan_id, "labels outside the queried voxels")
+
+
+def test_select_cli_with_probs_dir_and_store_info(pool, tmp_path, run_cli):
+    probs = random_probs(pool)
+    for scan_id in pool.scan_ids("train"):
+        path = tmp_path / "probs" / f"{scan_id}.npy"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, probs(pool.load(scan_id)))
+    store = tmp_path / "s"
+    result = run_cli("select", "--data", pool.root, "--store", store, "--strategy", "margin",
+                     "--probs", tmp_path / "probs", "--reduce", "mean")
+    assert result.exit_code == 0, result.output
+    assert "Round 1 (margin, reduce mean): 3 voxels" in " ".join(result.stdout.split())
+    assert run_cli("annotate", "--data", pool.root, "--store", store, "--oracle").exit_code == 0
+    info = run_cli("store-info", store)
+    assert info.exit_code == 0 and "margin (mean)" in info.stdout and "yes" in info.stdout
+    assert json.loads(run_cli("store-info", store, "--json").stdout)["totals"]["scans"] == 3
+
+
+def test_select_cli_errors(pool, tmp_path, run_cli):
+    base = ("select", "--data", pool.root, "--store", tmp_path / "s")
+    assert_one_line_error(run_cli(*base, "--strategy", "bald"), "--strategy", "unknown strategy")
+    assert_one_line_error(run_cli(*base, "--strategy", "vcd"), "needs --checkpoint or --probs")
+    (tmp_path / "p" / "00").mkdir(parents=True)
+    np.save(tmp_path / "p/00/000000.npy", np.ones((3, 19), np.float32))
+    assert_one_line_error(run_cli(*base, "--strategy", "vcd", "--probs", tmp_path / "p"),
+                          "probabilities have shape (3, 19)")
+    assert_one_line_error(run_cli("store-info", tmp_path / "nowhere"), "store.json",
+                          "not a pcal label store")
+    assert_one_line_error(run_cli("annotate", "--data", pool.root, "--store", tmp_path / "s"),
+                          "give either --oracle or --import")
