@@ -76,7 +76,8 @@ def test_rounds_spend_exactly_the_budget_and_label_whole_voxels(pool, tmp_path):
     assert totals["open_voxels"] == 0 and all(r["annotated"] for r in store.rounds)
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=8, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(k=st.integers(1, 4), n_rounds=st.integers(1, 3), seed=st.integers(0, 9))
 def test_budget_is_never_exceeded(pool, tmp_path_factory, k, n_rounds, seed):
     store = LabelStore(tmp_path_factory.mktemp("store") / "s")
@@ -109,7 +110,7 @@ def test_selection_is_reproducible_and_interrupted_rounds_leave_no_trace(pool, t
 def test_store_refuses_another_dataset_or_voxel_size(pool, tmp_path):
     store = LabelStore(tmp_path / "s")
     rounds.select_round(pool, store, "random", None)
-    with pytest.raises(OptionError, match="voxel size 0.25, not 0.5"):
+    with pytest.raises(OptionError, match=r"voxel size 0\.25, not 0\.5"):
         rounds.select_round(pool, LabelStore(tmp_path / "s"), "random", None, voxel_size=0.5)
     with pytest.raises(OptionError, match="round 1 has open queries"):
         rounds.select_round(pool, LabelStore(tmp_path / "s"), "random", None)
