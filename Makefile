@@ -34,6 +34,7 @@ bench: install
 	$(BIN)/python benchmarks/convert.py
 	$(BIN)/python benchmarks/simulate.py
 	$(BIN)/python benchmarks/sparse_conv.py
+	$(BIN)/python benchmarks/select.py --pool 20
 
 lint: install
 	$(BIN)/ruff check .

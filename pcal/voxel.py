@@ -90,6 +90,25 @@ class VoxelMap:
         return np.flatnonzero(np.isin(self.inverse, voxels))
 
 
+def _sorted_unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted unique keys and the inverse map, with one plain sort: each key is packed with its
+    position into one int64 (a plain sort is much faster than numpy's argsort)."""
+    lowest = keys.min()
+    bits = max(int(len(keys) - 1).bit_length(), 1)
+    if int(keys.max() - lowest).bit_length() + bits > 62:  # too wide to pack: argsort
+        unique, inverse = np.unique(keys, return_inverse=True)
+        return unique, inverse.reshape(-1)
+    combined = ((keys - lowest) << bits) | np.arange(len(keys))
+    combined.sort()
+    sorted_keys = combined >> bits
+    is_new = np.empty(len(keys), dtype=bool)
+    is_new[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=is_new[1:])
+    inverse = np.empty(len(keys), dtype=np.int64)
+    inverse[combined & ((1 << bits) - 1)] = np.cumsum(is_new) - 1
+    return sorted_keys[is_new] + lowest, inverse
+
+
 def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``np.unique(keys, return_inverse=True)``, faster for scans in sensor order: runs of equal
     keys (neighbouring points share a voxel) are collapsed before the sort."""
@@ -98,8 +117,8 @@ def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     is_start = np.empty(len(keys), dtype=bool)
     is_start[0] = True
     np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
-    run_unique, run_inverse = np.unique(keys[is_start], return_inverse=True)
-    return run_unique, run_inverse.reshape(-1)[np.cumsum(is_start) - 1]
+    run_unique, run_inverse = _sorted_unique_inverse(keys[is_start])
+    return run_unique, run_inverse[np.cumsum(is_start) - 1]
 
 
 def voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:

@@ -36,13 +36,39 @@ def point_entropy(probs: np.ndarray) -> np.ndarray:
     return 0.0 - torch.mv(logs, torch.ones(p.shape[1])).numpy()  # 0 - x: no -0.0
 
 
+def class_major(probs: np.ndarray, block: int = 4096) -> np.ndarray:
+    """(N, C) -> contiguous (C, N) float32, copied in cache-sized blocks.
+
+    Reductions over the C classes of one point are slow in the (N, C) layout (a short inner
+    axis); in (C, N) they are C long vector operations.
+    """
+    out = np.empty((probs.shape[1], len(probs)), dtype=np.float32)
+    for start in range(0, len(probs), block):
+        out[:, start:start + block] = probs[start:start + block].T
+    return out
+
+
 def point_margin(probs: np.ndarray) -> np.ndarray:
-    """top1 - top2 probability per row."""
-    p = torch.from_numpy(np.ascontiguousarray(probs, dtype=np.float32))
-    if p.shape[1] < 2:
-        return np.ones(len(p), dtype=np.float32)
-    top = torch.topk(p, 2, dim=1).values
-    return (top[:, 0] - top[:, 1]).numpy()
+    """top1 - top2 probability per row (one pass over the classes, keeping the top two)."""
+    columns = class_major(probs)
+    top1 = columns[0].copy()
+    top2 = np.zeros_like(top1) if len(columns) > 1 else np.full_like(top1, -1.0)
+    scratch = np.empty_like(top1)
+    for column in columns[1:]:
+        np.minimum(column, top1, out=scratch)
+        np.maximum(top2, scratch, out=top2)
+        np.maximum(top1, column, out=top1)
+    return top1 - top2
+
+
+def predicted_class(probs: np.ndarray) -> np.ndarray:
+    """``argmax`` per row (the first of equal maxima), in the class-major layout."""
+    columns = class_major(probs)
+    if len(columns) > 255:
+        return probs.argmax(axis=1)
+    is_max = np.equal(columns, columns.max(axis=0)).view(np.uint8)
+    is_max *= np.arange(len(columns), 0, -1, dtype=np.uint8)[:, None]  # earlier class: larger
+    return len(columns) - is_max.max(axis=0).astype(np.int64)
 
 
 def reduce_per_voxel(values: np.ndarray, voxels: VoxelMap, reduce: str) -> np.ndarray:
@@ -89,13 +115,13 @@ def vcd_scores(voxels: VoxelMap, probs: np.ndarray, labelled, rng,
     [0.0, 0.6931]
     """
     num_classes = probs.shape[1]
-    predicted = torch.from_numpy(np.ascontiguousarray(probs, dtype=np.float32)).argmax(1).numpy()
+    predicted = predicted_class(probs)
     histogram = np.bincount(voxels.inverse * num_classes + predicted,
                             minlength=voxels.num_voxels * num_classes)
-    share = histogram.reshape(voxels.num_voxels, num_classes) / voxels.counts[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        terms = np.where(share > 0, share * np.log(share), 0.0)
-    return 0.0 - terms.sum(axis=1)
+    cells = np.flatnonzero(histogram)  # (voxel, class) pairs with points: n_k > 0 only
+    voxel = cells // num_classes
+    share = histogram[cells] / voxels.counts[voxel]
+    return 0.0 - np.bincount(voxel, weights=share * np.log(share), minlength=voxels.num_voxels)
 
 
 Strategy = Callable[..., np.ndarray]
@@ -125,6 +151,11 @@ def select_top_k(scores: np.ndarray, candidates: np.ndarray, k: int,
     index = np.flatnonzero(candidates)
     if len(index) == 0 or k <= 0:
         return np.zeros(0, dtype=np.int64)
+    values = scores[index]
+    if k < len(index):  # only the k best and their ties need ordering
+        threshold = np.partition(values, len(values) - k)[len(values) - k]
+        keep = values >= threshold
+        index, values = index[keep], values[keep]
     tie_break = rng.permutation(len(index))
-    order = np.lexsort((tie_break, -scores[index]))
+    order = np.lexsort((tie_break, -values))
     return index[order[:k]]
