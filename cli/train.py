@@ -11,20 +11,59 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from cli.common import console, reports_errors
+from pcal.errors import OptionError
+from pcal.train.config import ACTIVE
 
 app = typer.Typer()
 
 
-@app.command("train", epilog="Example: pcal train --setting target-only --data kitti_u "
-                            "--out runs/target --width 0.5 --epochs 20 --batch-size 2")
+@app.command("train", epilog="Examples: pcal train --setting target-only --data kitti_u "
+                            "--out runs/target --width 0.5 --epochs 20 --batch-size 2 | "
+                            "pcal train --setting asfda --target kitti_u --init runs/src/best.pt "
+                            "--strategy vcd --budget 5 --out runs/asfda")
 @reports_errors
 def train_cmd(
     setting: Annotated[str, typer.Option(help="source-only or target-only (supervised on "
-                                         "--data). E.g. --setting source-only.")],
-    data: Annotated[Path, typer.Option(help="Converted dataset to train on (its train split). "
-                                       "E.g. --data syn_u.")],
+                                         "--data), or al, asfda, ada (active on --target). "
+                                         "E.g. --setting asfda.")],
     out: Annotated[Path, typer.Option(help="Run folder: config, checkpoints last.pt / best.pt, "
-                                      "metrics.jsonl. E.g. --out runs/src.")],
+                                      "metrics.jsonl, and the label store labels/. E.g. "
+                                      "--out runs/src.")],
+    data: Annotated[Path | None, typer.Option(help="Converted dataset to train on (its train "
+                                              "split). E.g. --data syn_u.")] = None,
+    target: Annotated[Path | None, typer.Option(help="Active settings: the target dataset whose "
+                                                "train split is the pool to label. E.g. "
+                                                "--target kitti_u.")] = None,
+    strategy: Annotated[str, typer.Option(help="Active: random, entropy, margin or vcd. E.g. "
+                                          "--strategy vcd.")] = "vcd",
+    budget: Annotated[int, typer.Option(help="Active: voxels labelled per scan in all. E.g. "
+                                        "--budget 5.")] = 5,
+    per_round: Annotated[int, typer.Option(help="Active: voxels per scan per round. E.g. "
+                                           "--per-round 1.")] = 1,
+    rounds_every: Annotated[int, typer.Option(help="Active: a selection round before epoch 0 "
+                                              "and every F epochs. E.g. --rounds-every 3.")
+                            ] = 3,
+    select_voxel_size: Annotated[float, typer.Option(help="Active: selection voxel size in "
+                                                     "metres. E.g. --select-voxel-size 0.25.")
+                                 ] = 0.25,
+    reduce: Annotated[str, typer.Option(help="Active: reduction of point scores per voxel, "
+                                        "max or mean. E.g. --reduce max.")] = "max",
+    init: Annotated[Path | None, typer.Option(help="asfda / ada: the source-pretrained "
+                                              "checkpoint. E.g. --init runs/src/best.pt.")
+                    ] = None,
+    source: Annotated[Path | None, typer.Option(help="ada: the labelled source dataset. E.g. "
+                                                "--source syn_u.")] = None,
+    source_batch_size: Annotated[int | None, typer.Option(help="ada: source scans per step "
+                                                          "(default: --batch-size). E.g. "
+                                                          "--source-batch-size 2.")] = None,
+    source_epochs: Annotated[int | None, typer.Option(help="ada: stop the source term after "
+                                                      "this many epochs (default: never). E.g. "
+                                                      "--source-epochs 10.")] = None,
+    pause_for_annotation: Annotated[bool, typer.Option(
+        "--pause-for-annotation/--oracle",
+        help="Active: stop after exporting each round's queries for a person (then pcal "
+             "annotate --import, then --resume), or label them from the ground truth "
+             "(--oracle, the default).")] = False,
     val: Annotated[Path | None, typer.Option(help="Dataset whose val split is evaluated each "
                                              "epoch (default: --data's own val split). E.g. "
                                              "--val kitti_u.")] = None,
@@ -55,10 +94,22 @@ def train_cmd(
     from pcal.train.config import TrainConfig
     from pcal.train.loop import fit
 
-    cfg = TrainConfig(setting=setting, data=str(data), out=str(out),
-                      val=str(val) if val else None, model=model, width=width, epochs=epochs,
+    if (data is None) == (target is None):
+        raise OptionError("--data", "give --data ROOT (supervised) or --target ROOT (active)")
+    if target is not None and setting not in ACTIVE:
+        raise OptionError("--target", f"--setting {setting} trains on --data, not --target")
+    if data is not None and setting in ACTIVE:
+        raise OptionError("--data", f"--setting {setting} labels --target ROOT, not --data")
+    optional = {"val": val, "init": init, "source": source}
+    cfg = TrainConfig(setting=setting, data=str(data or target), out=str(out),
+                      model=model, width=width, epochs=epochs,
                       batch_size=batch_size, lr=lr, loss=loss, voxel_size=voxel_size,
-                      device=device, amp=amp, seed=seed, workers=workers, augment=augment)
+                      device=device, amp=amp, seed=seed, workers=workers, augment=augment,
+                      strategy=strategy, budget=budget, per_round=per_round,
+                      rounds_every=rounds_every, select_voxel_size=select_voxel_size,
+                      reduce=reduce, source_batch_size=source_batch_size,
+                      source_epochs=source_epochs, pause_for_annotation=pause_for_annotation,
+                      **{k: str(v) if v is not None else None for k, v in optional.items()})
     progress = Progress(TextColumn("epoch {task.fields[epoch]}"), BarColumn(),
                         MofNCompleteColumn(),
                         TextColumn("loss {task.fields[loss]:.3f} lr {task.fields[lr]:.4f}"),
@@ -72,6 +123,11 @@ def train_cmd(
 
     def on_epoch(m: dict) -> None:
         val_text = f", val mIoU {100 * m['val_miou']:.1f}" if "val_miou" in m else ""
+        if "round" in m:
+            r = m["round"]
+            progress.console.print(f"round {r['round']} ({r['strategy']}): "
+                                   f"{r['annotated_voxels']:,} voxels labelled in all, "
+                                   f"{100 * r['labelled_share']:.3f}% of points")
         progress.console.print(f"epoch {m['epoch']}: loss {m['loss']:.4f}, "
                                f"{m['scans_per_s']:.2f} scans/s{val_text}")
 
@@ -80,6 +136,13 @@ def train_cmd(
     finally:
         if progress.live.is_started:
             progress.stop()
+    if "paused" in metrics:
+        store = out / "labels"
+        console.print(f"Paused for round {metrics['paused']}: its queries are in "
+                      f"{metrics['queries']}. Label them, run pcal annotate --data {cfg.data} "
+                      f"--store {store} --import DIR, then the same pcal train command with "
+                      "--resume.")
+        return
     console.print(f"Run in {out}: last.pt, best.pt, metrics.jsonl ({json.dumps(metrics)})")
 
 

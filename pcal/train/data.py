@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from pcal.datasets.unified import UnifiedDataset
 from pcal.nn.models import VoxelInput
+from pcal.select.store import LabelStore
 from pcal.voxel import voxelize
 
 
@@ -48,15 +50,18 @@ class ScanDataset(torch.utils.data.Dataset):
     """The scans ``scan_ids`` of a converted dataset as training samples.
 
     With ``augment_seed`` set, scan ``i`` of epoch ``e`` is augmented with a generator seeded
-    by (seed, e, i), so a run is reproducible whatever the loader's workers.
+    by (seed, e, i), so a run is reproducible whatever the loader's workers. With
+    ``label_store`` (a store folder), labels come from the store: the annotated points keep
+    theirs, every other point is 0 (ignored).
     """
 
     def __init__(self, dataset: UnifiedDataset, scan_ids: list[str], voxel_size: float,
-                 augment_seed: int | None = None) -> None:
+                 augment_seed: int | None = None, label_store: Path | None = None) -> None:
         self.dataset = dataset
         self.scan_ids = scan_ids
         self.voxel_size = voxel_size
         self.augment_seed = augment_seed
+        self.label_store = label_store
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -64,10 +69,14 @@ class ScanDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> Sample:
         scan = self.dataset.load(self.scan_ids[i])
+        labels = scan.labels
+        if self.label_store is not None:  # a fresh store object: rounds may have been added
+            record = LabelStore(self.label_store).load_scan(scan.scan_id, scan.num_points)
+            labels = record.labels.astype(np.int64)
         points = np.asarray(scan.points)
         if self.augment_seed is not None:
             points = augment(points, np.random.default_rng([self.augment_seed, self.epoch, i]))
-        return voxelize_scan(scan.scan_id, points, scan.labels, self.voxel_size)
+        return voxelize_scan(scan.scan_id, points, labels, self.voxel_size)
 
 
 @dataclass

@@ -1,12 +1,16 @@
-"""Supervised training (Source-only / Target-only): one visible loop.
+"""Training in every setting: one visible loop.
 
-SGD (momentum 0.9, weight decay 1e-4), a learning rate from a pure schedule (one warm-up epoch,
-then cosine), augmentation seeded per (seed, epoch, scan), per-epoch validation, ``last.pt`` and
-``best.pt`` written atomically, and one JSON line of metrics per epoch in ``metrics.jsonl``.
+Source-only / Target-only train on all labels; AL, ASFDA and ADA run a selection round
+(:func:`pcal.train.active.selection_step`) before epoch 0 and every F epochs and train on the
+labelled target points; ADA adds a labelled source batch to every step. SGD (momentum 0.9,
+weight decay 1e-4), a learning rate from a pure schedule (one warm-up epoch, then cosine),
+augmentation seeded per (seed, epoch, scan), per-epoch validation, ``last.pt`` and ``best.pt``
+written atomically, and one JSON line of metrics per epoch in ``metrics.jsonl``.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import random
@@ -21,7 +25,8 @@ import torch
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.fileio import atomic_write_text
-from pcal.train.checkpoint import build_model, load_checkpoint, save_checkpoint
+from pcal.train.active import Paused, label_store, selection_step
+from pcal.train.checkpoint import build_model, check_same_classes, load_checkpoint, save_checkpoint
 from pcal.train.config import TrainConfig
 from pcal.train.data import ScanDataset, collate
 from pcal.train.inference import evaluate_split, resolve_device
@@ -77,21 +82,54 @@ def _datasets(cfg: TrainConfig) -> tuple[UnifiedDataset, list[str], UnifiedDatas
     return data, train_ids, val
 
 
+def _source_scans(cfg: TrainConfig, data: UnifiedDataset) -> ScanDataset | None:
+    """ADA's labelled source scans (None in the other settings)."""
+    if cfg.setting != "ada":
+        return None
+    source = UnifiedDataset(cfg.source)
+    if source.manifest.class_names != data.manifest.class_names:
+        raise OptionError("--source", f"{cfg.source} has other classes than {cfg.data}")
+    ids = source.scan_ids("train") if "train" in source.splits else []
+    if not ids:
+        raise OptionError("--source", f"{cfg.source} has no scans in split 'train'")
+    return ScanDataset(source, ids, cfg.voxel_size, cfg.seed + 1 if cfg.augment else None)
+
+
+def _batches(scans: ScanDataset, cfg: TrainConfig, epoch: int, batch_size: int, salt: int = 0):
+    """A loader over ``scans`` in the seeded order of ``epoch``."""
+    scans.epoch = epoch
+    order = np.random.default_rng([cfg.seed, epoch, salt]).permutation(len(scans)).tolist()
+    return torch.utils.data.DataLoader(scans, batch_size=batch_size, sampler=order,
+                                       collate_fn=collate, num_workers=cfg.workers)
+
+
+def _cycle(scans: ScanDataset, cfg: TrainConfig, epoch: int):
+    """Source batches without end: each pass over the source in a new seeded order."""
+    for k in itertools.count():
+        yield from _batches(scans, cfg, epoch, cfg.source_batch_size or cfg.batch_size, 1 + k)
+
+
 def fit(cfg: TrainConfig, resume: bool = False,
         on_step: Callable[[dict], None] | None = None,
         on_epoch: Callable[[dict], None] | None = None) -> dict:
     """Train per ``cfg`` into ``cfg.out``; with ``resume``, continue from ``out/last.pt``.
 
-    Returns the last epoch's metrics. ``on_step`` gets {epoch, step, loss, lr, total_steps}
-    after each step, ``on_epoch`` the metrics of each finished epoch.
+    Returns the last epoch's metrics (with ``paused`` and ``queries`` where the run stopped
+    for annotation). ``on_step`` gets {epoch, step, loss, lr, total_steps} after each step,
+    ``on_epoch`` the metrics of each finished epoch.
     """
     cfg.check()
     device = resolve_device(cfg.device)
     data, train_ids, val = _datasets(cfg)
+    source_scans = _source_scans(cfg, data)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     model = build_model(asdict(cfg), data.manifest.num_classes).to(device)
+    if cfg.init is not None:  # ASFDA / ADA: the source-pretrained weights
+        init = load_checkpoint(cfg.init, device=str(device))
+        check_same_classes(cfg.init, init, data.manifest.class_names)
+        model.load_state_dict(init["model"])
     optimizer = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
     state = {"epoch": 0, "step": 0, "best_score": -math.inf}
@@ -103,17 +141,24 @@ def fit(cfg: TrainConfig, resume: bool = False,
     atomic_write_text(out / "config.json", json.dumps(asdict(cfg), indent=2))
 
     scans = ScanDataset(data, train_ids, cfg.voxel_size,
-                        augment_seed=cfg.seed if cfg.augment else None)
+                        augment_seed=cfg.seed if cfg.augment else None,
+                        label_store=label_store(cfg).root if cfg.active else None)
     steps_per_epoch = math.ceil(len(scans) / cfg.batch_size)
     metrics = {}
+    if cfg.active and val is not None and state["epoch"] == 0 and "initial_val_miou" not in state:
+        state["initial_val_miou"] = evaluate_split(model, val, "val", cfg.voxel_size,
+                                                   device).miou  # the round-0 model
     for epoch in range(state["epoch"], cfg.epochs):
-        scans.epoch = epoch
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(scans)).tolist()
-        loader = torch.utils.data.DataLoader(scans, batch_size=cfg.batch_size, sampler=order,
-                                             collate_fn=collate, num_workers=cfg.workers)
+        round_stats = selection_step(cfg, epoch, model, data, device)  # between epochs
+        if isinstance(round_stats, Paused):
+            save_checkpoint(out / "last.pt", _checkpoint(cfg, data, model, optimizer, scaler,
+                                                         {}, state))
+            return {**metrics, "paused": round_stats.round, "queries": str(round_stats.queries)}
+        source_batches = (_cycle(source_scans, cfg, epoch) if source_scans is not None and
+                          (cfg.source_epochs is None or epoch < cfg.source_epochs) else None)
         model.train()
         start, losses = time.perf_counter(), []
-        for batch in loader:
+        for batch in _batches(scans, cfg, epoch, cfg.batch_size):
             lr = learning_rate(state["step"], steps_per_epoch, cfg.epochs, cfg.lr)
             for group in optimizer.param_groups:
                 group["lr"] = lr
@@ -121,6 +166,13 @@ def fit(cfg: TrainConfig, resume: bool = False,
                                 else torch.float16, enabled=cfg.amp):
                 logits = model(batch.inputs.to(device))
             loss = segmentation_loss(logits, batch.labels.to(device), cfg.loss)
+            if source_batches is not None:  # ADA: source loss + target loss
+                source = next(source_batches)
+                with torch.autocast(device.type, dtype=torch.bfloat16 if device.type == "cpu"
+                                    else torch.float16, enabled=cfg.amp):
+                    source_logits = model(source.inputs.to(device))
+                loss = loss + segmentation_loss(source_logits, source.labels.to(device),
+                                                cfg.loss)
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(optimizer)
@@ -133,6 +185,10 @@ def fit(cfg: TrainConfig, resume: bool = False,
         seconds = time.perf_counter() - start
         metrics = {"epoch": epoch + 1, "step": state["step"], "loss": float(np.mean(losses)),
                    "lr": lr, "scans_per_s": len(scans) / seconds}
+        if round_stats is not None:
+            metrics["round"] = round_stats
+        if "initial_val_miou" in state:
+            metrics["initial_val_miou"] = state["initial_val_miou"]
         if val is not None:
             metrics["val_miou"] = evaluate_split(model, val, "val", cfg.voxel_size, device).miou
         # best.pt: the best val mIoU (without val data: the lowest training loss)
@@ -140,10 +196,7 @@ def fit(cfg: TrainConfig, resume: bool = False,
         improved = score > state["best_score"]
         state["epoch"] = epoch + 1
         state["best_score"] = max(score, state["best_score"])
-        checkpoint = {"config": asdict(cfg), "task": _task_of(data),
-                      "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                      "scaler": scaler.state_dict(), "rng": _rng_state(), "metrics": metrics,
-                      **state}
+        checkpoint = _checkpoint(cfg, data, model, optimizer, scaler, metrics, state)
         with open(out / METRICS_NAME, "a") as f:  # before last.pt: see _truncate_metrics
             f.write(json.dumps(metrics) + "\n")
         if improved:
@@ -152,6 +205,13 @@ def fit(cfg: TrainConfig, resume: bool = False,
         if on_epoch is not None:
             on_epoch(metrics)
     return metrics
+
+
+def _checkpoint(cfg, data, model, optimizer, scaler, metrics: dict, state: dict) -> dict:
+    rounds = len(label_store(cfg).rounds) if cfg.active and label_store(cfg).exists() else 0
+    return {"config": asdict(cfg), "task": _task_of(data), "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
+            "rng": _rng_state(), "metrics": metrics, "label_rounds": rounds, **state}
 
 
 def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device) -> dict:
@@ -165,7 +225,8 @@ def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device) -> d
     scaler.load_state_dict(checkpoint["scaler"])
     _set_rng_state(checkpoint["rng"])
     _truncate_metrics(path.parent / METRICS_NAME, checkpoint["epoch"])
-    return {k: checkpoint[k] for k in ("epoch", "step", "best_score")}
+    return {k: checkpoint[k] for k in ("epoch", "step", "best_score", "initial_val_miou")
+            if k in checkpoint}
 
 
 def _truncate_metrics(path: Path, epochs: int) -> None:

@@ -1,0 +1,160 @@
+"""The active settings (AL, ASFDA, ADA): budgets, rounds, resuming, pausing for annotation."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from cli.demo import REPO
+from pcal.datasets import kitti
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import convert
+from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import OptionError
+from pcal.select.rounds import voxels_of_queries
+from pcal.select.store import LabelStore
+from pcal.sim.simulate import simulate
+from pcal.train.config import TrainConfig
+from pcal.train.loop import fit
+from pcal.voxel import voxelize
+
+
+def cropped(root, sensor, fmt, task, scans=4, radius=10.0, seed=0):
+    """A small simulated dataset: scans cropped to ``radius`` metres, converted."""
+    simulate(root / "sim", sensor, scans, sequences=2, seed=seed)
+    for path in sorted((root / "sim").rglob("velodyne/*.bin")):
+        label = kitti.find_label(path)
+        points, labels = kitti.read_points(path), kitti.read_labels(label)
+        keep = np.linalg.norm(points[:, :2], axis=1) < radius
+        kitti.write_points(path, points[keep])
+        kitti.write_labels(label, labels[keep])
+    convert(root / "sim", root / "u", fmt, TASKS[task])
+    return root / "u"
+
+
+@pytest.fixture(scope="module")
+def domains(tmp_path_factory):
+    """A kitti64 target (2 train, 2 val scans), a synthetic source, a source checkpoint."""
+    root = tmp_path_factory.mktemp("domains")
+    target = cropped(root / "t", "kitti64", "semantickitti", "syn2kitti")
+    source = cropped(root / "s", "synthetic", "synlidar", "syn2kitti", seed=1)
+    fit(config(source, root / "src", "source-only", lr=0.05))
+    return target, source, root / "src" / "last.pt"
+
+
+def config(data, out, setting, **kw):
+    base = dict(setting=setting, data=str(data), out=str(out), width=0.25, epochs=6,
+                batch_size=1, lr=0.02, voxel_size=0.1, augment=False, budget=40,
+                per_round=20, rounds_every=1, strategy="vcd")
+    return TrainConfig(**{**base, **kw})
+
+
+def check_budget(target, out, budget):
+    dataset = UnifiedDataset(target)
+    store = LabelStore(out / "labels")
+    for scan_id in dataset.scan_ids("train"):
+        scan = dataset.load(scan_id)
+        record = store.load_scan(scan_id, scan.num_points)
+        keys = {tuple(q) for q in record.queries[:, 1:4]}
+        assert len(record.queries) == len(keys) == budget  # exactly, and never twice
+        assert (record.queries[:, 4] == 1).all()
+        vm = voxelize(scan.points[:, :3], 0.25)
+        assert np.array_equal(record.labelled,
+                              np.isin(vm.inverse, voxels_of_queries(vm, record.queries)))
+
+
+@pytest.mark.parametrize("setting", ["al", "asfda", "ada"])
+def test_setting_spends_the_budget_and_beats_its_round_0_model(domains, tmp_path, setting):
+    target, source, init = domains
+    extra = {"al": {}, "asfda": {"init": str(init)},
+             "ada": {"init": str(init), "source": str(source)}}[setting]
+    metrics = fit(config(target, tmp_path / "run", setting, **extra))
+    check_budget(target, tmp_path / "run", 40)
+    assert metrics["val_miou"] > metrics["initial_val_miou"], metrics
+    lines = [json.loads(x) for x in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    assert [line.get("round", {}).get("round") for line in lines] == [1, 2, None, None, None,
+                                                                      None]
+    assert lines[1]["round"]["annotated_voxels"] == 80 and lines[1]["round"]["labelled_share"] > 0
+
+
+def test_active_options_are_checked(domains, tmp_path):
+    target, _, _ = domains
+    with pytest.raises(OptionError, match="--init SOURCE_CKPT"):
+        fit(config(target, tmp_path / "a", "asfda"))
+    with pytest.raises(OptionError, match="the budget would not be spent"):
+        fit(config(target, tmp_path / "b", "al", epochs=2, rounds_every=2))
+    with pytest.raises(OptionError, match="labelled --source"):
+        fit(config(target, tmp_path / "c", "ada", init="x.pt"))
+
+
+def test_interrupted_active_run_resumes_to_the_same_result(domains, tmp_path):
+    target, _, _ = domains
+    full = fit(config(target, tmp_path / "full", "al", augment=True))
+
+    def stop(s):
+        if s["step"] == 3:  # in epoch 1, after its round
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(config(target, tmp_path / "part", "al", augment=True), on_step=stop)
+    resumed = fit(config(target, tmp_path / "part", "al", augment=True), resume=True)
+    assert resumed["val_miou"] == pytest.approx(full["val_miou"])
+    assert resumed["loss"] == pytest.approx(full["loss"], rel=1e-5)
+    a = (tmp_path / "full/labels/store.json").read_text()
+    b = (tmp_path / "part/labels/store.json").read_text()
+    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in json.loads(a)["rounds"]]
+    assert strip == [{k: v for k, v in r.items() if k != "seconds"}
+                     for r in json.loads(b)["rounds"]]
+
+
+def test_pause_for_annotation_then_resume(domains, tmp_path, run_cli):
+    target, _, _ = domains
+    cfg = config(target, tmp_path / "run", "al", pause_for_annotation=True)
+    paused = fit(cfg)
+    assert paused["paused"] == 1 and (tmp_path / "run/queries/round_1").is_dir()
+    dataset = UnifiedDataset(target)
+    for scan_id in dataset.scan_ids("train"):  # a "person" answers with the ground truth
+        doc = json.loads((tmp_path / f"run/queries/round_1/{scan_id}.json").read_text())
+        scan = dataset.load(scan_id)
+        answer = np.zeros(scan.num_points, np.uint32)
+        for q in doc["queries"]:
+            answer[q["point_indices"]] = scan.labels[q["point_indices"]]
+        kitti.write_labels(tmp_path / "answers" / f"{scan_id}.label", answer)
+    assert fit(cfg, resume=True)["paused"] == 1  # not annotated yet: still paused
+    result = run_cli("annotate", "--data", target, "--store", tmp_path / "run/labels",
+                     "--import", tmp_path / "answers")
+    assert result.exit_code == 0, result.output
+    again = fit(cfg, resume=True)
+    assert again["paused"] == 2  # trained epoch 0, paused before round 2
+
+
+def test_sigkill_during_training_then_resume(domains, tmp_path):
+    target, _, _ = domains
+    args = [sys.executable, "-m", "cli.main", "train", "--setting", "al", "--target",
+            str(target), "--width", "0.25", "--epochs", "6", "--batch-size", "1",
+            "--voxel-size", "0.1", "--budget", "2", "--per-round", "1", "--rounds-every", "1",
+            "--strategy", "entropy", "--lr", "0.05", "--no-augment"]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    subprocess.run([*args, "--out", str(tmp_path / "full")], check=True, env=env,
+                   capture_output=True)
+    proc = subprocess.Popen([*args, "--out", str(tmp_path / "part")], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = tmp_path / "part/metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not metrics.exists() or
+                                      len(metrics.read_text().splitlines()) < 3):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)  # somewhere in epoch 4
+    proc.wait()
+    subprocess.run([*args, "--out", str(tmp_path / "part"), "--resume"], check=True, env=env,
+                   capture_output=True)
+    full = [json.loads(x) for x in (tmp_path / "full/metrics.jsonl").read_text().splitlines()]
+    part = [json.loads(x) for x in (tmp_path / "part/metrics.jsonl").read_text().splitlines()]
+    assert [m["epoch"] for m in part] == list(range(1, 7))
+    assert np.allclose([m["loss"] for m in full], [m["loss"] for m in part], rtol=1e-5)
+    assert full[-1]["val_miou"] == pytest.approx(part[-1]["val_miou"])
