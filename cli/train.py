@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -89,11 +92,16 @@ def train_cmd(
                                           "translation of training scans.")] = True,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from last.pt.")
                       ] = False,
+    nproc: Annotated[int, typer.Option(min=1, help="Processes (DistributedDataParallel: gloo "
+                                       "on CPU, nccl on CUDA); launches torchrun. E.g. "
+                                       "--nproc 2.")] = 1,
 ) -> None:
     """Train a MinkUNet / SPVCNN fully supervised (the paper's Source-only and Target-only bounds)."""  # noqa: E501
     from pcal.train.config import TrainConfig
     from pcal.train.loop import fit
 
+    if nproc > 1 and "WORLD_SIZE" not in os.environ:
+        raise typer.Exit(_launch_torchrun(nproc))
     if (data is None) == (target is None):
         raise OptionError("--data", "give --data ROOT (supervised) or --target ROOT (active)")
     if target is not None and setting not in ACTIVE:
@@ -110,6 +118,9 @@ def train_cmd(
                       reduce=reduce, source_batch_size=source_batch_size,
                       source_epochs=source_epochs, pause_for_annotation=pause_for_annotation,
                       **{k: str(v) if v is not None else None for k, v in optional.items()})
+    if os.environ.get("RANK", "0") != "0":  # another process of a torchrun: rank 0 reports
+        fit(cfg, resume=resume)
+        return
     progress = Progress(TextColumn("epoch {task.fields[epoch]}"), BarColumn(),
                         MofNCompleteColumn(),
                         TextColumn("loss {task.fields[loss]:.3f} lr {task.fields[lr]:.4f}"),
@@ -144,6 +155,22 @@ def train_cmd(
                       "--resume.")
         return
     console.print(f"Run in {out}: last.pt, best.pt, metrics.jsonl ({json.dumps(metrics)})")
+
+
+def _launch_torchrun(nproc: int) -> int:
+    """Run this same command under torchrun with ``nproc`` processes; returns its exit code."""
+    args, skip = [], False
+    for arg in sys.argv[1:]:
+        if skip or arg.startswith("--nproc="):
+            skip = False
+            continue
+        if arg == "--nproc":
+            skip = True
+            continue
+        args.append(arg)
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+               f"--nproc_per_node={nproc}", "-m", "cli.main", *args]
+    return subprocess.run(command).returncode
 
 
 def iou_table(evaluation, title: str) -> Table:

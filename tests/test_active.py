@@ -158,3 +158,21 @@ def test_sigkill_during_training_then_resume(domains, tmp_path):
     assert [m["epoch"] for m in part] == list(range(1, 7))
     assert np.allclose([m["loss"] for m in full], [m["loss"] for m in part], rtol=1e-5)
     assert full[-1]["val_miou"] == pytest.approx(part[-1]["val_miou"])
+
+
+def test_two_processes_select_what_one_selects_and_train(domains, tmp_path):
+    target, _, _ = domains
+    args = ["train", "--setting", "al", "--target", str(target), "--width", "0.25",
+            "--epochs", "3", "--batch-size", "1", "--voxel-size", "0.1", "--budget", "3",
+            "--per-round", "3", "--strategy", "vcd", "--lr", "0.05", "--no-augment"]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    for name, extra in (("one", []), ("two", ["--nproc", "2"])):
+        subprocess.run([sys.executable, "-m", "cli.main", *args, "--out", str(tmp_path / name),
+                        *extra], check=True, env=env, capture_output=True, timeout=300)
+    dataset = UnifiedDataset(target)
+    one, two = LabelStore(tmp_path / "one/labels"), LabelStore(tmp_path / "two/labels")
+    for scan_id in dataset.scan_ids("train"):  # round 1: chosen by the same initial model
+        n = dataset.load(scan_id).num_points
+        assert np.array_equal(one.load_scan(scan_id, n).queries, two.load_scan(scan_id, n).queries)
+    lines = [json.loads(x) for x in (tmp_path / "two/metrics.jsonl").read_text().splitlines()]
+    assert len(lines) == 3 and lines[-1]["loss"] < lines[0]["loss"]

@@ -47,14 +47,8 @@ def taken_voxels(voxels: VoxelMap, record: ScanLabels) -> np.ndarray:
     return taken
 
 
-def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
-                 probabilities: ProbabilitySource | None, per_round: int = 1,
-                 voxel_size: float = 0.25, reduce: str = "max", split: str = "train",
-                 seed: int = 0, on_scan: Callable[[], None] | None = None) -> dict:
-    """Choose ``per_round`` new voxels in every scan of ``split`` and record them as a round.
-
-    Returns the round's record (also appended to the store's index).
-    """
+def check_selection(strategy: str, reduce: str, per_round: int, probabilities) -> None:
+    """Raise :class:`OptionError` for options a selection round cannot run with."""
     if strategy not in STRATEGIES:
         raise OptionError("--strategy", f"unknown strategy {strategy!r} (choose from "
                                         f"{', '.join(STRATEGIES)})")
@@ -64,20 +58,33 @@ def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
         raise OptionError("--per-round", f"must be at least 1, got {per_round}")
     if probabilities is None and strategy not in NEEDS_NO_PROBS:
         raise OptionError("--strategy", f"{strategy} needs --checkpoint or --probs")
-    scan_ids = dataset.scan_ids(split)
-    if not scan_ids:
+
+
+def open_store(dataset: UnifiedDataset, store: LabelStore, split: str,
+               voxel_size: float) -> int:
+    """Create or check the store for a new round; returns that round's number."""
+    if not dataset.scan_ids(split):
         raise OptionError("--split", f"{dataset.root} has no scans in split {split!r}")
     store.create_or_check(dataset, split, voxel_size)
     if store.open_round() is not None:
         raise OptionError(store.root, f"round {store.open_round()['round']} has open queries: "
                                       "annotate them (pcal annotate) before the next round")
-    round_ = len(store.rounds) + 1
-    start = time.perf_counter()
+    return len(store.rounds) + 1
+
+
+def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_ids: list[str],
+                 strategy: str, probabilities: ProbabilitySource | None, per_round: int,
+                 reduce: str, seed: int, on_scan: Callable[[], None] | None = None
+                 ) -> tuple[int, int]:
+    """Choose and record round ``round_``'s queries in ``scan_ids`` (not committed yet).
+
+    Returns (voxels, points) queried. Each scan's choice depends only on (seed, round, scan),
+    so processes can share the scans out and get the same queries.
+    """
     queried, queried_points = 0, 0
-    totals = Totals(dataset.manifest.class_names)
     for scan_id in scan_ids:
         scan = dataset.load(scan_id, with_labels=False)
-        voxels = voxelize(scan.points[:, :3], voxel_size)
+        voxels = voxelize(scan.points[:, :3], store.voxel_size)
         record = store.load_scan(scan_id, scan.num_points)
         probs = None if strategy in NEEDS_NO_PROBS else _checked(probabilities(scan), scan,
                                                                   dataset)
@@ -86,18 +93,53 @@ def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
         chosen = select_top_k(scores, ~taken_voxels(voxels, record), per_round, rng)
         record.add_queries(round_, voxels.coords[chosen])
         store.save_scan(record)
-        totals.add(record)
         queried += len(chosen)
         queried_points += int(voxels.counts[chosen].sum())
         if on_scan is not None:
             on_scan()
-    entry = {"round": round_, "strategy": strategy, "per_round": per_round, "reduce": reduce,
-             "seed": seed, "queried_voxels": queried, "queried_points": queried_points,
-             "annotated": False, "seconds": round(time.perf_counter() - start, 3)}
+    return queried, queried_points
+
+
+def commit_round(dataset: UnifiedDataset, store: LabelStore, entry: dict) -> dict:
+    """Append a selected round to the index (the commit point) with recounted totals."""
     store.index["rounds"].append(entry)
-    store.index["totals"] = totals.to_dict()
+    store.index["totals"] = count_totals(dataset, store)
     store.write_index()
     return entry
+
+
+def count_totals(dataset: UnifiedDataset, store: LabelStore) -> dict:
+    """The store's totals, counted from its records (queries of the committed rounds)."""
+    totals = Totals(dataset.manifest.class_names)
+    for scan_id in dataset.scan_ids(store.split):
+        points, _ = dataset.paths(scan_id)
+        totals.add(store.load_scan(scan_id, kitti.read_points(points).shape[0]))
+    return totals.to_dict()
+
+
+def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
+                 probabilities: ProbabilitySource | None, per_round: int = 1,
+                 voxel_size: float = 0.25, reduce: str = "max", split: str = "train",
+                 seed: int = 0, on_scan: Callable[[], None] | None = None) -> dict:
+    """Choose ``per_round`` new voxels in every scan of ``split`` and commit them as a round.
+
+    Returns the round's record (also appended to the store's index).
+    """
+    check_selection(strategy, reduce, per_round, probabilities)
+    round_ = open_store(dataset, store, split, voxel_size)
+    start = time.perf_counter()
+    queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split), strategy,
+                                   probabilities, per_round, reduce, seed, on_scan)
+    return commit_round(dataset, store, round_entry(round_, strategy, per_round, reduce, seed,
+                                                    queried, points, start))
+
+
+def round_entry(round_: int, strategy: str, per_round: int, reduce: str, seed: int,
+                queried: int, points: int, start: float) -> dict:
+    """The index's record of a selected round."""
+    return {"round": round_, "strategy": strategy, "per_round": per_round, "reduce": reduce,
+            "seed": seed, "queried_voxels": queried, "queried_points": points,
+            "annotated": False, "seconds": round(time.perf_counter() - start, 3)}
 
 
 def _checked(probs: np.ndarray, scan: Scan, dataset: UnifiedDataset) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -9,10 +10,20 @@ import torch
 
 from pcal.datasets.unified import UnifiedDataset
 from pcal.select.export import export_queries
-from pcal.select.rounds import annotate_round, oracle, probabilities_from_model, select_round
+from pcal.select.rounds import (
+    annotate_round,
+    check_selection,
+    commit_round,
+    open_store,
+    oracle,
+    probabilities_from_model,
+    round_entry,
+    select_scans,
+)
 from pcal.select.store import LabelStore
 from pcal.select.strategies import NEEDS_NO_PROBS
 from pcal.train.config import TrainConfig
+from pcal.train.distributed import ALONE, Ranks
 
 STORE_NAME = "labels"
 
@@ -31,12 +42,15 @@ def label_store(cfg: TrainConfig) -> LabelStore:
 
 
 def selection_step(cfg: TrainConfig, epoch: int, model: torch.nn.Module,
-                   data: UnifiedDataset, device: torch.device) -> dict | Paused | None:
+                   data: UnifiedDataset, device: torch.device,
+                   ranks: Ranks = ALONE) -> dict | Paused | None:
     """Select and annotate the round due before ``epoch``; None where no round is due.
 
     Idempotent, so a resumed run repeats nothing: a round already committed is not selected
-    again, and only its open queries are annotated. With ``pause_for_annotation`` the open
-    queries are exported and :class:`Paused` returned instead.
+    again, and only its open queries are annotated. With several processes the scans are
+    shared out for selection (each scan's choice depends only on seed, round and scan, so the
+    queries are those of one process) and rank 0 commits and annotates. With
+    ``pause_for_annotation`` the open queries are exported and :class:`Paused` returned.
     """
     round_ = cfg.round_at(epoch)
     if round_ is None:
@@ -47,16 +61,31 @@ def selection_step(cfg: TrainConfig, epoch: int, model: torch.nn.Module,
         if cfg.strategy not in NEEDS_NO_PROBS:
             model.eval()
             probabilities = probabilities_from_model(model, cfg.voxel_size, device)
-        select_round(data, store, cfg.strategy, probabilities,
-                     per_round=cfg.voxels_in_round(round_), voxel_size=cfg.select_voxel_size,
-                     reduce=cfg.reduce, split="train", seed=cfg.seed)
+        per_round = cfg.voxels_in_round(round_)
+        check_selection(cfg.strategy, cfg.reduce, per_round, probabilities)
+        if ranks.main:
+            open_store(data, store, "train", cfg.select_voxel_size)
+        ranks.barrier()
+        store, start = label_store(cfg), time.perf_counter()
+        counts = select_scans(data, store, round_, ranks.shard(data.scan_ids("train")),
+                              cfg.strategy, probabilities, per_round, cfg.reduce, cfg.seed)
+        queried, points = (int(v) for v in ranks.total(list(counts)))
+        ranks.barrier()
+        if ranks.main:
+            commit_round(data, store, round_entry(round_, cfg.strategy, per_round, cfg.reduce,
+                                                  cfg.seed, queried, points, start))
+        ranks.barrier()
         store = label_store(cfg)
     if store.open_round() is not None:
         if cfg.pause_for_annotation:
             queries = Path(cfg.out) / "queries" / f"round_{round_}"
-            export_queries(data, store, queries)
+            if ranks.main:
+                export_queries(data, store, queries)
+            ranks.barrier()
             return Paused(round_, queries)
-        annotate_round(data, store, oracle)
+        if ranks.main:
+            annotate_round(data, store, oracle)
+        ranks.barrier()
         store = label_store(cfg)
     entry = store.rounds[round_ - 1]
     return {"round": round_, "strategy": entry["strategy"],

@@ -17,10 +17,13 @@ from pcal.train.metrics import confusion_matrix, iou_per_class, mean_iou
 
 
 def resolve_device(name: str) -> torch.device:
-    """``torch.device(name)``; raises :class:`OptionError` where CUDA is asked for and absent."""
-    if name not in ("cpu", "cuda"):
+    """``torch.device(name)``; raises :class:`OptionError` where CUDA is asked for and absent.
+
+    ``name`` is cpu, cuda or cuda:N (one process of several).
+    """
+    if name != "cpu" and name.split(":")[0] != "cuda":
         raise OptionError("--device", f"unknown device {name!r} (choose cpu or cuda)")
-    if name == "cuda" and not torch.cuda.is_available():
+    if name.startswith("cuda") and not torch.cuda.is_available():
         raise OptionError("--device", "cuda was asked for but torch finds no CUDA device "
                                       "(a CPU build of torch, or no GPU)")
     return torch.device(name)

@@ -29,6 +29,7 @@ from pcal.train.active import Paused, label_store, selection_step
 from pcal.train.checkpoint import build_model, check_same_classes, load_checkpoint, save_checkpoint
 from pcal.train.config import TrainConfig
 from pcal.train.data import ScanDataset, collate
+from pcal.train.distributed import ALONE, Ranks, start, stop
 from pcal.train.inference import evaluate_split, resolve_device
 from pcal.train.losses import segmentation_loss
 
@@ -95,18 +96,34 @@ def _source_scans(cfg: TrainConfig, data: UnifiedDataset) -> ScanDataset | None:
     return ScanDataset(source, ids, cfg.voxel_size, cfg.seed + 1 if cfg.augment else None)
 
 
-def _batches(scans: ScanDataset, cfg: TrainConfig, epoch: int, batch_size: int, salt: int = 0):
-    """A loader over ``scans`` in the seeded order of ``epoch``."""
+def _batches(scans: ScanDataset, cfg: TrainConfig, epoch: int, batch_size: int, salt: int = 0,
+             ranks: Ranks = ALONE):
+    """A loader over this rank's share of ``scans``, in the seeded order of ``epoch`` (padded so
+    that every rank takes the same number of steps)."""
     scans.epoch = epoch
     order = np.random.default_rng([cfg.seed, epoch, salt]).permutation(len(scans)).tolist()
-    return torch.utils.data.DataLoader(scans, batch_size=batch_size, sampler=order,
-                                       collate_fn=collate, num_workers=cfg.workers)
+    order += order[:(-len(order)) % ranks.world]
+    return torch.utils.data.DataLoader(scans, batch_size=batch_size,
+                                       sampler=ranks.shard(order), collate_fn=collate,
+                                       num_workers=cfg.workers)
 
 
-def _cycle(scans: ScanDataset, cfg: TrainConfig, epoch: int):
+def _cycle(scans: ScanDataset, cfg: TrainConfig, epoch: int, ranks: Ranks):
     """Source batches without end: each pass over the source in a new seeded order."""
     for k in itertools.count():
-        yield from _batches(scans, cfg, epoch, cfg.source_batch_size or cfg.batch_size, 1 + k)
+        yield from _batches(scans, cfg, epoch, cfg.source_batch_size or cfg.batch_size, 1 + k,
+                            ranks)
+
+
+def _network(cfg: TrainConfig, data: UnifiedDataset, device: torch.device) -> torch.nn.Module:
+    """The network, seeded; for ASFDA / ADA with the source-pretrained weights of ``init``."""
+    torch.manual_seed(cfg.seed)
+    net = build_model(asdict(cfg), data.manifest.num_classes).to(device)
+    if cfg.init is not None:
+        init = load_checkpoint(cfg.init, device=str(device))
+        check_same_classes(cfg.init, init, data.manifest.class_names)
+        net.load_state_dict(init["model"])
+    return net
 
 
 def fit(cfg: TrainConfig, resume: bool = False,
@@ -114,97 +131,125 @@ def fit(cfg: TrainConfig, resume: bool = False,
         on_epoch: Callable[[dict], None] | None = None) -> dict:
     """Train per ``cfg`` into ``cfg.out``; with ``resume``, continue from ``out/last.pt``.
 
-    Returns the last epoch's metrics (with ``paused`` and ``queries`` where the run stopped
-    for annotation). ``on_step`` gets {epoch, step, loss, lr, total_steps} after each step,
-    ``on_epoch`` the metrics of each finished epoch.
+    Under torchrun, each process trains on its share of every epoch (DistributedDataParallel)
+    and of every selection round; rank 0 validates and writes. Returns the last epoch's metrics
+    (with ``paused`` and ``queries`` where the run stopped for annotation). ``on_step`` gets
+    {epoch, step, loss, lr, total_steps} after each step, ``on_epoch`` the metrics of each
+    finished epoch (rank 0 only).
     """
     cfg.check()
-    device = resolve_device(cfg.device)
+    ranks, device_name = start(cfg.device)
+    try:
+        return _fit(cfg, resume, ranks, resolve_device(device_name),
+                    on_step if ranks.main else None, on_epoch if ranks.main else None)
+    finally:
+        stop(ranks)
+
+
+def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
+         on_step, on_epoch) -> dict:
     data, train_ids, val = _datasets(cfg)
     source_scans = _source_scans(cfg, data)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    model = build_model(asdict(cfg), data.manifest.num_classes).to(device)
-    if cfg.init is not None:  # ASFDA / ADA: the source-pretrained weights
-        init = load_checkpoint(cfg.init, device=str(device))
-        check_same_classes(cfg.init, init, data.manifest.class_names)
-        model.load_state_dict(init["model"])
-    optimizer = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
+    net = _network(cfg, data, device)
+    model = torch.nn.parallel.DistributedDataParallel(net) if ranks.world > 1 else net
+    optimizer = torch.optim.SGD(net.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
     state = {"epoch": 0, "step": 0, "best_score": -math.inf}
     if resume:
-        state = _resume(out / "last.pt", cfg, model, optimizer, scaler, device)
+        state = _resume(out / "last.pt", cfg, net, optimizer, scaler, device, ranks)
     elif (out / "last.pt").exists():
         raise OptionError(out, "already holds a run (last.pt); pass --resume to continue it "
                                "or choose another --out")
-    atomic_write_text(out / "config.json", json.dumps(asdict(cfg), indent=2))
-
+    ranks.barrier()
+    if ranks.main:
+        atomic_write_text(out / "config.json", json.dumps(asdict(cfg), indent=2))
     scans = ScanDataset(data, train_ids, cfg.voxel_size,
                         augment_seed=cfg.seed if cfg.augment else None,
                         label_store=label_store(cfg).root if cfg.active else None)
-    steps_per_epoch = math.ceil(len(scans) / cfg.batch_size)
-    metrics = {}
-    if cfg.active and val is not None and state["epoch"] == 0 and "initial_val_miou" not in state:
-        state["initial_val_miou"] = evaluate_split(model, val, "val", cfg.voxel_size,
+    steps_per_epoch = math.ceil(math.ceil(len(scans) / ranks.world) / cfg.batch_size)
+    if (ranks.main and cfg.active and val is not None and state["epoch"] == 0
+            and "initial_val_miou" not in state):
+        state["initial_val_miou"] = evaluate_split(net, val, "val", cfg.voxel_size,
                                                    device).miou  # the round-0 model
+    metrics: dict = {}
     for epoch in range(state["epoch"], cfg.epochs):
-        round_stats = selection_step(cfg, epoch, model, data, device)  # between epochs
+        round_stats = selection_step(cfg, epoch, net, data, device, ranks)  # between epochs
         if isinstance(round_stats, Paused):
-            save_checkpoint(out / "last.pt", _checkpoint(cfg, data, model, optimizer, scaler,
-                                                         {}, state))
+            if ranks.main:
+                save_checkpoint(out / "last.pt",
+                                _checkpoint(cfg, data, net, optimizer, scaler, {}, state))
+            ranks.barrier()
             return {**metrics, "paused": round_stats.round, "queries": str(round_stats.queries)}
-        source_batches = (_cycle(source_scans, cfg, epoch) if source_scans is not None and
-                          (cfg.source_epochs is None or epoch < cfg.source_epochs) else None)
-        model.train()
-        start, losses = time.perf_counter(), []
-        for batch in _batches(scans, cfg, epoch, cfg.batch_size):
-            lr = learning_rate(state["step"], steps_per_epoch, cfg.epochs, cfg.lr)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            with torch.autocast(device.type, dtype=torch.bfloat16 if device.type == "cpu"
-                                else torch.float16, enabled=cfg.amp):
-                logits = model(batch.inputs.to(device))
-            loss = segmentation_loss(logits, batch.labels.to(device), cfg.loss)
-            if source_batches is not None:  # ADA: source loss + target loss
-                source = next(source_batches)
-                with torch.autocast(device.type, dtype=torch.bfloat16 if device.type == "cpu"
-                                    else torch.float16, enabled=cfg.amp):
-                    source_logits = model(source.inputs.to(device))
-                loss = loss + segmentation_loss(source_logits, source.labels.to(device),
-                                                cfg.loss)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
-            state["step"] += 1
-            losses.append(loss.item())
-            if on_step is not None:
-                on_step({"epoch": epoch, "step": state["step"], "loss": losses[-1], "lr": lr,
-                         "total_steps": steps_per_epoch * cfg.epochs})
-        seconds = time.perf_counter() - start
-        metrics = {"epoch": epoch + 1, "step": state["step"], "loss": float(np.mean(losses)),
-                   "lr": lr, "scans_per_s": len(scans) / seconds}
+        start_time = time.perf_counter()
+        loss, lr = _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans,
+                                state, steps_per_epoch, ranks, device, on_step)
+        metrics = {"epoch": epoch + 1, "step": state["step"], "loss": loss, "lr": lr,
+                   "scans_per_s": len(scans) / (time.perf_counter() - start_time)}
         if round_stats is not None:
             metrics["round"] = round_stats
-        if "initial_val_miou" in state:
-            metrics["initial_val_miou"] = state["initial_val_miou"]
-        if val is not None:
-            metrics["val_miou"] = evaluate_split(model, val, "val", cfg.voxel_size, device).miou
-        # best.pt: the best val mIoU (without val data: the lowest training loss)
-        score = metrics.get("val_miou", -metrics["loss"])
-        improved = score > state["best_score"]
+        if ranks.main:
+            _end_epoch(cfg, data, val, net, optimizer, scaler, metrics, state, device)
         state["epoch"] = epoch + 1
-        state["best_score"] = max(score, state["best_score"])
-        checkpoint = _checkpoint(cfg, data, model, optimizer, scaler, metrics, state)
-        with open(out / METRICS_NAME, "a") as f:  # before last.pt: see _truncate_metrics
-            f.write(json.dumps(metrics) + "\n")
-        if improved:
-            save_checkpoint(out / "best.pt", checkpoint)
-        save_checkpoint(out / "last.pt", checkpoint)
+        ranks.barrier()
         if on_epoch is not None:
             on_epoch(metrics)
     return metrics
+
+
+def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, state: dict,
+                 steps_per_epoch: int, ranks: Ranks, device, on_step) -> tuple[float, float]:
+    """One epoch of steps; returns the mean loss over every process's steps and the last lr."""
+    source_batches = (_cycle(source_scans, cfg, epoch, ranks) if source_scans is not None and
+                      (cfg.source_epochs is None or epoch < cfg.source_epochs) else None)
+    model.train()
+    losses, lr = [], cfg.lr
+    for batch in _batches(scans, cfg, epoch, cfg.batch_size, ranks=ranks):
+        lr = learning_rate(state["step"], steps_per_epoch, cfg.epochs, cfg.lr)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        with torch.autocast(device.type, dtype=torch.bfloat16 if device.type == "cpu"
+                            else torch.float16, enabled=cfg.amp):
+            logits = model(batch.inputs.to(device))
+            source_logits = None
+            if source_batches is not None:  # ADA: source loss + target loss
+                source = next(source_batches)
+                source_logits = model(source.inputs.to(device))
+        loss = segmentation_loss(logits, batch.labels.to(device), cfg.loss)
+        if source_logits is not None:
+            loss = loss + segmentation_loss(source_logits, source.labels.to(device), cfg.loss)
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+        state["step"] += 1
+        losses.append(loss.item())
+        if on_step is not None:
+            on_step({"epoch": epoch, "step": state["step"], "loss": losses[-1], "lr": lr,
+                     "total_steps": steps_per_epoch * cfg.epochs})
+    total, count = ranks.total([float(np.sum(losses)), float(len(losses))])
+    return total / max(count, 1), lr
+
+
+def _end_epoch(cfg, data, val, net, optimizer, scaler, metrics: dict, state: dict,
+               device) -> None:
+    """Rank 0's end of an epoch: validation, the metrics line, best.pt and last.pt."""
+    if "initial_val_miou" in state:
+        metrics["initial_val_miou"] = state["initial_val_miou"]
+    if val is not None:
+        metrics["val_miou"] = evaluate_split(net, val, "val", cfg.voxel_size, device).miou
+    # best.pt: the best val mIoU (without val data: the lowest training loss)
+    score = metrics.get("val_miou", -metrics["loss"])
+    improved = score > state["best_score"]
+    state["best_score"] = max(score, state["best_score"])
+    checkpoint = _checkpoint(cfg, data, net, optimizer, scaler, metrics,
+                             {**state, "epoch": metrics["epoch"]})
+    with open(Path(cfg.out) / METRICS_NAME, "a") as f:  # before last.pt: see _truncate_metrics
+        f.write(json.dumps(metrics) + "\n")
+    if improved:
+        save_checkpoint(Path(cfg.out) / "best.pt", checkpoint)
+    save_checkpoint(Path(cfg.out) / "last.pt", checkpoint)
 
 
 def _checkpoint(cfg, data, model, optimizer, scaler, metrics: dict, state: dict) -> dict:
@@ -214,7 +259,8 @@ def _checkpoint(cfg, data, model, optimizer, scaler, metrics: dict, state: dict)
             "rng": _rng_state(), "metrics": metrics, "label_rounds": rounds, **state}
 
 
-def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device) -> dict:
+def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device,
+            ranks: Ranks = ALONE) -> dict:
     checkpoint = load_checkpoint(path, device=str(device))
     if checkpoint["config"] != asdict(cfg):
         changed = sorted(k for k, v in asdict(cfg).items() if checkpoint["config"].get(k) != v)
@@ -224,7 +270,8 @@ def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device) -> d
     optimizer.load_state_dict(checkpoint["optimizer"])
     scaler.load_state_dict(checkpoint["scaler"])
     _set_rng_state(checkpoint["rng"])
-    _truncate_metrics(path.parent / METRICS_NAME, checkpoint["epoch"])
+    if ranks.main:
+        _truncate_metrics(path.parent / METRICS_NAME, checkpoint["epoch"])
     return {k: checkpoint[k] for k in ("epoch", "step", "best_score", "initial_val_miou")
             if k in checkpoint}
 
