@@ -176,3 +176,51 @@ def test_two_processes_select_what_one_selects_and_train(domains, tmp_path):
         assert np.array_equal(one.load_scan(scan_id, n).queries, two.load_scan(scan_id, n).queries)
     lines = [json.loads(x) for x in (tmp_path / "two/metrics.jsonl").read_text().splitlines()]
     assert len(lines) == 3 and lines[-1]["loss"] < lines[0]["loss"]
+
+
+_SLOW_SELECTION = """
+import sys, time
+from pathlib import Path
+import numpy as np
+from pcal.datasets.unified import UnifiedDataset
+from pcal.select.rounds import select_round
+from pcal.select.store import LabelStore
+
+target, store, marks = sys.argv[1:4]
+def slow(scan):  # a model pass that takes a while, marking each scan it starts
+    Path(marks, scan.scan_id.replace("/", "_")).touch()
+    time.sleep(float(sys.argv[4]))
+    rng = np.random.default_rng(len(scan.points))
+    p = rng.random((scan.num_points, 19)).astype(np.float32)
+    return p / p.sum(1, keepdims=True)
+select_round(UnifiedDataset(target), LabelStore(store), "entropy", slow, per_round=2)
+"""
+
+
+def test_sigkill_during_a_selection_round(domains, tmp_path):
+    target, _, _ = domains
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    run = [sys.executable, "-c", _SLOW_SELECTION, str(target)]
+    (tmp_path / "marks").mkdir()
+    subprocess.run([*run, str(tmp_path / "full"), str(tmp_path / "marks"), "0"], check=True,
+                   env=env, capture_output=True)
+    for mark in (tmp_path / "marks").iterdir():
+        mark.unlink()
+    proc = subprocess.Popen([*run, str(tmp_path / "part"), str(tmp_path / "marks"), "2"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list((tmp_path / "marks").iterdir())) < 2:
+        time.sleep(0.02)  # the second scan has started: the first one's record is written
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    part = LabelStore(tmp_path / "part")
+    assert part.rounds == [] and any((tmp_path / "part/scans").rglob("*.npz"))
+    subprocess.run([*run, str(tmp_path / "part"), str(tmp_path / "marks"), "0"], check=True,
+                   env=env, capture_output=True)
+    dataset = UnifiedDataset(target)
+    full, part = LabelStore(tmp_path / "full"), LabelStore(tmp_path / "part")
+    assert len(part.rounds) == 1
+    for scan_id in dataset.scan_ids("train"):
+        n = dataset.load(scan_id).num_points
+        assert np.array_equal(full.load_scan(scan_id, n).queries,
+                              part.load_scan(scan_id, n).queries)
