@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
 from pcal.errors import PcalError
 
@@ -43,3 +44,11 @@ def split_list(value: str | None) -> list[str] | None:
     if value is None:
         return None
     return [part.strip() for part in value.split(",") if part.strip()]
+
+
+def counting_progress(what: str, total: int) -> tuple[Progress, Callable[[], None]]:
+    """A transient ``what [bar] n/total`` progress bar and the function that advances it."""
+    progress = Progress(TextColumn(what), BarColumn(), MofNCompleteColumn(), console=console,
+                        transient=True)
+    bar = progress.add_task(what, total=total)
+    return progress, lambda: progress.advance(bar)

@@ -8,22 +8,14 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
-from cli.common import console, reports_errors
+from cli.common import console, counting_progress, reports_errors
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.select.store import LabelStore
 
 app = typer.Typer()
-
-
-def _progress(what: str, total: int) -> tuple[Progress, callable]:
-    progress = Progress(TextColumn(what), BarColumn(), MofNCompleteColumn(), console=console,
-                        transient=True)
-    bar = progress.add_task(what, total=total)
-    return progress, lambda: progress.advance(bar)
 
 
 def print_totals(totals: dict, title: str) -> None:
@@ -85,7 +77,7 @@ def select_cmd(
         check_same_classes(checkpoint, ckpt, dataset.manifest.class_names)
         source = probabilities_from_model(model_from_checkpoint(ckpt, torch_device),
                                           ckpt["config"]["voxel_size"], torch_device)
-    progress, advance = _progress("selecting", len(dataset.scan_ids(split)))
+    progress, advance = counting_progress("selecting", len(dataset.scan_ids(split)))
     with progress:
         entry = select_round(dataset, LabelStore(store), strategy, source, per_round,
                              voxel_size, reduce, split, seed, on_scan=advance)
@@ -117,7 +109,7 @@ def annotate_cmd(
     label_store.check(dataset)
     source = rounds.oracle if oracle else rounds.labels_from_dir(
         import_dir, dataset.manifest.num_classes)
-    progress, advance = _progress("annotating", len(dataset.scan_ids(label_store.split)))
+    progress, advance = counting_progress("annotating", len(dataset.scan_ids(label_store.split)))
     with progress:
         totals = rounds.annotate_round(dataset, label_store, source, on_scan=advance)
     print_totals(totals, f"Store {store}")
@@ -138,7 +130,7 @@ def export_cmd(
     dataset = UnifiedDataset(data)
     label_store = LabelStore(store)
     label_store.check(dataset)
-    progress, advance = _progress("exporting", len(dataset.scan_ids(label_store.split)))
+    progress, advance = counting_progress("exporting", len(dataset.scan_ids(label_store.split)))
     with progress:
         written = export_queries(dataset, label_store, out, on_scan=advance)
     console.print(f"Exported the open queries of {written} scans to {out}; label the queried "

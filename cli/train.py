@@ -13,7 +13,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cli.common import console, reports_errors
+from cli.common import console, counting_progress, reports_errors
 from pcal.errors import OptionError
 from pcal.train.config import ACTIVE
 
@@ -209,13 +209,11 @@ def evaluate_cmd(
     ckpt = load_checkpoint(checkpoint, device=str(torch_device))
     dataset = UnifiedDataset(data)
     check_same_classes(checkpoint, ckpt, dataset.manifest.class_names)
-    scans = len(dataset.scan_ids(split))
-    with Progress(TextColumn("evaluating"), BarColumn(), MofNCompleteColumn(),
-                  console=console, transient=True) as progress:
-        bar = progress.add_task("eval", total=scans)
+    progress, advance = counting_progress("evaluating", len(dataset.scan_ids(split)))
+    with progress:
         result = evaluate_split(model_from_checkpoint(ckpt, torch_device), dataset, split,
                                 ckpt["config"]["voxel_size"], torch_device, write_labels,
-                                on_scan=lambda: progress.advance(bar))
+                                on_scan=advance)
     console.print(iou_table(result, f"{data} {split} ({result.scans} scans)"))
     missing = [n for n, v in zip(result.class_names, result.ious) if v != v]
     if missing:
@@ -244,9 +242,8 @@ def predict_cmd(
     """Predict per-point classes of unlabelled scans (no labels needed)."""
     from pcal.train.predict import predict_files
 
-    with Progress(TextColumn("predicting"), BarColumn(), MofNCompleteColumn(),
-                  console=console, transient=True) as progress:
-        bar = progress.add_task("predict", total=len(inputs))
+    progress, advance = counting_progress("predicting", len(inputs))
+    with progress:
         written = predict_files(checkpoint, inputs, out, native=native, save_probs=save_probs,
-                                device=device, on_file=lambda _: progress.advance(bar))
+                                device=device, on_file=lambda _: advance())
     console.print(f"Wrote {len(written)} files to {out}")
