@@ -96,7 +96,7 @@ def train_cmd(
                                        "on CPU, nccl on CUDA); launches torchrun. E.g. "
                                        "--nproc 2.")] = 1,
 ) -> None:
-    """Train a MinkUNet / SPVCNN fully supervised (the paper's Source-only and Target-only bounds)."""  # noqa: E501
+    """Train a MinkUNet / SPVCNN: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling between epochs)."""  # noqa: E501
     from pcal.train.config import TrainConfig
     from pcal.train.loop import fit
 
