@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import data, demo, select, sim, train
+from cli import data, demo, render, select, sim, train
 
 app = typer.Typer(
     name="pcal",
@@ -18,6 +18,7 @@ app.add_typer(data.app)
 app.add_typer(sim.app)
 app.add_typer(train.app)
 app.add_typer(select.app)
+app.add_typer(render.app)
 app.add_typer(demo.app)
 
 if __name__ == "__main__":

@@ -1,0 +1,167 @@
+"""Render commands: ``pcal render-errors``, ``pcal render-scan``, ``pcal render-frequency``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from cli.common import console, reports_errors
+from pcal.datasets import kitti
+from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import BadFileError, OptionError
+
+app = typer.Typer()
+
+_VIEW = Annotated[str, typer.Option(help="bev (bird's eye) or chase (behind the sensor). E.g. "
+                                    "--view chase.")]
+_SIZE = Annotated[str, typer.Option(help="Image size WIDTHxHEIGHT. E.g. --size 1600x900.")]
+_POINT_SIZE = Annotated[float, typer.Option(help="Point size in pixels. E.g. --point-size 2.")]
+_EXTENT = Annotated[float, typer.Option(help="Metres around the sensor in view. E.g. "
+                                        "--extent 40.")]
+
+
+def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None,
+                pred: Path | None) -> np.ndarray:
+    """Unified ids per point from a checkpoint (inference) or a ``.label`` file."""
+    if (checkpoint is None) == (pred is None):
+        raise OptionError("--pred", "give --checkpoint CKPT or --pred FILE.label for each panel")
+    if pred is not None:
+        labels = kitti.semantic(kitti.read_labels(pred)).astype(np.int64)
+        if len(labels) != scan.num_points:
+            raise BadFileError(pred, f"has {len(labels)} labels but scan {scan.scan_id} has "
+                                     f"{scan.num_points} points")
+        return labels
+    from pcal.train.checkpoint import check_same_classes, load_checkpoint, model_from_checkpoint
+    from pcal.train.inference import predict_logits, resolve_device
+
+    device = resolve_device("cpu")
+    ckpt = load_checkpoint(checkpoint)
+    check_same_classes(checkpoint, ckpt, dataset.manifest.class_names)
+    logits = predict_logits(model_from_checkpoint(ckpt, device), scan.points,
+                            ckpt["config"]["voxel_size"], device)
+    return logits.argmax(1).numpy() + 1
+
+
+def _render(panels, out, view, size, point_size, extent) -> None:
+    from pcal.render.scans import parse_size, render
+
+    render(panels, out, view=view, size=parse_size(size), point_size=point_size, extent=extent)
+    console.print(f"Wrote {out}")
+
+
+@app.command("render-errors", epilog="Example: pcal render-errors --data kitti_u --scan "
+                                    "08/000000 --checkpoint runs/src/best.pt --title Source-only "
+                                    "--checkpoint runs/asfda/best.pt --title ASFDA --out err.png")
+@reports_errors
+def render_errors_cmd(
+    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
+    scan: Annotated[str, typer.Option(help="Scan id SS/NNNNNN. E.g. --scan 08/000000.")],
+    out: Annotated[Path, typer.Option(help="PNG to write. E.g. --out errors.png.")],
+    checkpoint: Annotated[list[Path] | None, typer.Option(help="A model to predict with (one "
+                                                          "panel each). E.g. --checkpoint "
+                                                          "runs/src/best.pt.")] = None,
+    pred: Annotated[list[Path] | None, typer.Option(help="Or predictions as .label (unified "
+                                                    "ids, as pcal predict writes). E.g. --pred "
+                                                    "p.label.")] = None,
+    title: Annotated[list[str] | None, typer.Option(help="Panel titles, in order. E.g. --title "
+                                                    "ASFDA.")] = None,
+    view: _VIEW = "bev", size: _SIZE = "1600x900", point_size: _POINT_SIZE = 2.0,
+    extent: _EXTENT = 40.0,
+) -> None:
+    """Draw error maps of a scan: correct points blue, wrong red, ignored grey; several predictions side by side."""  # noqa: E501
+    from pcal.render.scans import error_panel
+
+    dataset = UnifiedDataset(data)
+    loaded = dataset.load(scan)
+    sources = [(c, None) for c in checkpoint or []] + [(None, p) for p in pred or []]
+    if not sources:
+        raise OptionError("--pred", "give at least one --checkpoint or --pred")
+    titles = list(title or [])
+    panels = []
+    for i, (ckpt, label_file) in enumerate(sources):
+        name = titles[i] if i < len(titles) else Path(ckpt or label_file).stem
+        panels.append(error_panel(loaded.points[:, :3], loaded.labels,
+                                  predictions(dataset, loaded, ckpt, label_file), name))
+    _render(panels, out, view, size, point_size, extent)
+
+
+@app.command("render-scan", epilog="Example: pcal render-scan --data kitti_u --scan 00/000000 "
+                                  "--color-by selection --store runs/asfda/labels --boxes "
+                                  "--out sel.png")
+@reports_errors
+def render_scan_cmd(
+    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
+    scan: Annotated[str, typer.Option(help="Scan id SS/NNNNNN. E.g. --scan 00/000000.")],
+    out: Annotated[Path, typer.Option(help="PNG to write. E.g. --out scan.png.")],
+    color_by: Annotated[str, typer.Option(help="gt, pred or selection. E.g. --color-by gt.")
+                        ] = "gt",
+    checkpoint: Annotated[Path | None, typer.Option(help="For --color-by pred. E.g. "
+                                                    "--checkpoint runs/src/best.pt.")] = None,
+    pred: Annotated[Path | None, typer.Option(help="Or a .label of predictions. E.g. --pred "
+                                              "p.label.")] = None,
+    store: Annotated[Path | None, typer.Option(help="For --color-by selection: the label "
+                                               "store. E.g. --store runs/al/labels.")] = None,
+    boxes: Annotated[bool, typer.Option(help="Draw the selected voxels' boxes (from Open3D's "
+                                        "VoxelGrid).")] = False,
+    view: _VIEW = "bev", size: _SIZE = "1600x900", point_size: _POINT_SIZE = 2.0,
+    extent: _EXTENT = 40.0,
+) -> None:
+    """Draw a scan coloured by ground truth, by prediction, or by selection (the selected voxels' points in their class colours, the rest grey)."""  # noqa: E501
+    from pcal.render.scans import class_panel, selection_panel
+
+    dataset = UnifiedDataset(data)
+    loaded = dataset.load(scan)
+    m = dataset.manifest
+    colors = [c["color"] for c in m.classes]
+    if color_by == "gt":
+        panel = class_panel(loaded.points[:, :3], loaded.labels, m.class_names, colors,
+                            f"{scan}: ground truth")
+    elif color_by == "pred":
+        panel = class_panel(loaded.points[:, :3], predictions(dataset, loaded, checkpoint, pred),
+                            m.class_names, colors, f"{scan}: prediction")
+    elif color_by == "selection":
+        if store is None:
+            raise OptionError("--store", "--color-by selection needs --store DIR")
+        panel = selection_panel(dataset, loaded, store, boxes)
+    else:
+        raise OptionError("--color-by", f"unknown value {color_by!r} (choose gt, pred or "
+                                        "selection)")
+    _render([panel], out, view, size, point_size, extent)
+
+
+@app.command("render-frequency", epilog="Example: pcal render-frequency --data kitti_u --store "
+                                       "runs/al/labels --store runs/asfda/labels --title AL "
+                                       "--title ASFDA --log --out freq.png")
+@reports_errors
+def render_frequency_cmd(
+    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
+    store: Annotated[list[Path], typer.Option(help="Label store(s), one bar group each. E.g. "
+                                              "--store runs/al/labels.")],
+    out: Annotated[Path, typer.Option(help="PNG to write. E.g. --out freq.png.")],
+    title: Annotated[list[str] | None, typer.Option(help="Titles of the stores. E.g. --title "
+                                                    "AL.")] = None,
+    log: Annotated[bool, typer.Option(help="Log scale.")] = False,
+    size: _SIZE = "1600x700",
+) -> None:
+    """Plot per class the share of points in the selected voxels vs in the whole split."""
+    from pcal.render.frequency import frequency_groups, render_frequency
+    from pcal.render.scans import parse_size
+    from pcal.select.store import LabelStore
+
+    dataset = UnifiedDataset(data)
+    m = dataset.manifest
+    counts, names = [], list(title or [])
+    for i, path in enumerate(store):
+        label_store = LabelStore(path)
+        label_store.check(dataset)
+        counts.append(label_store.index.get("totals", {}).get("class_counts", {}))
+        if i >= len(names):
+            names.append(str(path))
+    split = label_store.split
+    groups = frequency_groups(m.point_counts.get(split, {}), counts, m.class_names)
+    render_frequency(m.class_names, groups, [f"whole {split} split", *names], out, log=log,
+                     size=parse_size(size))
+    console.print(f"Wrote {out}")

@@ -1,0 +1,147 @@
+"""Renderers: PNGs of the asked size, not blank, deterministic; error-map colours; chart data."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pcal.datasets import kitti
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import convert
+from pcal.datasets.unified import UnifiedDataset
+from pcal.render.frequency import frequency_groups, log_heights, render_frequency
+from pcal.render.scans import (
+    CORRECT_RGB,
+    WRONG_RGB,
+    class_panel,
+    error_panel,
+    parse_size,
+    render,
+    selection_panel,
+)
+from pcal.select import rounds
+from pcal.select.store import LabelStore
+from tests.test_cli import assert_one_line_error
+from tests.test_train import SAMPLE
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    """The committed kitti64 sample, converted, with one annotated round of 3 voxels."""
+    root = tmp_path_factory.mktemp("render")
+    convert(SAMPLE.parents[1], root / "u", "semantickitti", TASKS["syn2kitti"])
+    dataset = UnifiedDataset(root / "u")
+    store = LabelStore(root / "store")
+    rounds.select_round(dataset, store, "random", None, per_round=3)
+    rounds.annotate_round(dataset, store, rounds.oracle)
+    return dataset, store
+
+
+def pixels(path):
+    return np.asarray(Image.open(path).convert("RGB")).reshape(-1, 3).astype(int)
+
+
+def assert_picture(path, size):
+    image = Image.open(path)
+    assert image.size == size
+    px = pixels(path)
+    assert (px.min(axis=1) < 240).mean() > 0.01  # more than 1% of the pixels are not white
+
+
+def test_class_and_error_panels_render_real_scan(real, tmp_path):
+    convert(real / "semantickitti", tmp_path / "u", "semantickitti", TASKS["syn2kitti"])
+    dataset = UnifiedDataset(tmp_path / "u")
+    scan, m = dataset.load("00/000000"), dataset.manifest
+    panel = class_panel(scan.points[:, :3], scan.labels, m.class_names,
+                        [c["color"] for c in m.classes], "ground truth")
+    render([panel], tmp_path / "gt.png", size=(800, 600))
+    assert_picture(tmp_path / "gt.png", (800, 600))
+    render([panel], tmp_path / "chase.png", view="chase", size=(640, 360))
+    assert_picture(tmp_path / "chase.png", (640, 360))
+
+
+def test_error_map_colours_match_the_share_of_wrong_points(sample, tmp_path):
+    dataset, _ = sample
+    scan = dataset.load("00/000000")
+    truth = np.where(scan.labels == 0, 13, scan.labels)  # no ignored points: only red / blue
+    rng = np.random.default_rng(0)
+    pred = truth.copy()
+    wrong = rng.random(len(truth)) < 0.3
+    pred[wrong] = np.where(truth[wrong] == 1, 2, 1)
+    render([error_panel(scan.points[:, :3], truth, pred, "30% wrong")], tmp_path / "e.png",
+           size=(1200, 1200), point_size=1, extent=40)
+    px = pixels(tmp_path / "e.png")
+    red = np.all(px == WRONG_RGB, axis=1).sum()
+    blue = np.all(px == CORRECT_RGB, axis=1).sum()
+    assert blue > 1000
+    assert abs(red / (red + blue) - wrong.mean()) < 0.05  # stated tolerance: 5 points
+
+
+def test_same_input_gives_the_same_png(sample, tmp_path):
+    dataset, store = sample
+    scan = dataset.load("00/000000")
+    panel = selection_panel(dataset, scan, store.root, boxes=True)
+    assert len(panel.boxes) == 3
+    for name in ("a.png", "b.png"):
+        render([panel], tmp_path / name, size=(500, 400))
+    assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+    assert_picture(tmp_path / "a.png", (500, 400))
+
+
+def test_frequency_bars_equal_the_store_counts(sample, tmp_path):
+    dataset, store = sample
+    m = dataset.manifest
+    counts = store.index["totals"]["class_counts"]
+    groups = frequency_groups(m.point_counts["train"], [counts], m.class_names)
+    plots = render_frequency(m.class_names, groups, ["split", "random"], tmp_path / "f.png",
+                             size=(900, 400))
+    assert_picture(tmp_path / "f.png", (900, 400))
+    labelled = np.array([counts[n] for n in m.class_names], dtype=float)
+    assert np.allclose(plots[1].y[0], labelled / labelled.sum())
+    split = np.array([m.point_counts["train"][n] for n in m.class_names], dtype=float)
+    assert np.allclose(plots[0].y[0], split / split.sum())
+    logged = render_frequency(m.class_names, groups, ["split", "random"], tmp_path / "g.png",
+                              log=True, size=(900, 400))
+    assert np.allclose(logged[1].y[0], log_heights(labelled / labelled.sum()))
+
+
+def test_render_cli(sample, tmp_path, run_cli):
+    dataset, store = sample
+    scan = dataset.load("08/000000")
+    kitti.write_labels(tmp_path / "p.label", scan.labels.astype(np.uint32))
+    base = ("--data", dataset.root, "--out")
+    r = run_cli("render-errors", *base, tmp_path / "e.png", "--scan", "08/000000", "--pred",
+                tmp_path / "p.label", "--title", "perfect", "--pred", tmp_path / "p.label",
+                "--size", "800x400")
+    assert r.exit_code == 0, r.output
+    assert_picture(tmp_path / "e.png", (800, 400))
+    r = run_cli("render-scan", *base, tmp_path / "s.png", "--scan", "00/000000",
+                "--color-by", "selection", "--store", store.root, "--boxes")
+    assert r.exit_code == 0, r.output
+    r = run_cli("render-frequency", *base, tmp_path / "f.png", "--store", store.root, "--log")
+    assert r.exit_code == 0, r.output
+    assert_picture(tmp_path / "f.png", (1600, 700))
+
+
+def test_render_cli_errors(sample, tmp_path, run_cli):
+    dataset, _ = sample
+    base = ("render-errors", "--data", dataset.root, "--out", tmp_path / "x.png")
+    kitti.write_labels(tmp_path / "short.label", np.ones(7, np.uint32))
+    assert_one_line_error(run_cli(*base, "--scan", "05/000009", "--pred", tmp_path /
+                                  "short.label"), "has no scan 05/000009")
+    assert_one_line_error(run_cli(*base, "--scan", "00/000000", "--pred", tmp_path /
+                                  "short.label"), "short.label", "has 7 labels")
+    assert_one_line_error(run_cli("render-scan", "--data", dataset.root, "--scan", "00/000000",
+                                  "--out", tmp_path / "y.png", "--view", "side"),
+                          "--view", "unknown view 'side'")
+    assert_one_line_error(run_cli("render-scan", "--data", dataset.root, "--scan", "00/000000",
+                                  "--out", tmp_path / "y.png", "--size", "big"), "--size")
+    assert not (tmp_path / "x.png").exists() and not (tmp_path / "y.png").exists()
+    with pytest.raises(Exception, match="WIDTHxHEIGHT"):
+        parse_size("12")
+
+
+def test_store_counts_are_json(sample):
+    _, store = sample
+    assert json.loads(store.index_path.read_text())["totals"]["annotated_voxels"] == 3
