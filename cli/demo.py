@@ -1,66 +1,188 @@
-"""``pcal demo``: run what pcal can do on the sample scans, with no arguments."""
+"""``pcal demo``: the whole pipeline on simulated data, with no arguments.
+
+Simulate a synthetic source and a kitti64 target, convert both with ``syn2kitti``, pretrain a
+small model on the source, run ASFDA with VCD for 5 rounds of 1 voxel per scan, train a brief
+Target-only model, evaluate all three on the target's val split (and on the real SemanticKITTI
+scan where it is beside the repository), render an error map and a category-frequency plot,
+and print the results table.
+"""
 
 from __future__ import annotations
 
+import json
 import tempfile
+import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.table import Table
 
-from cli.common import console, reports_errors
-from cli.data import info_cmd, print_summary
-from pcal.datasets.classmaps import TASKS
-from pcal.datasets.convert import convert
-from pcal.errors import BadFileError
+from cli.common import console, counting_progress, reports_errors
+from pcal.errors import OptionError
 
 app = typer.Typer()
 
 REPO = Path(__file__).resolve().parents[1]
 #: Real SemanticKITTI and nuScenes sample scans, where the shared folder is beside the repo.
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
-#: Scans committed with pcal.
-SAMPLE_DATA = REPO / "data_samples"
-
-# (sub-folder, native format, task, side) of each dataset the demo converts when present:
-# the real samples' folders, then data_samples/'s.
-_DEMO_DATASETS = [
-    ("semantickitti", "semantickitti", "syn2kitti", "target"),
-    ("nuscenes", "nuscenes", "nus2kitti", "source"),
-    ("synthetic", "synlidar", "syn2kitti", "source"),
-    ("kitti64", "semantickitti", "syn2kitti", "target"),
-    ("nuscenes32", "nuscenes", "nus2kitti", "source"),
-    ("poss40", "semanticposs", "syn2poss", "target"),
-]
 
 
-def _nuscenes_pairs(src: Path, out: Path) -> Path | None:
-    """A pairing CSV for a nuScenes folder with one scan and one label and no tables."""
-    scans = sorted((src / "samples" / "LIDAR_TOP").glob("*.pcd.bin"))
-    labels = sorted((src / "lidarseg").glob("*/*_lidarseg.bin"))
-    if any(src.glob("*/lidarseg.json")) or len(scans) != 1 or len(labels) != 1:
+@dataclass(frozen=True)
+class Preset:
+    """How big the demo runs."""
+
+    source_scans: int
+    target_scans: int
+    width: float
+    voxel_size: float
+    pretrain_epochs: int
+    asfda_epochs: int
+    target_epochs: int
+    batch_size: int
+    lr: float = 0.05
+
+
+PRESETS = {
+    "default": Preset(source_scans=6, target_scans=6, width=0.25, voxel_size=0.2,
+                      pretrain_epochs=8, asfda_epochs=6, target_epochs=6, batch_size=1),
+    "quick": Preset(source_scans=2, target_scans=4, width=0.25, voxel_size=0.2,
+                    pretrain_epochs=2, asfda_epochs=5, target_epochs=2, batch_size=1),
+}
+
+
+def _simulate_and_convert(out: Path, preset: Preset) -> tuple[Path, Path]:
+    from pcal.datasets.classmaps import TASKS
+    from pcal.datasets.convert import convert
+    from pcal.sim.simulate import simulate
+
+    made = []
+    for sensor, fmt, scans, side in (("synthetic", "synlidar", preset.source_scans, "source"),
+                                     ("kitti64", "semantickitti", preset.target_scans,
+                                      "target")):
+        progress, advance = counting_progress(f"simulating {sensor}", scans)
+        with progress:
+            simulate(out / "native" / sensor, sensor, scans, sequences=2, on_scan=advance)
+        convert(out / "native" / sensor, out / f"{sensor}_u", fmt, TASKS["syn2kitti"],
+                side=side, overwrite=True)
+        made.append(out / f"{sensor}_u")
+    return made[0], made[1]
+
+
+def _train(cfg, title: str) -> dict:
+    """Train (or, where an earlier demo in the same folder stopped, finish) one setting."""
+    from pcal.train.loop import fit
+
+    resume = (Path(cfg.out) / "last.pt").exists()
+    progress, advance = counting_progress(f"training {title}", cfg.epochs)
+    with progress:
+        return fit(cfg, resume=resume, on_epoch=lambda m: advance())
+
+
+def _evaluate(checkpoint: Path, data: Path, split: str) -> float:
+    import torch
+
+    from pcal.datasets.unified import UnifiedDataset
+    from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from pcal.train.inference import evaluate_split
+
+    ckpt = load_checkpoint(checkpoint)
+    model = model_from_checkpoint(ckpt, torch.device("cpu"))
+    return evaluate_split(model, UnifiedDataset(data), split, ckpt["config"]["voxel_size"],
+                          torch.device("cpu")).miou
+
+
+def _real_scan(out: Path) -> Path | None:
+    """The real SemanticKITTI scan converted, where it is beside the repository."""
+    from pcal.datasets.classmaps import TASKS
+    from pcal.datasets.convert import convert
+
+    if not (REAL_DATA / "semantickitti").is_dir():
         return None
-    pairs = out / "nuscenes_pairs.csv"
-    pairs.write_text(f"scan_path,label_path\n{scans[0].relative_to(src)},"
-                     f"{labels[0].relative_to(src)}\n")
-    return pairs
+    convert(REAL_DATA / "semantickitti", out / "real_kitti_u", "semantickitti",
+            TASKS["syn2kitti"], side="target", overwrite=True)
+    return out / "real_kitti_u"
 
 
-def run_demo(out: Path, data_root: Path) -> None:
-    """Convert each sample dataset under ``data_root`` into ``out`` and print its info."""
-    found = [d for d in _DEMO_DATASETS if (data_root / d[0]).is_dir()]
-    if not found:
-        raise BadFileError(data_root, "holds none of the sample datasets "
-                                      f"({', '.join(d[0] for d in _DEMO_DATASETS)})")
-    for folder, fmt, task, side in found:
-        src, dest = data_root / folder, out / f"{folder}_{task}"
-        console.rule(f"[bold]pcal convert {src} {dest} --format {fmt} --task {task} "
-                     f"--side {side}")
-        pairs = _nuscenes_pairs(src, out) if fmt == "nuscenes" else None
-        summary = convert(src, dest, fmt, TASKS[task], side=side, pairs=pairs, overwrite=True)
-        print_summary(summary)
-        console.rule(f"[bold]pcal info {dest}")
-        info_cmd(dest)
+def run_demo(out: Path, preset: Preset) -> dict:
+    """Run the pipeline into ``out``; returns the results (also written to results.json)."""
+    import torch
+
+    from pcal.datasets.unified import UnifiedDataset
+    from pcal.render.frequency import frequency_groups, render_frequency
+    from pcal.render.scans import error_panel, render
+    from pcal.select.store import LabelStore
+    from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from pcal.train.config import TrainConfig
+    from pcal.train.inference import predict_logits
+
+    start = time.perf_counter()
+    source, target = _simulate_and_convert(out, preset)
+    common = dict(width=preset.width, voxel_size=preset.voxel_size, batch_size=preset.batch_size,
+                  lr=preset.lr)
+    runs = out / "runs"
+    configs = {
+        "Source-only": TrainConfig("source-only", str(source), str(runs / "source-only"),
+                                   val=str(target), epochs=preset.pretrain_epochs, **common),
+        "ASFDA-VCD": TrainConfig("asfda", str(target), str(runs / "asfda-vcd"),
+                                 epochs=preset.asfda_epochs, strategy="vcd", budget=5,
+                                 per_round=1, rounds_every=1,
+                                 init=str(runs / "source-only" / "last.pt"), **common),
+        "Target-only": TrainConfig("target-only", str(target), str(runs / "target-only"),
+                                   epochs=preset.target_epochs, **common),
+    }
+    for title, cfg in configs.items():
+        _train(cfg, title)
+    real = _real_scan(out)
+    results = {"preset": asdict(preset), "settings": {}}
+    for title, cfg in configs.items():
+        checkpoint = Path(cfg.out) / "last.pt"
+        row = {"val_miou": _evaluate(checkpoint, target, "val")}
+        if real is not None:
+            row["real_scan_miou"] = _evaluate(checkpoint, real, "train")
+        results["settings"][title] = row
+    store = LabelStore(runs / "asfda-vcd" / "labels")
+    totals = store.index["totals"]
+    results["labelled_share"] = totals["labelled_share"]
+    results["voxels_per_scan"] = totals["voxels_per_scan"]
+
+    dataset = UnifiedDataset(target)
+    scan_id = dataset.scan_ids("val")[0]
+    scan = dataset.load(scan_id)
+    panels = []
+    cpu = torch.device("cpu")
+    for title, cfg in configs.items():
+        model = model_from_checkpoint(load_checkpoint(Path(cfg.out) / "last.pt"), cpu)
+        pred = predict_logits(model, scan.points, preset.voxel_size, cpu).argmax(1).numpy() + 1
+        panels.append(error_panel(scan.points[:, :3], scan.labels, pred, title))
+    images = out / "images"
+    render(panels, images / "error_map.png", size=(1800, 650), extent=35)
+    m = dataset.manifest
+    groups = frequency_groups(m.point_counts["train"], [totals["class_counts"]], m.class_names)
+    render_frequency(m.class_names, groups, ["whole target train split", "ASFDA-VCD queries"],
+                     images / "frequency.png", log=True)
+    results["images"] = [str(images / "error_map.png"), str(images / "frequency.png")]
+    results["seconds"] = round(time.perf_counter() - start, 1)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    return results
+
+
+def print_results(results: dict) -> None:
+    """The results table."""
+    target_only = results["settings"]["Target-only"]["val_miou"]
+    has_real = "real_scan_miou" in results["settings"]["Source-only"]
+    table = Table("setting", "target val mIoU %", "% of Target-only",
+                  *(["real SemanticKITTI scan mIoU %"] if has_real else []),
+                  title="pcal demo: synthetic -> kitti64 (simulated), 19 classes")
+    for title, row in results["settings"].items():
+        share = 100 * row["val_miou"] / target_only if target_only > 0 else float("nan")
+        table.add_row(title, f"{100 * row['val_miou']:.1f}", f"{share:.0f}",
+                      *([f"{100 * row['real_scan_miou']:.1f}"] if has_real else []))
+    console.print(table)
+    console.print(f"ASFDA-VCD labelled {results['voxels_per_scan']:.0f} voxels per scan, "
+                  f"{100 * results['labelled_share']:.3f}% of the target's training points. "
+                  f"Images: {', '.join(results['images'])}. {results['seconds']:.0f} s in all.")
 
 
 @app.command("demo", epilog="Example: pcal demo --out demo_out")
@@ -69,14 +191,20 @@ def demo_cmd(
     out: Annotated[Path | None, typer.Option(help="Keep everything the demo makes in this "
                                              "folder, e.g. --out demo_out (default: a "
                                              "temporary folder, removed at the end).")] = None,
+    quick: Annotated[bool, typer.Option(help="A tiny run (about a minute) that exercises every "
+                                        "stage.")] = False,
 ) -> None:
-    """Run the demo: convert the real sample scans (or the committed data_samples/) and show their statistics."""  # noqa: E501
-    data_root = REAL_DATA if REAL_DATA.is_dir() else SAMPLE_DATA
-    console.print(f"Sample data: {data_root}")
+    """Run the whole pipeline on simulated data: pretrain on a synthetic source, ASFDA with VCD on a kitti64 target (5 rounds of 1 voxel per scan), evaluate, render, and print the results."""  # noqa: E501
+    preset = PRESETS["quick" if quick else "default"]
     if out is not None:
+        if out.exists() and any(out.iterdir()) and not (out / "results.json").exists():
+            raise OptionError(out, "is not empty and holds no demo run; choose another --out")
         out.mkdir(parents=True, exist_ok=True)
-        run_demo(out, data_root)
+        print_results(run_demo(out, preset))
         console.print(f"Everything the demo made is in {out}")
         return
     with tempfile.TemporaryDirectory(prefix="pcal-demo-") as tmp:
-        run_demo(Path(tmp), data_root)
+        results = run_demo(Path(tmp), preset)
+        results["images"] = [p.replace(tmp, "<temporary folder>") for p in results["images"]]
+        print_results(results)
+        console.print("Pass --out DIR to keep the images and the runs.")

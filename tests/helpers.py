@@ -9,6 +9,9 @@ import numpy as np
 from pcal.datasets import kitti, nuscenes
 from pcal.datasets.classmaps import RAW_CLASSES
 
+#: The simulated datasets committed with pcal.
+SAMPLE_DATA = Path(__file__).resolve().parents[1] / "data_samples"
+
 
 def random_points(rng: np.random.Generator, n: int, intensity_max: float = 1.0) -> np.ndarray:
     """(n, 4) float32 points: xyz in a 100 m box, intensity in [0, intensity_max]."""

@@ -99,10 +99,14 @@ def test_info_unreadable_manifest(tmp_path, run_cli):
 
 
 def test_every_command_documents_its_options(run_cli):
-    for command in ("convert", "info", "classmap", "demo"):
+    commands = ("convert", "info", "classmap", "simulate", "train", "evaluate", "predict",
+                "select", "annotate", "export-queries", "store-info", "render-errors",
+                "render-scan", "render-frequency", "demo")
+    for command in commands:
         result = run_cli(command, "--help")
         assert result.exit_code == 0
-        assert "Example: pcal " + command in " ".join(result.stdout.split())
+        text = " ".join(result.stdout.split())
+        assert "Example" in text and "pcal " + command in text, command
 
 
 def test_console_script_runs():

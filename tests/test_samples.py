@@ -1,9 +1,10 @@
-"""data_samples/: made by the simulator, reproducible, and usable by the demo."""
+"""data_samples/ (made by the simulator, reproducible) and the demo."""
 
 import hashlib
+import json
 
-from cli.demo import SAMPLE_DATA, run_demo
 from pcal.sim.simulate import simulate
+from tests.helpers import SAMPLE_DATA
 
 
 def _digest(root):
@@ -23,17 +24,13 @@ def test_samples_are_small_and_complete():
     assert total <= 15 * 2**20
 
 
-def test_demo_runs_on_the_samples(tmp_path, capsys):
-    run_demo(tmp_path, SAMPLE_DATA)
-    out = capsys.readouterr().out
-    for name in ("synthetic_syn2kitti", "kitti64_syn2kitti", "nuscenes32_nus2kitti",
-                 "poss40_syn2poss"):
-        assert (tmp_path / name / "pcal.yaml").is_file()
-    assert out.count("Converted ") == 4
-
-
-def test_demo_command(tmp_path, run_cli):
-    result = run_cli("demo", "--out", tmp_path / "demo")
+def test_demo_quick_runs_every_stage(tmp_path, run_cli):
+    """The demo's smoke test: simulate, convert, pretrain, ASFDA-VCD, evaluate, render."""
+    result = run_cli("demo", "--quick", "--out", tmp_path / "demo")
     assert result.exit_code == 0, result.output
-    assert "Everything the demo made is in" in result.stdout
-    assert any((tmp_path / "demo").glob("*/pcal.yaml"))
+    results = json.loads((tmp_path / "demo/results.json").read_text())
+    assert set(results["settings"]) == {"Source-only", "ASFDA-VCD", "Target-only"}
+    assert results["voxels_per_scan"] == 5 and 0 < results["labelled_share"] < 0.01
+    for image in ("error_map.png", "frequency.png"):
+        assert (tmp_path / "demo/images" / image).stat().st_size > 1000
+    assert "ASFDA-VCD" in result.stdout and "Everything the demo made is in" in result.stdout

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from cli.demo import SAMPLE_DATA
 from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
@@ -19,6 +18,7 @@ from pcal.train.inference import evaluate_split
 from pcal.train.loop import fit
 from pcal.train.losses import lovasz_softmax, segmentation_loss
 from pcal.train.metrics import confusion_matrix, iou_per_class, mean_iou
+from tests.helpers import SAMPLE_DATA
 
 SAMPLE = SAMPLE_DATA / "kitti64" / "sequences" / "00"
 
