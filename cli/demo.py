@@ -42,11 +42,12 @@ class Preset:
     target_epochs: int
     batch_size: int
     lr: float = 0.05
+    finetune_lr: float = 0.002  # ASFDA starts from a trained model: a gentler rate
 
 
 PRESETS = {
-    "default": Preset(source_scans=6, target_scans=6, width=0.25, voxel_size=0.2,
-                      pretrain_epochs=8, asfda_epochs=6, target_epochs=6, batch_size=1),
+    "default": Preset(source_scans=8, target_scans=8, width=0.25, voxel_size=0.2,
+                      pretrain_epochs=12, asfda_epochs=10, target_epochs=10, batch_size=1),
     "quick": Preset(source_scans=2, target_scans=4, width=0.25, voxel_size=0.2,
                     pretrain_epochs=2, asfda_epochs=5, target_epochs=2, batch_size=1),
 }
@@ -119,18 +120,19 @@ def run_demo(out: Path, preset: Preset) -> dict:
 
     start = time.perf_counter()
     source, target = _simulate_and_convert(out, preset)
-    common = dict(width=preset.width, voxel_size=preset.voxel_size, batch_size=preset.batch_size,
-                  lr=preset.lr)
+    common = dict(width=preset.width, voxel_size=preset.voxel_size, batch_size=preset.batch_size)
     runs = out / "runs"
     configs = {
         "Source-only": TrainConfig("source-only", str(source), str(runs / "source-only"),
-                                   val=str(target), epochs=preset.pretrain_epochs, **common),
+                                   val=str(target), epochs=preset.pretrain_epochs,
+                                   lr=preset.lr, **common),
         "ASFDA-VCD": TrainConfig("asfda", str(target), str(runs / "asfda-vcd"),
                                  epochs=preset.asfda_epochs, strategy="vcd", budget=5,
                                  per_round=1, rounds_every=1,
-                                 init=str(runs / "source-only" / "last.pt"), **common),
+                                 init=str(runs / "source-only" / "last.pt"),
+                                 lr=preset.finetune_lr, **common),
         "Target-only": TrainConfig("target-only", str(target), str(runs / "target-only"),
-                                   epochs=preset.target_epochs, **common),
+                                   epochs=preset.target_epochs, lr=preset.lr, **common),
     }
     for title, cfg in configs.items():
         _train(cfg, title)
@@ -197,9 +199,13 @@ def demo_cmd(
     """Run the whole pipeline on simulated data: pretrain on a synthetic source, ASFDA with VCD on a kitti64 target (5 rounds of 1 voxel per scan), evaluate, render, and print the results."""  # noqa: E501
     preset = PRESETS["quick" if quick else "default"]
     if out is not None:
-        if out.exists() and any(out.iterdir()) and not (out / "results.json").exists():
+        marker = out / "demo.json"  # a demo folder: an interrupted demo continues in it
+        if out.exists() and any(out.iterdir()) and not marker.exists():
             raise OptionError(out, "is not empty and holds no demo run; choose another --out")
+        if marker.exists() and json.loads(marker.read_text()) != asdict(preset):
+            raise OptionError(out, "holds a demo run with another preset; choose another --out")
         out.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps(asdict(preset), indent=2))
         print_results(run_demo(out, preset))
         console.print(f"Everything the demo made is in {out}")
         return
