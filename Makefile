@@ -31,10 +31,11 @@ demo: install
 	$(BIN)/pcal demo
 
 bench: install
-	$(BIN)/python benchmarks/convert.py
-	$(BIN)/python benchmarks/simulate.py
-	$(BIN)/python benchmarks/sparse_conv.py
-	$(BIN)/python benchmarks/select.py --pool 20
+	$(BIN)/python -m benchmarks.convert
+	$(BIN)/python -m benchmarks.simulate
+	$(BIN)/python -m benchmarks.sparse_conv
+	$(BIN)/python -m benchmarks.select --pool 20
+	$(BIN)/python -m benchmarks.active_round --scans 8 --rounds 3
 
 lint: install
 	$(BIN)/ruff check .

@@ -3,7 +3,7 @@
 Baseline, measured in the same run on the same files: copying the scans and labels with
 ``shutil.copyfile`` (the I/O ceiling of any conversion). Prints the median of several runs.
 
-    python benchmarks/convert.py [--scans 200] [--points 120000] [--runs 5] [--workers 1]
+    python -m benchmarks.convert [--scans 200] [--points 120000] [--runs 5] [--workers 1]
 """
 
 from __future__ import annotations

@@ -5,38 +5,33 @@ logits, seeded). Baseline in the same run: a plain numpy version (int64 keys, ``
 ``bincount`` / ``maximum.at``, row-wise numpy scores). Also a pool of scans through
 ``select_round`` (loading, voxelizing, scoring, recording) in scans/s.
 
-    python benchmarks/select.py [--runs 20] [--pool 100]
+    python -m benchmarks.select [--runs 20] [--pool 100]
 """
 
 from __future__ import annotations
 
 import os
-import sys
 
-# This file shares its name with the standard library's `select`, which torch imports: keep
-# this folder off the import path.
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(
-    os.path.abspath(__file__))]
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import statistics  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from pcal.datasets import kitti  # noqa: E402
-from pcal.datasets.classmaps import TASKS  # noqa: E402
-from pcal.datasets.convert import convert  # noqa: E402
-from pcal.datasets.unified import UnifiedDataset  # noqa: E402
-from pcal.select.rounds import select_round  # noqa: E402
-from pcal.select.store import LabelStore  # noqa: E402
-from pcal.select.strategies import STRATEGIES, select_top_k  # noqa: E402
-from pcal.voxel import voxelize  # noqa: E402
+from pcal.datasets import kitti
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import convert
+from pcal.datasets.unified import UnifiedDataset
+from pcal.select.rounds import select_round
+from pcal.select.store import LabelStore
+from pcal.select.strategies import STRATEGIES, select_top_k
+from pcal.voxel import voxelize
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "semantickitti"
 

@@ -3,7 +3,7 @@
 Runs on one core (Open3D ray casting with one thread, BLAS with one thread). Baseline, measured
 in the same run on the same scenes: Open3D's ray casting alone (scene BVH build + cast_rays).
 
-    python benchmarks/simulate.py [--sensor kitti64] [--scans 10]
+    python -m benchmarks.simulate [--sensor kitti64] [--scans 10]
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ of several runs. Baseline in the same run: a plain prototype (one ``searchsorted
 offset, autograd through gather / matmul / ``index_add``). With ``--models``, also MinkUNet
 forward + backward per scan at widths 1.0 and 0.5.
 
-    python benchmarks/sparse_conv.py [--threads 2] [--runs 10] [--models]
+    python -m benchmarks.sparse_conv [--threads 2] [--runs 10] [--models]
 """
 
 from __future__ import annotations

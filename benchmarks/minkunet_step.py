@@ -1,0 +1,78 @@
+"""One MinkUNet / SPVCNN training step (forward + backward + SGD) on a real scan, per width.
+
+The real SemanticKITTI scan quantized at ``--voxel-size``; median of several steps after a
+warm-up, ``--threads`` threads. Baseline in the same run: the forward pass alone (eval mode).
+
+    python -m benchmarks.minkunet_step [--widths 0.25 0.5 1.0] [--voxel-size 0.05] [--runs 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pcal.datasets import kitti
+from pcal.nn.models import MODELS
+from pcal.train.data import collate, voxelize_scan
+from pcal.train.losses import segmentation_loss
+
+SCAN = (Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "semantickitti"
+        / "sequences" / "00")
+
+
+def median_time(fn, runs: int) -> float:
+    fn()
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", choices=sorted(MODELS), default="minkunet")
+    parser.add_argument("--widths", type=float, nargs="+", default=[0.25, 0.5, 1.0])
+    parser.add_argument("--voxel-size", type=float, default=0.05)
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    points = np.array(kitti.read_points(SCAN / "velodyne" / "000000.bin"))
+    labels = (np.array(kitti.read_labels(SCAN / "labels" / "000000.label")) & 0xFFFF) % 20
+    batch = collate([voxelize_scan("00/000000", points, labels, args.voxel_size)])
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; {args.threads} threads; "
+          f"{args.model}, {len(batch.inputs.coords):,} voxels at {args.voxel_size} m; median of "
+          f"{args.runs}")
+    for width in args.widths:
+        torch.manual_seed(0)
+        model = MODELS[args.model](4, 19, width)
+        optimizer = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
+
+        def step(model=model, optimizer=optimizer):
+            model.train()
+            loss = segmentation_loss(model(batch.inputs), batch.labels)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+
+        def forward(model=model):
+            model.eval()
+            with torch.no_grad():
+                model(batch.inputs)
+
+        s, f = median_time(step, args.runs), median_time(forward, args.runs)
+        print(f"width {width}: training step {s:.2f} s, forward alone {f:.2f} s, "
+              f"step / forward {s / f:.2f}")
+
+
+if __name__ == "__main__":
+    main()
