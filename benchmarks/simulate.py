@@ -23,7 +23,7 @@ from pathlib import Path
 from pcal.sim.domains import DOMAINS
 from pcal.sim.lidar import cast
 from pcal.sim.scene import build_scene, make_street
-from pcal.sim.simulate import Job, _rng, _run_job
+from pcal.sim.simulate import Job, rng_for, run_job
 
 
 def main() -> None:
@@ -42,10 +42,10 @@ def main() -> None:
             for index in range(args.scans + 1):
                 job = Job("00", index)
                 start = time.perf_counter()
-                counts = _run_job((Path(tmp), sensor, 0, None, job))
+                counts, _ = run_job((Path(tmp), sensor, 0, None, job))
                 elapsed = time.perf_counter() - start
-                street = make_street(_rng(0, sensor, "00"), domain.stats)
-                rng = _rng(0, sensor, "00", index)
+                street = make_street(rng_for(0, sensor, "00"), domain.stats)
+                rng = rng_for(0, sensor, "00", index)
                 parts = build_scene(street, rng, domain.stats, domain.sensor.range_max)
                 start = time.perf_counter()
                 cast(parts, domain.sensor, (0.0, street.sensor_y, domain.sensor.height), rng)

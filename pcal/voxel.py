@@ -85,10 +85,6 @@ class VoxelMap:
         means = sums / self.counts[:, None]
         return means.reshape((self.num_voxels, *values.shape[1:]))
 
-    def points_of(self, voxels: np.ndarray) -> np.ndarray:
-        """Indices of the points in ``voxels`` (voxel indices), ascending."""
-        return np.flatnonzero(np.isin(self.inverse, voxels))
-
 
 def _sorted_unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sorted unique keys and the inverse map, with one plain sort: each key is packed with its

@@ -67,7 +67,8 @@ class SimulationSummary:
                 "points": self.points, "class_counts": self.class_counts()}
 
 
-def _rng(*keys: int | str) -> np.random.Generator:
+def rng_for(*keys: int | str) -> np.random.Generator:
+    """The generator of (seed, sensor, sequence[, scan]): strings enter by their CRC32."""
     return np.random.default_rng([k if isinstance(k, int) else zlib.crc32(k.encode())
                                   for k in keys])
 
@@ -76,8 +77,8 @@ def simulate_scan(domain: Domain, seed: int, sequence: str, index: int,
                   range_max: float | None = None) -> tuple[SimScan, list[Part]]:
     """Build one scan's scene and ray cast it; returns the scan and the scene's parts."""
     sensor = domain.sensor if range_max is None else replace(domain.sensor, range_max=range_max)
-    street = make_street(_rng(seed, domain.name, sequence), domain.stats)
-    rng = _rng(seed, domain.name, sequence, index)
+    street = make_street(rng_for(seed, domain.name, sequence), domain.stats)
+    rng = rng_for(seed, domain.name, sequence, index)
     parts = build_scene(street, rng, domain.stats, extent=sensor.range_max)
     return cast(parts, sensor, (0.0, street.sensor_y, sensor.height), rng), parts
 
@@ -121,18 +122,21 @@ def _write(out: Path, domain: Domain, seed: int, job: Job, scan: SimScan,
     kitti.write_scan(out, job.sequence, job.index, np.column_stack([xyz, intensity]), labels)
 
 
-def _run_job(args: tuple[Path, str, int, float | None, Job]) -> np.ndarray:
-    """Make (or, where its label file exists, count) one scan; returns its raw-id histogram."""
+def run_job(args: tuple[Path, str, int, float | None, Job]) -> tuple[np.ndarray, bool]:
+    """Make (or, where its label file exists, count) one scan.
+
+    Returns its raw-id histogram and whether an earlier run had made it.
+    """
     out, sensor, seed, range_max, job = args
     domain = get_domain(sensor)
     label_file = _label_file(out, domain, seed, job)
     if label_file.is_file():  # written by an earlier, interrupted run
         raw = np.fromfile(label_file, np.uint8 if domain.dataset == "nuscenes" else np.uint32)
-        return -np.bincount(raw & 0xFFFF, minlength=_RAW_BINS) - 1  # < 0 marks "resumed"
+        return np.bincount(raw & 0xFFFF, minlength=_RAW_BINS), True
     scan, parts = simulate_scan(domain, seed, job.sequence, job.index, range_max)
     raw = native_labels(domain.dataset, scan, parts)
     _write(out, domain, seed, job, scan, raw)
-    return np.bincount(raw[raw != NO_POINT], minlength=_RAW_BINS)
+    return np.bincount(raw[raw != NO_POINT], minlength=_RAW_BINS), False
 
 
 def plan_jobs(domain: Domain, scans: int, sequences: int) -> list[Job]:
@@ -177,10 +181,8 @@ def simulate(out: str | Path, sensor: str, scans: int, sequences: int = 1, seed:
     summary = SimulationSummary(out=out, sensor=sensor, dataset=domain.dataset)
     tasks = [(out, sensor, seed, range_max, job) for job in jobs]
     with ProcessPoolExecutor(workers) if workers > 1 else _InProcess() as pool:
-        for job, counts in zip(jobs, pool.map(_run_job, tasks)):
-            if counts[0] < 0:
-                summary.resumed += 1
-                counts = -(counts + 1)
+        for job, (counts, resumed) in zip(jobs, pool.map(run_job, tasks)):
+            summary.resumed += resumed
             summary.raw_counts += counts
             summary.scans[job.sequence] = summary.scans.get(job.sequence, 0) + 1
             if on_scan is not None:
