@@ -1,0 +1,212 @@
+"""Label efficiency on pcal's simulator: the paper's Table 1, and mIoU against the budget.
+
+For each task (synthetic -> kitti64, 19 classes; kitti64 -> nuscenes32, 7 classes):
+Source-only, Target-only, and Random / Entropy / Margin / VCD in AL / ASFDA / ADA at 5 voxels
+per scan, each as target val mIoU and % of Target-only, over ``--seeds`` seeds; plus mIoU
+after 1..5 voxels per scan (the val mIoU at the end of each round's epochs) as a PNG. Results,
+with the command, seeds and scan counts, go to ``benchmarks/results/label_efficiency_SCALE.*``.
+
+    python -m benchmarks.label_efficiency --scale mini      # this 2-core machine, <= 90 min
+    python -m benchmarks.label_efficiency --scale full      # meant for a GPU (--device cuda)
+    python -m benchmarks.label_efficiency --scale tiny      # a few minutes: does it all run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import convert
+from pcal.sim.simulate import simulate
+from pcal.train.config import TrainConfig
+from pcal.train.loop import fit
+
+RESULTS = Path(__file__).resolve().parent / "results"
+# task -> (source sensor, its format, target sensor, its format, class map)
+TASK_DATA = {
+    "synthetic->kitti64": ("synthetic", "synlidar", "kitti64", "semantickitti", "syn2kitti"),
+    "kitti64->nuscenes32": ("kitti64", "semantickitti", "nuscenes32", "nuscenes", "kitti2nus"),
+}
+STRATEGIES = ("random", "entropy", "margin", "vcd")
+SETTINGS = ("al", "asfda", "ada")
+BUDGET = 5
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Scan counts, model and schedule of one preset."""
+
+    source_scans: int
+    target_scans: int
+    width: float
+    voxel_size: float
+    source_epochs: int
+    target_epochs: int
+    rounds_every: int
+    batch_size: int
+    lr: float = 0.05
+    finetune_lr: float = 0.002
+
+
+SCALES = {
+    "tiny": Scale(2, 4, 0.25, 0.3, 2, 5, 1, 1),
+    "mini": Scale(6, 8, 0.25, 0.2, 8, 10, 2, 2),
+    "full": Scale(200, 200, 1.0, 0.05, 50, 50, 3, 16, lr=0.01, finetune_lr=0.01),
+}
+
+
+def make_data(work: Path, task: str, scale: Scale, seed: int) -> tuple[Path, Path]:
+    """Simulate and convert a task's source and target (2 sequences each: train and val)."""
+    source, source_fmt, target, target_fmt, classes = TASK_DATA[task]
+    made = []
+    for sensor, fmt, scans, side in ((source, source_fmt, scale.source_scans, "source"),
+                                     (target, target_fmt, scale.target_scans, "target")):
+        native, unified = work / f"{side}_{sensor}", work / f"{side}_{sensor}_u"
+        simulate(native, sensor, scans, sequences=2, seed=seed)
+        convert(native, unified, fmt, TASKS[classes], side=side, overwrite=True)
+        made.append(unified)
+    return made[0], made[1]
+
+
+def run(cfg: TrainConfig) -> list[dict]:
+    """Train (or finish) one run; returns its metrics lines."""
+    out = Path(cfg.out)
+    fit(cfg, resume=(out / "last.pt").exists())
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def budget_curve(lines: list[dict], rounds_every: int) -> list[float]:
+    """val mIoU after b = 1..BUDGET voxels per scan (the end of each round's epochs)."""
+    return [lines[min(b * rounds_every, len(lines)) - 1]["val_miou"] for b in range(1, BUDGET + 1)]
+
+
+def run_task(work: Path, task: str, scale: Scale, seed: int, device: str) -> dict:
+    source, target = make_data(work / "data", task, scale, seed)
+    common = dict(width=scale.width, voxel_size=scale.voxel_size, batch_size=scale.batch_size,
+                  device=device, seed=seed)
+    epochs = (BUDGET - 1) * scale.rounds_every + scale.rounds_every
+    runs = work / "runs"
+    source_only = run(TrainConfig("source-only", str(source), str(runs / "source-only"),
+                                  val=str(target), epochs=scale.source_epochs, lr=scale.lr,
+                                  **common))
+    target_only = run(TrainConfig("target-only", str(target), str(runs / "target-only"),
+                                  epochs=scale.target_epochs, lr=scale.lr, **common))
+    cells = {"Source-only": source_only[-1]["val_miou"],
+             "Target-only": target_only[-1]["val_miou"]}
+    curves = {}
+    init = str(runs / "source-only" / "last.pt")
+    for setting in SETTINGS:
+        for strategy in STRATEGIES:
+            extra = {} if setting == "al" else {"init": init}
+            if setting == "ada":
+                extra["source"] = str(source)
+            lines = run(TrainConfig(setting, str(target), str(runs / f"{setting}-{strategy}"),
+                                    epochs=epochs, strategy=strategy, budget=BUDGET,
+                                    per_round=1, rounds_every=scale.rounds_every,
+                                    lr=scale.lr if setting == "al" else scale.finetune_lr,
+                                    **common, **extra))
+            name = f"{setting.upper()}-{strategy}"
+            cells[name] = lines[-1]["val_miou"]
+            curves[name] = budget_curve(lines, scale.rounds_every)
+    return {"cells": cells, "curves": curves}
+
+
+def summarize(per_seed: list[dict]) -> dict:
+    """Mean and spread (min, max) over seeds of every cell, and % of Target-only."""
+    names = list(per_seed[0]["cells"])
+    table = {}
+    for name in names:
+        values = np.array([s["cells"][name] for s in per_seed])
+        target = np.array([s["cells"]["Target-only"] for s in per_seed])
+        share = np.where(target > 0, values / np.maximum(target, 1e-12), np.nan)
+        table[name] = {"miou": float(values.mean()), "min": float(values.min()),
+                       "max": float(values.max()), "of_target_only": float(np.nanmean(share))}
+    curves = {name: np.mean([s["curves"][name] for s in per_seed], axis=0).tolist()
+              for name in per_seed[0]["curves"]}
+    return {"table": table, "curves": curves}
+
+
+def markdown(results: dict) -> str:
+    lines = [f"# Label efficiency ({results['scale']}), {results['date']}", "",
+             f"Command: `{results['command']}`; seeds {results['seeds']}; "
+             f"{results['machine']}; {results['seconds']:.0f} s.", ""]
+    for task, summary in results["tasks"].items():
+        lines += [f"## {task} (scans: {results['scans'][task]})", "",
+                  "| | mIoU % (min-max over seeds) | % of Target-only |", "|---|---|---|"]
+        for name, cell in summary["table"].items():
+            lines.append(f"| {name} | {100 * cell['miou']:.1f} ({100 * cell['min']:.1f}-"
+                         f"{100 * cell['max']:.1f}) | {100 * cell['of_target_only']:.0f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_curves(results: dict, path: Path) -> None:
+    """mIoU vs voxels per scan, one chart per task, one line per setting-strategy."""
+    from pcal.render.scans import quiet_pyvista
+
+    pv = quiet_pyvista()
+    plotter = pv.Plotter(off_screen=True, window_size=[700 * len(results["tasks"]), 500],
+                         shape=(1, len(results["tasks"])))
+    colors = {"random": "gray", "entropy": "tab:blue", "margin": "tab:orange", "vcd": "tab:red"}
+    styles = {"al": ":", "asfda": "-", "ada": "--"}
+    for i, (task, summary) in enumerate(results["tasks"].items()):
+        plotter.subplot(0, i)
+        chart = pv.Chart2D()
+        for name, curve in summary["curves"].items():
+            setting, strategy = name.split("-")
+            chart.line(np.arange(1, BUDGET + 1), 100 * np.asarray(curve),
+                       color=colors[strategy], style=styles[setting.lower()], label=name)
+        chart.title = task
+        chart.x_axis.label = "voxels per scan"
+        chart.y_axis.label = "target val mIoU %"
+        plotter.add_chart(chart)
+    plotter.screenshot(str(path))
+    plotter.close()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scale", choices=sorted(SCALES), default="mini")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--tasks", nargs="+", choices=sorted(TASK_DATA), default=list(TASK_DATA))
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--work", type=Path, help="keep (and resume) the runs here")
+    args = parser.parse_args()
+    scale = SCALES[args.scale]
+    work = args.work or RESULTS / "tmp" / args.scale
+    start = time.perf_counter()
+    tasks = {}
+    for task in args.tasks:
+        per_seed = [run_task(work / task.replace(">", "") / f"seed{seed}", task, scale, seed,
+                             args.device) for seed in args.seeds]
+        tasks[task] = summarize(per_seed)
+        print(f"{task}: " + ", ".join(f"{k} {100 * v['miou']:.1f}"
+                                      for k, v in tasks[task]["table"].items()), flush=True)
+    results = {
+        "scale": args.scale, "seeds": args.seeds, "device": args.device,
+        "command": "python -m benchmarks.label_efficiency " + " ".join(sys.argv[1:]),
+        "machine": f"{platform.machine()}", "date": time.strftime("%Y-%m-%d"),
+        "scans": {t: f"{scale.source_scans} source, {scale.target_scans} target" for t in tasks},
+        "preset": scale.__dict__, "tasks": tasks, "seconds": time.perf_counter() - start,
+    }
+    RESULTS.mkdir(exist_ok=True)
+    stem = RESULTS / f"label_efficiency_{args.scale}"
+    stem.with_suffix(".json").write_text(json.dumps(results, indent=2))
+    stem.with_suffix(".md").write_text(markdown(results))
+    plot_curves(results, stem.with_suffix(".png"))
+    if args.work is None:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"Wrote {stem}.json, .md and .png ({results['seconds']:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
