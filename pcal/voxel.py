@@ -86,52 +86,65 @@ class VoxelMap:
         return means.reshape((self.num_voxels, *values.shape[1:]))
 
 
-def _sorted_unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted unique keys and the inverse map, with one plain sort: each key is packed with its
-    position into one int64 (a plain sort is much faster than numpy's argsort)."""
-    lowest = keys.min()
+def _sorted_unique(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For non-negative keys: one index of each distinct key, in key order, and the inverse
+    map. One plain sort: each key is packed with its position into one int64 (a plain sort is
+    much faster than an argsort)."""
     bits = max(int(len(keys) - 1).bit_length(), 1)
-    if int(keys.max() - lowest).bit_length() + bits > 62:  # too wide to pack: argsort
-        unique, inverse = np.unique(keys, return_inverse=True)
-        return unique, inverse.reshape(-1)
-    combined = ((keys - lowest) << bits) | np.arange(len(keys))
+    if int(keys.max()).bit_length() + bits > 62:  # too wide to pack: argsort
+        _, index, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        return index, inverse.reshape(-1)
+    combined = keys << bits
+    combined |= np.arange(len(keys))
     combined.sort()
-    sorted_keys = combined >> bits
+    position = combined & ((1 << bits) - 1)
+    combined >>= bits  # now the sorted keys
     is_new = np.empty(len(keys), dtype=bool)
     is_new[0] = True
-    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=is_new[1:])
+    np.not_equal(combined[1:], combined[:-1], out=is_new[1:])
     inverse = np.empty(len(keys), dtype=np.int64)
-    inverse[combined & ((1 << bits) - 1)] = np.cumsum(is_new) - 1
-    return sorted_keys[is_new] + lowest, inverse
+    inverse[position] = np.cumsum(is_new) - 1
+    return position[is_new], inverse
 
 
-def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(keys, return_inverse=True)``, faster for scans in sensor order: runs of equal
-    keys (neighbouring points share a voxel) are collapsed before the sort."""
-    if len(keys) == 0:
-        return keys, np.zeros(0, dtype=np.int64)
+def _unique_runs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_sorted_unique` for points in sensor order: runs of equal keys (neighbouring
+    points share a voxel) are collapsed before the sort and expanded after it."""
     is_start = np.empty(len(keys), dtype=bool)
     is_start[0] = True
     np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
-    run_unique, run_inverse = _sorted_unique_inverse(keys[is_start])
-    return run_unique, run_inverse[np.cumsum(is_start) - 1]
+    starts = np.flatnonzero(is_start)
+    run_index, run_inverse = _sorted_unique(keys[starts])
+    return starts[run_index], np.repeat(run_inverse, np.diff(starts, append=len(keys)))
 
 
-def voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
-    """``pack(voxel_coords(xyz, size))``, computed column by column without the (N, 3) copy."""
-    keys = np.zeros(len(xyz), dtype=np.int64)
+def _voxel_columns(xyz: np.ndarray, size: float) -> list[np.ndarray]:
+    """``floor(xyz / size)`` per axis as int32 columns, checked to fit the packed keys."""
+    columns = []
     for axis in range(3):
-        column = np.asarray(xyz[:, axis], dtype=np.float64) / size
+        column = np.divide(xyz[:, axis], size, dtype=np.float64)
         np.floor(column, out=column)
-        if len(column) and (column.min() < -_OFFSET or column.max() > _MASK - _OFFSET):
+        if column.min() < -_OFFSET or column.max() > _MASK - _OFFSET:
             raise ValueError(f"voxel coordinates outside +-{_OFFSET} cannot be packed")
-        keys <<= COORD_BITS
-        keys |= column.astype(np.int64) + _OFFSET
-    return keys
+        columns.append(column.astype(np.int32))  # float64 -> int32 is vectorized, -> int64 not
+    return columns
+
+
+def _cell_index(columns: list[np.ndarray]) -> np.ndarray:
+    """Row-major index of each point's voxel in the points' bounding box: ordered like the
+    packed keys, and small."""
+    cell = np.zeros(len(columns[0]), dtype=np.int64)
+    for column in columns:
+        lowest = column.min()
+        cell *= int(column.max()) - int(lowest) + 1
+        cell += column - lowest
+    return cell
 
 
 def voxelize(xyz: np.ndarray, size: float) -> VoxelMap:
     """Map each point to its voxel: floor(xyz / size), one voxel per occupied cell.
+
+    Voxels are numbered in key order, i.e. lexicographically by (x, y, z) coordinate.
 
     Examples
     --------
@@ -139,10 +152,14 @@ def voxelize(xyz: np.ndarray, size: float) -> VoxelMap:
     >>> vm.coords.tolist(), vm.inverse.tolist(), vm.counts.tolist()
     ([[-1, 0, 0], [0, 0, 0]], [1, 1, 0], [1, 2])
     """
-    keys = voxel_keys(xyz, size)
-    unique_keys, inverse = _unique_inverse(keys)
-    counts = np.bincount(inverse, minlength=len(unique_keys))
-    return VoxelMap(size, unpack(unique_keys)[1], inverse, counts)
+    xyz = np.asarray(xyz)
+    if len(xyz) == 0:
+        return VoxelMap(size, np.zeros((0, 3), np.int64), np.zeros(0, np.int64),
+                        np.zeros(0, np.int64))
+    columns = _voxel_columns(xyz, size)
+    first, inverse = _unique_runs(_cell_index(columns))
+    coords = np.stack([column[first] for column in columns], axis=1).astype(np.int64)
+    return VoxelMap(size, coords, inverse, np.bincount(inverse, minlength=len(coords)))
 
 
 def open3d_voxel_grid(xyz: np.ndarray, size: float):

@@ -102,3 +102,17 @@ def test_real_scan_partition_equals_open3d(real):
     grid = open3d_voxel_grid(xyz, 0.25)
     assert len(grid.get_voxels()) == vm.num_voxels == 25_143
     assert same_partition(vm.coords[vm.inverse], open3d_partition(xyz, 0.25))
+
+
+@pytest.mark.parametrize("spread", [10.0, 30_000.0])  # the second overflows the packed sort
+def test_equals_numpy_unique_at_any_extent(spread):
+    xyz = np.random.default_rng(0).uniform(-spread, spread, (3000, 3)).astype(np.float32)
+    vm = voxelize(xyz, 0.25)
+    keys, inverse = np.unique(pack(np.floor(xyz.astype(np.float64) / 0.25)), return_inverse=True)
+    assert np.array_equal(vm.keys, keys) and np.array_equal(vm.inverse, inverse)
+    assert np.array_equal(vm.counts, np.bincount(inverse))
+
+
+def test_points_beyond_the_packed_range_are_refused():
+    with pytest.raises(ValueError, match="cannot be packed"):
+        voxelize(np.array([[1e6, 0.0, 0.0]]), 0.25)

@@ -31,9 +31,15 @@ def point_entropy(probs: np.ndarray) -> np.ndarray:
     [0.0, 0.6931]
     """
     p = torch.from_numpy(np.ascontiguousarray(probs, dtype=np.float32))
-    logs = torch.log(p.clamp(min=np.finfo(np.float32).tiny))
-    logs.mul_(p)
-    return 0.0 - torch.mv(logs, torch.ones(p.shape[1])).numpy()  # 0 - x: no -0.0
+    ones = torch.ones(p.shape[1])
+    p_log_p = torch.log(p).mul_(p)
+    entropy = torch.mv(p_log_p, ones)
+    zeros = torch.isnan(entropy)  # rows with a p = 0: 0 * log 0 = NaN; recompute those only
+    if zeros.any():
+        rows = p[zeros]
+        entropy[zeros] = torch.mv(torch.log(rows.clamp(min=np.finfo(np.float32).tiny)) * rows,
+                                  ones)
+    return 0.0 - entropy.numpy()  # 0 - x: no -0.0
 
 
 def class_major(probs: np.ndarray, block: int = 4096) -> np.ndarray:
