@@ -26,8 +26,10 @@ import numpy as np
 
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
+from pcal.datasets.real import convert_real_semantickitti
 from pcal.sim.simulate import simulate
 from pcal.train.config import TrainConfig
+from pcal.train.inference import evaluate_checkpoint
 from pcal.train.loop import fit
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -59,7 +61,7 @@ class Scale:
 
 SCALES = {
     "tiny": Scale(2, 4, 0.25, 0.3, 2, 5, 1, 1),
-    "mini": Scale(6, 8, 0.25, 0.2, 8, 10, 2, 2),
+    "mini": Scale(6, 8, 0.25, 0.2, 16, 30, 2, 2),
     "full": Scale(200, 200, 1.0, 0.05, 50, 50, 3, 16, lr=0.01, finetune_lr=0.01),
 }
 
@@ -90,34 +92,43 @@ def budget_curve(lines: list[dict], rounds_every: int) -> list[float]:
 
 
 def run_task(work: Path, task: str, scale: Scale, seed: int, device: str) -> dict:
+    """Every cell of one task and seed: target val mIoU, budget curves and, where the target is
+    kitti64 and the real SemanticKITTI scan is beside the repository, mIoU on that real scan."""
     source, target = make_data(work / "data", task, scale, seed)
     common = dict(width=scale.width, voxel_size=scale.voxel_size, batch_size=scale.batch_size,
                   device=device, seed=seed)
-    epochs = (BUDGET - 1) * scale.rounds_every + scale.rounds_every
     runs = work / "runs"
-    source_only = run(TrainConfig("source-only", str(source), str(runs / "source-only"),
-                                  val=str(target), epochs=scale.source_epochs, lr=scale.lr,
-                                  **common))
-    target_only = run(TrainConfig("target-only", str(target), str(runs / "target-only"),
-                                  epochs=scale.target_epochs, lr=scale.lr, **common))
-    cells = {"Source-only": source_only[-1]["val_miou"],
-             "Target-only": target_only[-1]["val_miou"]}
-    curves = {}
+    configs = {
+        "Source-only": TrainConfig("source-only", str(source), str(runs / "source-only"),
+                                   val=str(target), epochs=scale.source_epochs, lr=scale.lr,
+                                   **common),
+        "Target-only": TrainConfig("target-only", str(target), str(runs / "target-only"),
+                                   epochs=scale.target_epochs, lr=scale.lr, **common),
+    }
     init = str(runs / "source-only" / "last.pt")
     for setting in SETTINGS:
         for strategy in STRATEGIES:
             extra = {} if setting == "al" else {"init": init}
             if setting == "ada":
                 extra["source"] = str(source)
-            lines = run(TrainConfig(setting, str(target), str(runs / f"{setting}-{strategy}"),
-                                    epochs=epochs, strategy=strategy, budget=BUDGET,
-                                    per_round=1, rounds_every=scale.rounds_every,
-                                    lr=scale.lr if setting == "al" else scale.finetune_lr,
-                                    **common, **extra))
-            name = f"{setting.upper()}-{strategy}"
-            cells[name] = lines[-1]["val_miou"]
-            curves[name] = budget_curve(lines, scale.rounds_every)
-    return {"cells": cells, "curves": curves}
+            configs[f"{setting.upper()}-{strategy}"] = TrainConfig(
+                setting, str(target), str(runs / f"{setting}-{strategy}"),
+                epochs=BUDGET * scale.rounds_every, strategy=strategy, budget=BUDGET,
+                per_round=1, rounds_every=scale.rounds_every,
+                lr=scale.lr if setting == "al" else scale.finetune_lr, **common, **extra)
+    result = {"cells": {}, "curves": {}}
+    for name, cfg in configs.items():
+        lines = run(cfg)
+        result["cells"][name] = lines[-1]["val_miou"]
+        if cfg.setting in SETTINGS:
+            result["curves"][name] = budget_curve(lines, scale.rounds_every)
+    real = (convert_real_semantickitti(work / "real_u", TASK_DATA[task][4])
+            if TASK_DATA[task][2] == "kitti64" else None)
+    if real is not None:
+        result["real_cells"] = {name: evaluate_checkpoint(Path(cfg.out) / "last.pt", real,
+                                                          "train", device).miou
+                                for name, cfg in configs.items()}
+    return result
 
 
 def summarize(per_seed: list[dict]) -> dict:
@@ -130,9 +141,19 @@ def summarize(per_seed: list[dict]) -> dict:
         share = np.where(target > 0, values / np.maximum(target, 1e-12), np.nan)
         table[name] = {"miou": float(values.mean()), "min": float(values.min()),
                        "max": float(values.max()), "of_target_only": float(np.nanmean(share))}
+    if "real_cells" in per_seed[0]:
+        for name in names:
+            values = np.array([s["real_cells"][name] for s in per_seed])
+            table[name]["real_scan"] = {"miou": float(values.mean()), "min": float(values.min()),
+                                        "max": float(values.max())}
     curves = {name: np.mean([s["curves"][name] for s in per_seed], axis=0).tolist()
               for name in per_seed[0]["curves"]}
     return {"table": table, "curves": curves}
+
+
+def spread(cell: dict) -> str:
+    """'mean (min-max)' in per cent."""
+    return f"{100 * cell['miou']:.1f} ({100 * cell['min']:.1f}-{100 * cell['max']:.1f})"
 
 
 def markdown(results: dict) -> str:
@@ -140,11 +161,14 @@ def markdown(results: dict) -> str:
              f"Command: `{results['command']}`; seeds {results['seeds']}; "
              f"{results['machine']}; {results['seconds']:.0f} s.", ""]
     for task, summary in results["tasks"].items():
+        real = "real_scan" in next(iter(summary["table"].values()))
         lines += [f"## {task} (scans: {results['scans'][task]})", "",
-                  "| | mIoU % (min-max over seeds) | % of Target-only |", "|---|---|---|"]
+                  "| | target val mIoU % (min-max over seeds) | % of Target-only |"
+                  + (" real SemanticKITTI scan mIoU % |" if real else ""),
+                  "|---|---|---|" + ("---|" if real else "")]
         for name, cell in summary["table"].items():
-            lines.append(f"| {name} | {100 * cell['miou']:.1f} ({100 * cell['min']:.1f}-"
-                         f"{100 * cell['max']:.1f}) | {100 * cell['of_target_only']:.0f} |")
+            lines.append(f"| {name} | {spread(cell)} | {100 * cell['of_target_only']:.0f} |"
+                         + (f" {spread(cell['real_scan'])} |" if real else ""))
         lines.append("")
     return "\n".join(lines)
 

@@ -24,9 +24,6 @@ from pcal.errors import OptionError
 
 app = typer.Typer()
 
-REPO = Path(__file__).resolve().parents[1]
-#: Real SemanticKITTI and nuScenes sample scans, where the shared folder is beside the repo.
-REAL_DATA = REPO.parent / "shared" / "data" / "real"
 
 
 @dataclass(frozen=True)
@@ -81,42 +78,18 @@ def _train(cfg, title: str) -> dict:
         return fit(cfg, resume=resume, on_epoch=lambda m: advance())
 
 
-def _evaluate(checkpoint: Path, data: Path, split: str) -> float:
-    import torch
-
-    from pcal.datasets.unified import UnifiedDataset
-    from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
-    from pcal.train.inference import evaluate_split
-
-    ckpt = load_checkpoint(checkpoint)
-    model = model_from_checkpoint(ckpt, torch.device("cpu"))
-    return evaluate_split(model, UnifiedDataset(data), split, ckpt["config"]["voxel_size"],
-                          torch.device("cpu")).miou
-
-
-def _real_scan(out: Path) -> Path | None:
-    """The real SemanticKITTI scan converted, where it is beside the repository."""
-    from pcal.datasets.classmaps import TASKS
-    from pcal.datasets.convert import convert
-
-    if not (REAL_DATA / "semantickitti").is_dir():
-        return None
-    convert(REAL_DATA / "semantickitti", out / "real_kitti_u", "semantickitti",
-            TASKS["syn2kitti"], side="target", overwrite=True)
-    return out / "real_kitti_u"
-
-
 def run_demo(out: Path, preset: Preset) -> dict:
     """Run the pipeline into ``out``; returns the results (also written to results.json)."""
     import torch
 
+    from pcal.datasets.real import convert_real_semantickitti
     from pcal.datasets.unified import UnifiedDataset
     from pcal.render.frequency import frequency_groups, render_frequency
     from pcal.render.scans import error_panel, render
     from pcal.select.store import LabelStore
     from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
     from pcal.train.config import TrainConfig
-    from pcal.train.inference import predict_logits
+    from pcal.train.inference import evaluate_checkpoint, predict_logits
 
     start = time.perf_counter()
     source, target = _simulate_and_convert(out, preset)
@@ -136,13 +109,13 @@ def run_demo(out: Path, preset: Preset) -> dict:
     }
     for title, cfg in configs.items():
         _train(cfg, title)
-    real = _real_scan(out)
+    real = convert_real_semantickitti(out / "real_kitti_u")
     results = {"preset": asdict(preset), "settings": {}}
     for title, cfg in configs.items():
         checkpoint = Path(cfg.out) / "last.pt"
-        row = {"val_miou": _evaluate(checkpoint, target, "val")}
+        row = {"val_miou": evaluate_checkpoint(checkpoint, target, "val").miou}
         if real is not None:
-            row["real_scan_miou"] = _evaluate(checkpoint, real, "train")
+            row["real_scan_miou"] = evaluate_checkpoint(checkpoint, real, "train").miou
         results["settings"][title] = row
     store = LabelStore(runs / "asfda-vcd" / "labels")
     totals = store.index["totals"]

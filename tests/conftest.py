@@ -8,9 +8,10 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
+from pcal.datasets.real import REAL_DATA
 
 REPO = Path(__file__).resolve().parents[1]
-REAL = REPO.parent / "shared" / "data" / "real"
+REAL = REAL_DATA
 SPEC = REPO.parent / "shared" / "spec" / "class-maps.md"
 
 

@@ -6,6 +6,7 @@ from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.pointfile import read_point_file
+from pcal.datasets.real import convert_real_semantickitti
 from pcal.datasets.unified import UnifiedDataset
 from tests.test_classmaps import parse_spec_tables
 
@@ -56,3 +57,10 @@ def test_unlabelled_nuscenes_sweep_reads_as_x5(real):
     points = read_point_file(sweep)
     assert points.shape == (34_688, 4)
     assert points[:, 3].max() <= 1
+
+
+def test_convert_real_semantickitti(real, tmp_path, monkeypatch):
+    out = convert_real_semantickitti(tmp_path / "u")
+    assert UnifiedDataset(out).scan_ids("train") == ["00/000000"]
+    monkeypatch.setattr("pcal.datasets.real.REAL_DATA", tmp_path / "absent")
+    assert convert_real_semantickitti(tmp_path / "v") is None and not (tmp_path / "v").exists()

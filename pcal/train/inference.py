@@ -92,3 +92,15 @@ def evaluate_split(model: torch.nn.Module, dataset: UnifiedDataset, split: str,
         if on_scan is not None:
             on_scan()
     return Evaluation(manifest.class_names, confusion, len(scan_ids))
+
+
+def evaluate_checkpoint(checkpoint: Path, data: Path, split: str,
+                        device: str = "cpu") -> Evaluation:
+    """:func:`evaluate_split` of a saved model on the unified dataset at ``data``, on the
+    model's own training grid."""
+    from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
+
+    ckpt = load_checkpoint(checkpoint)
+    torch_device = resolve_device(device)
+    return evaluate_split(model_from_checkpoint(ckpt, torch_device), UnifiedDataset(data), split,
+                          ckpt["config"]["voxel_size"], torch_device)
