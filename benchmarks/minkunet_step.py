@@ -11,30 +11,15 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
-import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from benchmarks.common import REAL_SEQUENCE, median_time
 from pcal.datasets import kitti
 from pcal.nn.models import MODELS
 from pcal.train.data import collate, voxelize_scan
 from pcal.train.losses import segmentation_loss
-
-SCAN = (Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "semantickitti"
-        / "sequences" / "00")
-
-
-def median_time(fn, runs: int) -> float:
-    fn()
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -46,8 +31,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    points = np.array(kitti.read_points(SCAN / "velodyne" / "000000.bin"))
-    labels = (np.array(kitti.read_labels(SCAN / "labels" / "000000.label")) & 0xFFFF) % 20
+    points = np.array(kitti.read_points(REAL_SEQUENCE / "velodyne" / "000000.bin"))
+    labels = (np.array(kitti.read_labels(REAL_SEQUENCE / "labels" / "000000.label")) & 0xFFFF) % 20
     batch = collate([voxelize_scan("00/000000", points, labels, args.voxel_size)])
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; {args.threads} threads; "
           f"{args.model}, {len(batch.inputs.coords):,} voxels at {args.voxel_size} m; median of "

@@ -16,7 +16,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
 import platform
-import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks.common import REAL_SEQUENCE, median_time
 from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
@@ -32,8 +32,6 @@ from pcal.select.rounds import select_round
 from pcal.select.store import LabelStore
 from pcal.select.strategies import STRATEGIES, select_top_k
 from pcal.voxel import voxelize
-
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "semantickitti"
 
 
 def plain_numpy(xyz: np.ndarray, probs: np.ndarray, strategy: str) -> int:
@@ -70,16 +68,6 @@ def pcal_select(xyz: np.ndarray, probs: np.ndarray, strategy: str) -> int:
     return int(select_top_k(scores, np.ones(voxels.num_voxels, bool), 1, rng)[0])
 
 
-def median_ms(fn, runs: int) -> float:
-    fn()
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
-
-
 def pool_rate(points: np.ndarray, labels: np.ndarray, probs: np.ndarray, scans: int,
               strategy: str) -> float:
     """Scans per second of select_round over ``scans`` copies of the scan."""
@@ -99,7 +87,7 @@ def main() -> None:
     parser.add_argument("--pool", type=int, default=100)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    root = REAL / "sequences" / "00"
+    root = REAL_SEQUENCE
     points = np.array(kitti.read_points(root / "velodyne" / "000000.bin"))
     labels = np.array(kitti.read_labels(root / "labels" / "000000.label"))
     logits = np.random.default_rng(0).normal(0, 3, (len(points), 19)).astype(np.float32)
@@ -111,12 +99,13 @@ def main() -> None:
     print(f"{'strategy':<9} {'pcal ms':>8} {'numpy ms':>9} {'speed-up':>9} "
           f"{'pool scans/s':>13}")
     for name in STRATEGIES:
-        ours = median_ms(lambda name=name: pcal_select(xyz, probs, name), args.runs)
-        base = median_ms(lambda name=name: plain_numpy(xyz, probs, name), args.runs)
+        ours = 1000 * median_time(lambda name=name: pcal_select(xyz, probs, name), args.runs)
+        base = 1000 * median_time(lambda name=name: plain_numpy(xyz, probs, name), args.runs)
         rate = pool_rate(points, labels, probs, args.pool, name)
         print(f"{name:<9} {ours:>8.2f} {base:>9.2f} {base / ours:>8.2f}x {rate:>13.1f}")
-    print(f"(reading the probabilities once: {median_ms(lambda: probs.copy(), args.runs):.2f} "
-          "ms; no CUDA figures: no GPU on this machine)")
+    read = 1000 * median_time(probs.copy, args.runs)
+    print(f"(reading the probabilities once: {read:.2f} ms; no CUDA figures: no GPU on this "
+          "machine)")
 
 
 if __name__ == "__main__":

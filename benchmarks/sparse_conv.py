@@ -13,21 +13,19 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from benchmarks.common import REAL_SEQUENCE, median_time
 from pcal.datasets import kitti
 from pcal.nn.models import MinkUNet, VoxelInput
 from pcal.nn.ops import SubmanifoldConv3d
 from pcal.nn.sparse import SparseTensor, kernel_offsets, pack
 from pcal.voxel import voxelize
 
-SCAN = (Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "semantickitti"
-        / "sequences" / "00" / "velodyne" / "000000.bin")
+SCAN = REAL_SEQUENCE / "velodyne" / "000000.bin"
 
 
 def prototype_conv(coords: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor):
@@ -42,16 +40,6 @@ def prototype_conv(coords: torch.Tensor, feats: torch.Tensor, weight: torch.Tens
         out = out.index_add(0, hit.nonzero().flatten(),
                             feats[order[pos[hit]]] @ weight[k])
     return out
-
-
-def median_time(fn, runs: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def main() -> None:
