@@ -188,9 +188,12 @@ def plot_curves(results: dict, path: Path) -> None:
         for name, curve in summary["curves"].items():
             setting, strategy = name.split("-")
             chart.line(np.arange(1, BUDGET + 1), 100 * np.asarray(curve),
-                       color=colors[strategy], style=styles[setting.lower()], label=name)
+                       color=colors[strategy], width=2.5, style=styles[setting.lower()],
+                       label=name)
         chart.title = task
         chart.x_axis.label = "voxels per scan"
+        chart.x_axis.tick_locations = list(range(1, BUDGET + 1))
+        chart.x_axis.tick_labels = [str(b) for b in range(1, BUDGET + 1)]
         chart.y_axis.label = "target val mIoU %"
         plotter.add_chart(chart)
     plotter.screenshot(str(path))
