@@ -10,7 +10,6 @@ import time
 import numpy as np
 import pytest
 
-from cli.demo import REPO
 from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
@@ -22,6 +21,7 @@ from pcal.sim.simulate import simulate
 from pcal.train.config import TrainConfig
 from pcal.train.loop import fit
 from pcal.voxel import voxelize
+from tests.conftest import REPO
 
 
 def cropped(root, sensor, fmt, task, scans=4, radius=10.0, seed=0):
