@@ -30,7 +30,7 @@ def simulate_cmd(
                                            "with two or more, one is a val sequence. E.g. "
                                            "--sequences 2.")] = 1,
     seed: Annotated[int, typer.Option(help="Random seed; the same arguments give "
-                                      "byte-identical files. E.g. --seed 0.")] = 0,
+                                      "byte-identical files on one machine. E.g. --seed 0.")] = 0,
     range_max: Annotated[float | None, typer.Option(help="Maximum range in metres (default: "
                                                     "the sensor's). E.g. --range-max 50.")
                          ] = None,

@@ -55,3 +55,31 @@ def make_nuscenes(root: Path, scenes: dict[str, int], points: int = 100, seed: i
     if tables:
         nuscenes.write_tables(root, records, version)
     return root
+
+
+def dataset_files(root: Path) -> dict[str, bytes]:
+    """Every file under ``root`` by relative path."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def dataset_differences(made: Path, reference: Path, atol: float = 1e-4) -> list[str]:
+    """What differs between two KITTI-layout datasets, allowing another CPU's rounding.
+
+    Point files (``.bin``, float32 x4) must have the same number of points and agree within
+    ``atol`` (metres, and intensity units); every other file (labels, ``simulate.json``) must
+    be byte-identical. Returns one line per difference (empty: the same dataset).
+    """
+    ours, theirs = dataset_files(made), dataset_files(reference)
+    problems = [f"{name}: only in one of them" for name in sorted(set(ours) ^ set(theirs))]
+    for name in sorted(set(ours) & set(theirs)):
+        if name.endswith(".bin"):
+            a, b = (np.frombuffer(v, np.float32).reshape(-1, 4) for v in (ours[name],
+                                                                           theirs[name]))
+            if a.shape != b.shape:
+                problems.append(f"{name}: {len(a)} points, the reference {len(b)}")
+            elif not np.allclose(a, b, rtol=0, atol=atol):
+                problems.append(f"{name}: values differ by up to {np.abs(a - b).max():.3g}")
+        elif ours[name] != theirs[name]:
+            problems.append(f"{name}: bytes differ")
+    return problems

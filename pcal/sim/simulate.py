@@ -1,9 +1,11 @@
 """``pcal simulate``: labelled scans of a domain, written in its dataset's native format.
 
 Every scan has its own random generator, seeded from (seed, sensor, sequence, scan), so the same
-arguments give byte-identical files whatever the number of workers. A run records its arguments
-in ``OUT/simulate.json`` first; run again with the same arguments, it keeps the scans already
-written (each scan's label file is written last) and makes the rest.
+arguments give byte-identical files on one machine whatever the number of workers (another
+CPU may round a float32 coordinate differently in its last bit; labels stay identical).
+A run records its arguments in ``OUT/simulate.json`` first; run again with the same
+arguments, it keeps the scans already written (each scan's label file is written last) and
+makes the rest.
 """
 
 from __future__ import annotations
