@@ -23,9 +23,11 @@ from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.nn.models import MinkUNet
-from pcal.select.rounds import annotate_round, oracle, probabilities_from_model, select_round
+from pcal.select.rounds import annotate_round, oracle, select_round
 from pcal.select.store import LabelStore
 from pcal.sim.simulate import simulate
+from pcal.train.checkpoint import Task
+from pcal.train.predictor import Predictor
 
 
 def main() -> None:
@@ -42,7 +44,8 @@ def main() -> None:
         dataset = UnifiedDataset(root / "u")
         torch.manual_seed(0)
         model = MinkUNet(4, 19, 0.25).eval()
-        probabilities = probabilities_from_model(model, 0.2, torch.device("cpu"))
+        predictor = Predictor(model, Task.of(dataset.manifest), 0.2, torch.device("cpu"))
+        probabilities = predictor.probabilities
         store = LabelStore(root / "store")
         rounds, inference = [], []
         for r in range(args.rounds + 1):

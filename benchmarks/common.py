@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
-from pcal.datasets.real import REAL_DATA
-
+#: The real sample scans: ``PCAL_REAL_DATA``, or ``../shared/data/real`` beside the repository.
+REAL_DATA = Path(os.environ.get("PCAL_REAL_DATA",
+                                Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
 #: The real SemanticKITTI scan (124,668 points): its sequence folder.
 REAL_SEQUENCE = REAL_DATA / "semantickitti" / "sequences" / "00"
 

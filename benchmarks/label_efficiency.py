@@ -19,71 +19,34 @@ import platform
 import shutil
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from pcal.datasets.classmaps import TASKS
-from pcal.datasets.convert import convert
-from pcal.datasets.real import convert_real_semantickitti
-from pcal.sim.simulate import simulate
-from pcal.train.config import TrainConfig
-from pcal.train.inference import evaluate_checkpoint
-from pcal.train.loop import fit
+from benchmarks.common import REAL_DATA
+from pcal.experiments import (
+    BUDGET,
+    SIMULATED_TASKS,
+    Scale,
+    active_cells,
+    cell_config,
+    convert_real_target,
+    final_miou,
+    make_task_data,
+    run_cell,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
-# task -> (source sensor, its format, target sensor, its format, class map)
-TASK_DATA = {
-    "synthetic->kitti64": ("synthetic", "synlidar", "kitti64", "semantickitti", "syn2kitti"),
-    "kitti64->nuscenes32": ("kitti64", "semantickitti", "nuscenes32", "nuscenes", "kitti2nus"),
-}
-STRATEGIES = ("random", "entropy", "margin", "vcd")
-SETTINGS = ("al", "asfda", "ada")
-BUDGET = 5
-
-
-@dataclass(frozen=True)
-class Scale:
-    """Scan counts, model and schedule of one preset."""
-
-    source_scans: int
-    target_scans: int
-    width: float
-    voxel_size: float
-    source_epochs: int
-    target_epochs: int
-    rounds_every: int
-    batch_size: int
-    lr: float = 0.05
-    finetune_lr: float = 0.002
-
-
 SCALES = {
-    "tiny": Scale(2, 4, 0.25, 0.3, 2, 5, 1, 1),
-    "mini": Scale(6, 8, 0.25, 0.2, 16, 30, 2, 2),
-    "full": Scale(200, 200, 1.0, 0.05, 50, 50, 3, 16, lr=0.01, finetune_lr=0.01),
+    "tiny": Scale(2, 4, 0.25, 0.3, source_epochs=2, target_epochs=5, active_epochs=BUDGET,
+                  rounds_every=1, batch_size=1),
+    "mini": Scale(6, 8, 0.25, 0.2, source_epochs=16, target_epochs=30,
+                  active_epochs=2 * BUDGET, rounds_every=2, batch_size=2),
+    "full": Scale(200, 200, 1.0, 0.05, source_epochs=50, target_epochs=50,
+                  active_epochs=3 * BUDGET, rounds_every=3, batch_size=16, lr=0.01,
+                  finetune_lr=0.01),
 }
-
-
-def make_data(work: Path, task: str, scale: Scale, seed: int) -> tuple[Path, Path]:
-    """Simulate and convert a task's source and target (2 sequences each: train and val)."""
-    source, source_fmt, target, target_fmt, classes = TASK_DATA[task]
-    made = []
-    for sensor, fmt, scans, side in ((source, source_fmt, scale.source_scans, "source"),
-                                     (target, target_fmt, scale.target_scans, "target")):
-        native, unified = work / f"{side}_{sensor}", work / f"{side}_{sensor}_u"
-        simulate(native, sensor, scans, sequences=2, seed=seed)
-        convert(native, unified, fmt, TASKS[classes], side=side, overwrite=True)
-        made.append(unified)
-    return made[0], made[1]
-
-
-def run(cfg: TrainConfig) -> list[dict]:
-    """Train (or finish) one run; returns its metrics lines."""
-    out = Path(cfg.out)
-    fit(cfg, resume=(out / "last.pt").exists())
-    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+CELLS = ("Source-only", "Target-only", *active_cells())
 
 
 def budget_curve(lines: list[dict], rounds_every: int) -> list[float]:
@@ -91,42 +54,22 @@ def budget_curve(lines: list[dict], rounds_every: int) -> list[float]:
     return [lines[min(b * rounds_every, len(lines)) - 1]["val_miou"] for b in range(1, BUDGET + 1)]
 
 
-def run_task(work: Path, task: str, scale: Scale, seed: int, device: str) -> dict:
+def run_task(work: Path, task: str, scale: Scale, seed: int, device: str,
+             real_data: Path | None) -> dict:
     """Every cell of one task and seed: target val mIoU, budget curves and, where the target is
-    kitti64 and the real SemanticKITTI scan is beside the repository, mIoU on that real scan."""
-    source, target = make_data(work / "data", task, scale, seed)
-    common = dict(width=scale.width, voxel_size=scale.voxel_size, batch_size=scale.batch_size,
-                  device=device, seed=seed)
-    runs = work / "runs"
-    configs = {
-        "Source-only": TrainConfig("source-only", str(source), str(runs / "source-only"),
-                                   val=str(target), epochs=scale.source_epochs, lr=scale.lr,
-                                   **common),
-        "Target-only": TrainConfig("target-only", str(target), str(runs / "target-only"),
-                                   epochs=scale.target_epochs, lr=scale.lr, **common),
-    }
-    init = str(runs / "source-only" / "last.pt")
-    for setting in SETTINGS:
-        for strategy in STRATEGIES:
-            extra = {} if setting == "al" else {"init": init}
-            if setting == "ada":
-                extra["source"] = str(source)
-            configs[f"{setting.upper()}-{strategy}"] = TrainConfig(
-                setting, str(target), str(runs / f"{setting}-{strategy}"),
-                epochs=BUDGET * scale.rounds_every, strategy=strategy, budget=BUDGET,
-                per_round=1, rounds_every=scale.rounds_every,
-                lr=scale.lr if setting == "al" else scale.finetune_lr, **common, **extra)
+    kitti64 and the real SemanticKITTI scan is there, mIoU on that real scan."""
+    data = make_task_data(work / "data", task, scale, seed)
+    configs = {cell: cell_config(cell, data, work / "runs", scale, seed, device)
+               for cell in CELLS}
     result = {"cells": {}, "curves": {}}
     for name, cfg in configs.items():
-        lines = run(cfg)
+        lines = run_cell(cfg, name)
         result["cells"][name] = lines[-1]["val_miou"]
-        if cfg.setting in SETTINGS:
+        if cfg.active:
             result["curves"][name] = budget_curve(lines, scale.rounds_every)
-    real = (convert_real_semantickitti(work / "real_u", TASK_DATA[task][4])
-            if TASK_DATA[task][2] == "kitti64" else None)
+    real = convert_real_target(real_data, task, work / "real_u")
     if real is not None:
-        result["real_cells"] = {name: evaluate_checkpoint(Path(cfg.out) / "last.pt", real,
-                                                          "train", device).miou
+        result["real_cells"] = {name: final_miou(cfg, real, "train")
                                 for name, cfg in configs.items()}
     return result
 
@@ -204,9 +147,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scale", choices=sorted(SCALES), default="mini")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--tasks", nargs="+", choices=sorted(TASK_DATA), default=list(TASK_DATA))
+    parser.add_argument("--tasks", nargs="+", choices=sorted(SIMULATED_TASKS),
+                        default=list(SIMULATED_TASKS))
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--work", type=Path, help="keep (and resume) the runs here")
+    parser.add_argument("--real-data", type=Path, default=REAL_DATA,
+                        help="real scans (semantickitti/) to evaluate the kitti64 models on")
     args = parser.parse_args()
     scale = SCALES[args.scale]
     work = args.work or RESULTS / "tmp" / args.scale
@@ -214,7 +160,7 @@ def main() -> None:
     tasks = {}
     for task in args.tasks:
         per_seed = [run_task(work / task.replace(">", "") / f"seed{seed}", task, scale, seed,
-                             args.device) for seed in args.seeds]
+                             args.device, args.real_data) for seed in args.seeds]
         tasks[task] = summarize(per_seed)
         print(f"{task}: " + ", ".join(f"{k} {100 * v['miou']:.1f}"
                                       for k, v in tasks[task]["table"].items()), flush=True)

@@ -3,18 +3,20 @@
 Simulate a synthetic source and a kitti64 target, convert both with ``syn2kitti``, pretrain a
 small model on the source, run ASFDA with VCD for 5 rounds of 1 voxel per scan, train a brief
 Target-only model, evaluate all three on the target's val split (and on the real SemanticKITTI
-scan where it is beside the repository), render an error map and a category-frequency plot,
+scan given with ``--real-data``), render an error map and a category-frequency plot,
 and print the results table.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.table import Table
@@ -22,115 +24,69 @@ from rich.table import Table
 from cli.common import console, counting_progress, reports_errors
 from pcal.errors import OptionError
 
+if TYPE_CHECKING:
+    from pcal.experiments import Scale
+
 app = typer.Typer()
 
 
-
-@dataclass(frozen=True)
-class Preset:
-    """How big the demo runs."""
-
-    source_scans: int
-    target_scans: int
-    width: float
-    voxel_size: float
-    pretrain_epochs: int
-    asfda_epochs: int
-    target_epochs: int
-    batch_size: int
-    lr: float = 0.05
-    finetune_lr: float = 0.002  # ASFDA starts from a trained model: a gentler rate
-
-
+#: The demo's sizes, as arguments of :class:`pcal.experiments.Scale`.
 PRESETS = {
-    "default": Preset(source_scans=8, target_scans=8, width=0.25, voxel_size=0.2,
-                      pretrain_epochs=12, asfda_epochs=10, target_epochs=10, batch_size=1),
-    "quick": Preset(source_scans=2, target_scans=4, width=0.25, voxel_size=0.2,
-                    pretrain_epochs=2, asfda_epochs=5, target_epochs=2, batch_size=1),
+    "default": dict(source_scans=8, target_scans=8, width=0.25, voxel_size=0.2,
+                    source_epochs=12, target_epochs=10, active_epochs=10, rounds_every=1,
+                    batch_size=1),
+    "quick": dict(source_scans=2, target_scans=4, width=0.25, voxel_size=0.2,
+                  source_epochs=2, target_epochs=2, active_epochs=5, rounds_every=1,
+                  batch_size=1),
 }
+TASK = "synthetic->kitti64"
+CELLS = ("Source-only", "ASFDA-VCD", "Target-only")
 
 
-def _simulate_and_convert(out: Path, preset: Preset) -> tuple[Path, Path]:
-    from pcal.datasets.classmaps import TASKS
-    from pcal.datasets.convert import convert
-    from pcal.sim.simulate import simulate
-
-    made = []
-    for sensor, fmt, scans, side in (("synthetic", "synlidar", preset.source_scans, "source"),
-                                     ("kitti64", "semantickitti", preset.target_scans,
-                                      "target")):
-        progress, advance = counting_progress(f"simulating {sensor}", scans)
-        with progress:
-            simulate(out / "native" / sensor, sensor, scans, sequences=2, on_scan=advance)
-        convert(out / "native" / sensor, out / f"{sensor}_u", fmt, TASKS["syn2kitti"],
-                side=side, overwrite=True)
-        made.append(out / f"{sensor}_u")
-    return made[0], made[1]
-
-
-def _train(cfg, title: str) -> dict:
-    """Train (or, where an earlier demo in the same folder stopped, finish) one setting."""
-    from pcal.train.loop import fit
-
-    resume = (Path(cfg.out) / "last.pt").exists()
-    progress, advance = counting_progress(f"training {title}", cfg.epochs)
+@contextlib.contextmanager
+def _bar(what: str, total: int) -> Iterator[Callable[[], None]]:
+    progress, advance = counting_progress(what, total)
     with progress:
-        return fit(cfg, resume=resume, on_epoch=lambda m: advance())
+        yield advance
 
 
-def run_demo(out: Path, preset: Preset) -> dict:
+def run_demo(out: Path, preset: Scale, real_data: Path | None = None) -> dict:
     """Run the pipeline into ``out``; returns the results (also written to results.json)."""
-    import torch
-
-    from pcal.datasets.real import convert_real_semantickitti
     from pcal.datasets.unified import UnifiedDataset
+    from pcal.experiments import (
+        cell_config,
+        convert_real_target,
+        final_miou,
+        make_task_data,
+        run_cell,
+    )
     from pcal.render.frequency import frequency_groups, render_frequency
     from pcal.render.scans import error_panel, render
     from pcal.select.store import LabelStore
-    from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
-    from pcal.train.config import TrainConfig
-    from pcal.train.inference import evaluate_checkpoint, predict_logits
+    from pcal.train.checkpoint import LAST
+    from pcal.train.predictor import Predictor
 
     start = time.perf_counter()
-    source, target = _simulate_and_convert(out, preset)
-    common = dict(width=preset.width, voxel_size=preset.voxel_size, batch_size=preset.batch_size)
-    runs = out / "runs"
-    configs = {
-        "Source-only": TrainConfig("source-only", str(source), str(runs / "source-only"),
-                                   val=str(target), epochs=preset.pretrain_epochs,
-                                   lr=preset.lr, **common),
-        "ASFDA-VCD": TrainConfig("asfda", str(target), str(runs / "asfda-vcd"),
-                                 epochs=preset.asfda_epochs, strategy="vcd", budget=5,
-                                 per_round=1, rounds_every=1,
-                                 init=str(runs / "source-only" / "last.pt"),
-                                 lr=preset.finetune_lr, **common),
-        "Target-only": TrainConfig("target-only", str(target), str(runs / "target-only"),
-                                   epochs=preset.target_epochs, lr=preset.lr, **common),
-    }
-    for title, cfg in configs.items():
-        _train(cfg, title)
-    real = convert_real_semantickitti(out / "real_kitti_u")
+    data = make_task_data(out, TASK, preset, stage=_bar)
+    configs = {cell: cell_config(cell, data, out / "runs", preset) for cell in CELLS}
+    for cell, cfg in configs.items():
+        run_cell(cfg, cell, stage=_bar)
+    real = convert_real_target(real_data, TASK, out / "real_kitti_u")
     results = {"preset": asdict(preset), "settings": {}}
-    for title, cfg in configs.items():
-        checkpoint = Path(cfg.out) / "last.pt"
-        row = {"val_miou": evaluate_checkpoint(checkpoint, target, "val").miou}
+    for cell, cfg in configs.items():
+        row = {"val_miou": final_miou(cfg, data.target, "val")}
         if real is not None:
-            row["real_scan_miou"] = evaluate_checkpoint(checkpoint, real, "train").miou
-        results["settings"][title] = row
-    store = LabelStore(runs / "asfda-vcd" / "labels")
-    totals = store.index["totals"]
+            row["real_scan_miou"] = final_miou(cfg, real, "train")
+        results["settings"][cell] = row
+    totals = LabelStore(Path(configs["ASFDA-VCD"].out) / "labels").totals
     results["labelled_share"] = totals["labelled_share"]
     results["voxels_per_scan"] = totals["voxels_per_scan"]
 
-    dataset = UnifiedDataset(target)
-    scan_id = dataset.scan_ids("val")[0]
-    scan = dataset.load(scan_id)
-    panels = []
-    cpu = torch.device("cpu")
-    for title, cfg in configs.items():
-        model = model_from_checkpoint(load_checkpoint(Path(cfg.out) / "last.pt"), cpu)
-        pred = predict_logits(model, scan.points, preset.voxel_size, cpu).argmax(1).numpy() + 1
-        panels.append(error_panel(scan.points[:, :3], scan.labels, pred, title))
+    dataset = UnifiedDataset(data.target)
+    scan = dataset.load(dataset.scan_ids("val")[0])
+    panels = [error_panel(scan.points[:, :3], scan.labels,
+                          Predictor.load(Path(cfg.out) / LAST).labels(scan), cell)
+              for cell, cfg in configs.items()]
     images = out / "images"
     render(panels, images / "error_map.png", size=(1800, 650), extent=35)
     m = dataset.manifest
@@ -168,9 +124,15 @@ def demo_cmd(
                                              "temporary folder, removed at the end).")] = None,
     quick: Annotated[bool, typer.Option(help="A tiny run (about a minute) that exercises every "
                                         "stage.")] = False,
+    real_data: Annotated[Path | None, typer.Option(
+        envvar="PCAL_REAL_DATA", help="A folder holding real scans in semantickitti/ (KITTI "
+                                      "layout): the models are also evaluated on them. E.g. "
+                                      "--real-data ../shared/data/real.")] = None,
 ) -> None:
     """Run the whole pipeline on simulated data: pretrain on a synthetic source, ASFDA with VCD on a kitti64 target (5 rounds of 1 voxel per scan), evaluate, render, and print the results."""  # noqa: E501
-    preset = PRESETS["quick" if quick else "default"]
+    from pcal.experiments import Scale
+
+    preset = Scale(**PRESETS["quick" if quick else "default"])
     if out is not None:
         marker = out / "demo.json"  # a demo folder: an interrupted demo continues in it
         if out.exists() and any(out.iterdir()) and not marker.exists():
@@ -179,11 +141,11 @@ def demo_cmd(
             raise OptionError(out, "holds a demo run with another preset; choose another --out")
         out.mkdir(parents=True, exist_ok=True)
         marker.write_text(json.dumps(asdict(preset), indent=2))
-        print_results(run_demo(out, preset))
+        print_results(run_demo(out, preset, real_data))
         console.print(f"Everything the demo made is in {out}")
         return
     with tempfile.TemporaryDirectory(prefix="pcal-demo-") as tmp:
-        results = run_demo(Path(tmp), preset)
+        results = run_demo(Path(tmp), preset, real_data)
         results["images"] = [p.replace(tmp, "<temporary folder>") for p in results["images"]]
         print_results(results)
         console.print("Pass --out DIR to keep the images and the runs.")

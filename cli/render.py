@@ -21,10 +21,12 @@ _SIZE = Annotated[str, typer.Option(help="Image size WIDTHxHEIGHT. E.g. --size 1
 _POINT_SIZE = Annotated[float, typer.Option(help="Point size in pixels. E.g. --point-size 2.")]
 _EXTENT = Annotated[float, typer.Option(help="Metres around the sensor in view. E.g. "
                                         "--extent 40.")]
+_DEVICE = Annotated[str, typer.Option(help="cpu or cuda, for --checkpoint inference. E.g. "
+                                      "--device cuda.")]
 
 
-def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None,
-                pred: Path | None) -> np.ndarray:
+def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None, pred: Path | None,
+                device: str = "cpu") -> np.ndarray:
     """Unified ids per point from a checkpoint (inference) or a ``.label`` file."""
     if (checkpoint is None) == (pred is None):
         raise OptionError("--pred", "give --checkpoint CKPT or --pred FILE.label for each panel")
@@ -34,15 +36,9 @@ def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None,
             raise BadFileError(pred, f"has {len(labels)} labels but scan {scan.scan_id} has "
                                      f"{scan.num_points} points")
         return labels
-    from pcal.train.checkpoint import check_same_classes, load_checkpoint, model_from_checkpoint
-    from pcal.train.inference import predict_logits, resolve_device
+    from pcal.train.predictor import Predictor
 
-    device = resolve_device("cpu")
-    ckpt = load_checkpoint(checkpoint)
-    check_same_classes(checkpoint, ckpt, dataset.manifest.class_names)
-    logits = predict_logits(model_from_checkpoint(ckpt, device), scan.points,
-                            ckpt["config"]["voxel_size"], device)
-    return logits.argmax(1).numpy() + 1
+    return Predictor.load(checkpoint, device, dataset.manifest.class_names).labels(scan)
 
 
 def _render(panels, out, view, size, point_size, extent) -> None:
@@ -69,7 +65,7 @@ def render_errors_cmd(
     title: Annotated[list[str] | None, typer.Option(help="Panel titles, in order. E.g. --title "
                                                     "ASFDA.")] = None,
     view: _VIEW = "bev", size: _SIZE = "1600x900", point_size: _POINT_SIZE = 2.0,
-    extent: _EXTENT = 40.0,
+    extent: _EXTENT = 40.0, device: _DEVICE = "cpu",
 ) -> None:
     """Draw error maps of a scan: correct points blue, wrong red, ignored grey; several predictions side by side."""  # noqa: E501
     from pcal.render.scans import error_panel
@@ -84,7 +80,8 @@ def render_errors_cmd(
     for i, (ckpt, label_file) in enumerate(sources):
         name = titles[i] if i < len(titles) else Path(ckpt or label_file).stem
         panels.append(error_panel(loaded.points[:, :3], loaded.labels,
-                                  predictions(dataset, loaded, ckpt, label_file), name))
+                                  predictions(dataset, loaded, ckpt, label_file, device),
+                                  name))
     _render(panels, out, view, size, point_size, extent)
 
 
@@ -107,7 +104,7 @@ def render_scan_cmd(
     boxes: Annotated[bool, typer.Option(help="Draw the selected voxels' boxes (from Open3D's "
                                         "VoxelGrid).")] = False,
     view: _VIEW = "bev", size: _SIZE = "1600x900", point_size: _POINT_SIZE = 2.0,
-    extent: _EXTENT = 40.0,
+    extent: _EXTENT = 40.0, device: _DEVICE = "cpu",
 ) -> None:
     """Draw a scan coloured by ground truth, by prediction, or by selection (the selected voxels' points in their class colours, the rest grey)."""  # noqa: E501
     from pcal.render.scans import class_panel, selection_panel
@@ -120,7 +117,8 @@ def render_scan_cmd(
         panel = class_panel(loaded.points[:, :3], loaded.labels, m.class_names, colors,
                             f"{scan}: ground truth")
     elif color_by == "pred":
-        panel = class_panel(loaded.points[:, :3], predictions(dataset, loaded, checkpoint, pred),
+        panel = class_panel(loaded.points[:, :3], predictions(dataset, loaded, checkpoint, pred,
+                                                              device),
                             m.class_names, colors, f"{scan}: prediction")
     elif color_by == "selection":
         if store is None:
@@ -157,7 +155,7 @@ def render_frequency_cmd(
     for i, path in enumerate(store):
         label_store = LabelStore(path)
         label_store.check(dataset)
-        counts.append(label_store.index.get("totals", {}).get("class_counts", {}))
+        counts.append(label_store.totals.get("class_counts", {}))
         if i >= len(names):
             names.append(str(path))
     split = label_store.split

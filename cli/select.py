@@ -60,7 +60,7 @@ def select_cmd(
                                         "cuda.")] = "cpu",
 ) -> None:
     """Score every scan's voxels and record a new round of queries (one voxel per scan by default) in the label store."""  # noqa: E501
-    from pcal.select.rounds import probabilities_from_dir, probabilities_from_model, select_round
+    from pcal.select.rounds import probabilities_from_dir, select_round
 
     if checkpoint is not None and probs is not None:
         raise OptionError("--probs", "give --checkpoint or --probs, not both")
@@ -69,21 +69,16 @@ def select_cmd(
     if probs is not None:
         source = probabilities_from_dir(probs)
     elif checkpoint is not None:
-        from pcal.train.checkpoint import check_same_classes, load_checkpoint, model_from_checkpoint
-        from pcal.train.inference import resolve_device
+        from pcal.train.predictor import Predictor
 
-        torch_device = resolve_device(device)
-        ckpt = load_checkpoint(checkpoint, device=str(torch_device))
-        check_same_classes(checkpoint, ckpt, dataset.manifest.class_names)
-        source = probabilities_from_model(model_from_checkpoint(ckpt, torch_device),
-                                          ckpt["config"]["voxel_size"], torch_device)
+        source = Predictor.load(checkpoint, device, dataset.manifest.class_names).probabilities
     progress, advance = counting_progress("selecting", len(dataset.scan_ids(split)))
     with progress:
         entry = select_round(dataset, LabelStore(store), strategy, source, per_round,
                              voxel_size, reduce, split, seed, on_scan=advance)
-    console.print(f"Round {entry['round']} ({strategy}, reduce {reduce}): "
-                  f"{entry['queried_voxels']:,} voxels queried, "
-                  f"{entry['queried_points']:,} points, in {entry['seconds']:.1f} s. "
+    console.print(f"Round {entry.round} ({strategy}, reduce {reduce}): "
+                  f"{entry.queried_voxels:,} voxels queried, "
+                  f"{entry.queried_points:,} points, in {entry.seconds:.1f} s. "
                   f"Next: pcal annotate --data {data} --store {store} --oracle")
 
 
@@ -146,17 +141,17 @@ def store_info_cmd(
     """Show a label store: rounds, budget spent, labelled share, per-class counts."""
     index = LabelStore(store).index
     if as_json:
-        print(json.dumps(index, indent=2))
+        print(json.dumps(index.to_dict(), indent=2))
         return
-    made_for = index["dataset"]
+    made_for = index.dataset
     console.print(f"Label store {store}: task {made_for['task']}, {made_for['source_path']} "
                   f"split {made_for['split']} ({made_for['scans']} scans), voxel size "
-                  f"{index['voxel_size']} m")
+                  f"{index.voxel_size} m")
     table = Table("round", "strategy", "per scan", "voxels", "points", "annotated")
-    for r in index["rounds"]:
-        table.add_row(str(r["round"]), f"{r['strategy']} ({r['reduce']})", str(r["per_round"]),
-                      f"{r['queried_voxels']:,}", f"{r['queried_points']:,}",
-                      "yes" if r["annotated"] else "open")
+    for r in index.rounds:
+        table.add_row(str(r.round), f"{r.strategy} ({r.reduce})", str(r.per_round),
+                      f"{r.queried_voxels:,}", f"{r.queried_points:,}",
+                      "yes" if r.annotated else "open")
     console.print(table)
-    if index.get("totals"):
-        print_totals(index["totals"], "Totals")
+    if index.totals:
+        print_totals(index.totals, "Totals")

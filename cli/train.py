@@ -202,18 +202,12 @@ def evaluate_cmd(
     """Evaluate a checkpoint on a split: confusion matrix, per-class IoU and mIoU over all points."""  # noqa: E501
     from pcal.datasets.unified import UnifiedDataset
     from pcal.fileio import atomic_write_text
-    from pcal.train.checkpoint import check_same_classes, load_checkpoint, model_from_checkpoint
-    from pcal.train.inference import evaluate_split, resolve_device
+    from pcal.train.evaluation import evaluate_checkpoint
 
-    torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, device=str(torch_device))
-    dataset = UnifiedDataset(data)
-    check_same_classes(checkpoint, ckpt, dataset.manifest.class_names)
-    progress, advance = counting_progress("evaluating", len(dataset.scan_ids(split)))
+    progress, advance = counting_progress("evaluating", len(UnifiedDataset(data).scan_ids(split)))
     with progress:
-        result = evaluate_split(model_from_checkpoint(ckpt, torch_device), dataset, split,
-                                ckpt["config"]["voxel_size"], torch_device, write_labels,
-                                on_scan=advance)
+        result = evaluate_checkpoint(checkpoint, data, split, device, write_labels,
+                                     on_scan=advance)
     console.print(iou_table(result, f"{data} {split} ({result.scans} scans)"))
     missing = [n for n, v in zip(result.class_names, result.ious) if v != v]
     if missing:

@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
-from pcal.datasets.real import REAL_DATA
+from tests.helpers import REPO
 
-REPO = Path(__file__).resolve().parents[1]
-REAL = REAL_DATA
+#: The real sample scans: ``PCAL_REAL_DATA``, or ``../shared/data/real`` beside the repository.
+REAL = Path(os.environ.get("PCAL_REAL_DATA", REPO.parent / "shared" / "data" / "real"))
 SPEC = REPO.parent / "shared" / "spec" / "class-maps.md"
 
 

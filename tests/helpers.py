@@ -9,8 +9,10 @@ import numpy as np
 from pcal.datasets import kitti, nuscenes
 from pcal.datasets.classmaps import RAW_CLASSES
 
+#: The repository's root.
+REPO = Path(__file__).resolve().parents[1]
 #: The simulated datasets committed with pcal.
-SAMPLE_DATA = Path(__file__).resolve().parents[1] / "data_samples"
+SAMPLE_DATA = REPO / "data_samples"
 
 
 def random_points(rng: np.random.Generator, n: int, intensity_max: float = 1.0) -> np.ndarray:

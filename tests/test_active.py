@@ -15,13 +15,12 @@ from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
-from pcal.select.rounds import voxels_of_queries
-from pcal.select.store import LabelStore
+from pcal.select.store import LabelStore, voxels_of_queries
 from pcal.sim.simulate import simulate
 from pcal.train.config import TrainConfig
 from pcal.train.loop import fit
 from pcal.voxel import voxelize
-from tests.conftest import REPO
+from tests.helpers import REPO
 
 
 def cropped(root, sensor, fmt, task, scans=4, radius=10.0, seed=0):

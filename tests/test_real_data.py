@@ -59,8 +59,8 @@ def test_unlabelled_nuscenes_sweep_reads_as_x5(real):
     assert points[:, 3].max() <= 1
 
 
-def test_convert_real_semantickitti(real, tmp_path, monkeypatch):
-    out = convert_real_semantickitti(tmp_path / "u")
+def test_convert_real_semantickitti(real, tmp_path):
+    out = convert_real_semantickitti(real, tmp_path / "u")
     assert UnifiedDataset(out).scan_ids("train") == ["00/000000"]
-    monkeypatch.setattr("pcal.datasets.real.REAL_DATA", tmp_path / "absent")
-    assert convert_real_semantickitti(tmp_path / "v") is None and not (tmp_path / "v").exists()
+    assert convert_real_semantickitti(tmp_path / "absent", tmp_path / "v") is None
+    assert not (tmp_path / "v").exists()

@@ -92,7 +92,7 @@ def test_same_input_gives_the_same_png(sample, tmp_path):
 def test_frequency_bars_equal_the_store_counts(sample, tmp_path):
     dataset, store = sample
     m = dataset.manifest
-    counts = store.index["totals"]["class_counts"]
+    counts = store.totals["class_counts"]
     groups = frequency_groups(m.point_counts["train"], [counts], m.class_names)
     plots = render_frequency(m.class_names, groups, ["split", "random"], tmp_path / "f.png",
                              size=(900, 400))

@@ -14,7 +14,7 @@ from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.select import rounds
-from pcal.select.store import LabelStore
+from pcal.select.store import LabelStore, voxels_of_queries
 from pcal.voxel import voxelize
 from tests.test_cli import assert_one_line_error
 
@@ -67,13 +67,13 @@ def test_rounds_spend_exactly_the_budget_and_label_whole_voxels(pool, tmp_path):
         assert len(keys) == len(set(keys)) == 6  # 3 rounds x 2, never a voxel twice
         assert sorted(record.queries[:, 0].tolist()) == [1, 1, 2, 2, 3, 3]
         vm = voxelize(scan.points[:, :3], 0.25)
-        selected = rounds.voxels_of_queries(vm, record.queries)
+        selected = voxels_of_queries(vm, record.queries)
         in_selected = np.isin(vm.inverse, selected)
         assert np.array_equal(record.labelled, in_selected)  # every point of them, no other
         assert np.array_equal(record.labels[record.labelled], scan.labels[record.labelled])
-    totals = store.index["totals"]
+    totals = store.totals
     assert totals["annotated_voxels"] == 18 and totals["voxels_per_scan"] == 6
-    assert totals["open_voxels"] == 0 and all(r["annotated"] for r in store.rounds)
+    assert totals["open_voxels"] == 0 and all(r.annotated for r in store.rounds)
 
 
 @settings(max_examples=8, deadline=None,

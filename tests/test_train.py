@@ -11,13 +11,14 @@ from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.nn.models import SPVCNN, VoxelInput
-from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
+from pcal.train.checkpoint import Task
 from pcal.train.config import TrainConfig
 from pcal.train.data import ScanDataset, augment, collate
-from pcal.train.inference import evaluate_split
+from pcal.train.evaluation import evaluate_split
 from pcal.train.loop import fit
 from pcal.train.losses import lovasz_softmax, segmentation_loss
 from pcal.train.metrics import confusion_matrix, iou_per_class, mean_iou
+from pcal.train.predictor import Predictor
 from tests.helpers import SAMPLE_DATA
 
 SAMPLE = SAMPLE_DATA / "kitti64" / "sequences" / "00"
@@ -46,8 +47,8 @@ def test_training_overfits_one_scan(tmp_path):
     losses = []
     fit(config(data, tmp_path / "run", epochs=40), on_epoch=lambda m: losses.append(m["loss"]))
     assert losses[0] / losses[-1] > 5, losses  # the loss falls by more than 5x
-    model = model_from_checkpoint(load_checkpoint(tmp_path / "run/last.pt"), torch.device("cpu"))
-    result = evaluate_split(model, UnifiedDataset(data), "train", 0.1, torch.device("cpu"))
+    result = evaluate_split(Predictor.load(tmp_path / "run/last.pt"), UnifiedDataset(data),
+                            "train")
     assert result.miou > 0.3, result.to_dict()["iou"]
     lines = (tmp_path / "run/metrics.jsonl").read_text().splitlines()
     assert len(lines) == 40 and json.loads(lines[-1])["epoch"] == 40
@@ -111,8 +112,8 @@ def test_evaluate_split_matches_a_hand_computed_miou(tmp_path):
     scan = ds.load("00/000000")
     pred = np.where(scan.points[:, 2] < -1.5, 9, 13)
     expected = mean_iou(confusion_matrix(scan.labels, pred, 19))
-    result = evaluate_split(_ByHeight(), ds, "train", 0.1, torch.device("cpu"),
-                            write_labels=tmp_path / "preds")
+    predictor = Predictor(_ByHeight(), Task.of(ds.manifest), 0.1, torch.device("cpu"))
+    result = evaluate_split(predictor, ds, "train", out=tmp_path / "preds")
     assert result.miou == pytest.approx(expected)
     native = kitti.read_labels(tmp_path / "preds/sequences/00/predictions/000000.label")
     assert set(np.unique(native).tolist()) <= {40, 50}  # road, building in SemanticKITTI ids

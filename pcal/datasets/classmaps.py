@@ -153,6 +153,20 @@ class ClassMap:
         }
 
 
+def raw_id_table(unified_to_raw: dict[int, int], num_classes: int) -> np.ndarray:
+    """(C + 1,) uint32 lookup: unified id -> raw id (0 for ignored and unmapped classes).
+
+    Examples
+    --------
+    >>> raw_id_table({0: 0, 1: 10, 2: 40}, 3).tolist()
+    [0, 10, 40, 0]
+    """
+    table = np.zeros(num_classes + 1, dtype=np.uint32)
+    for unified, raw in unified_to_raw.items():
+        table[int(unified)] = raw
+    return table
+
+
 def check_side(side: str) -> str:
     """Return ``side`` if it is 'source' or 'target', else raise :class:`OptionError`."""
     if side not in ("source", "target"):

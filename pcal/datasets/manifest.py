@@ -5,8 +5,10 @@ from __future__ import annotations
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
+import numpy as np
 import yaml
 
+from pcal.datasets.classmaps import raw_id_table
 from pcal.errors import ManifestError
 from pcal.fileio import atomic_write_text
 
@@ -47,6 +49,11 @@ class Manifest:
     def num_classes(self) -> int:
         """C."""
         return len(self.classes)
+
+    @property
+    def raw_ids(self) -> np.ndarray:
+        """(C + 1,) uint32: unified id -> the source format's raw id (for native export)."""
+        return raw_id_table(self.unified_to_raw, self.num_classes)
 
     def to_yaml(self) -> str:
         """The manifest as YAML text."""

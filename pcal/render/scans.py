@@ -124,23 +124,21 @@ def render(panels: list[Panel], out: str | Path, view: str = "bev",
 def selection_panel(dataset, scan, store_root: Path, boxes: bool = False) -> Panel:
     """The points of the scan's selected voxels in their class colours, the rest light grey;
     optionally the selected voxels' boxes, taken from Open3D's ``VoxelGrid``."""
-    from pcal.select.rounds import voxels_of_queries
     from pcal.select.store import LabelStore
-    from pcal.voxel import open3d_voxel_grid, voxelize
+    from pcal.voxel import open3d_voxel_grid
 
     store = LabelStore(store_root)
     store.check(dataset)
-    record = store.load_scan(scan.scan_id, scan.num_points)
+    queries = store.query_points(scan)
     xyz = np.asarray(scan.points[:, :3])
-    voxels = voxelize(xyz, store.voxel_size)
-    selected = np.isin(voxels.inverse, voxels_of_queries(voxels, record.queries))
+    selected = queries.mask
     m = dataset.manifest
     table = palette([c["color"] for c in m.classes])
     rgb = np.tile(np.array(BACKGROUND_RGB, dtype=np.uint8), (len(xyz), 1))
     rgb[selected] = table[scan.labels[selected]]
     present = sorted(set(np.unique(scan.labels[selected]).tolist()) - {0})
     legend = [(m.class_names[k - 1], tuple(int(c) for c in table[k])) for k in present]
-    panel = Panel(xyz, rgb, f"{scan.scan_id}: {len(record.queries)} selected voxels, "
+    panel = Panel(xyz, rgb, f"{scan.scan_id}: {len(queries)} selected voxels, "
                             f"{int(selected.sum())} points", legend)
     if boxes and selected.any():
         grid = open3d_voxel_grid(xyz[selected], store.voxel_size)

@@ -10,9 +10,7 @@ import numpy as np
 
 from pcal.datasets.unified import UnifiedDataset
 from pcal.fileio import atomic_path, atomic_write_text
-from pcal.select.rounds import voxels_of_queries
 from pcal.select.store import LabelStore
-from pcal.voxel import voxelize
 
 QUERIED_RGB = (1.0, 0.1, 0.1)
 OTHER_RGB = (0.6, 0.6, 0.6)
@@ -33,22 +31,19 @@ def export_queries(dataset: UnifiedDataset, store: LabelStore, out: Path,
     written = 0
     for scan_id in dataset.scan_ids(store.split):
         scan = dataset.load(scan_id, with_labels=False)
-        record = store.load_scan(scan_id, scan.num_points)
-        open_rows = record.open_queries
-        if len(open_rows):
-            voxels = voxelize(scan.points[:, :3], store.voxel_size)
-            queried = voxels_of_queries(voxels, open_rows)
-            lo, hi = voxels.bounds()
-            queries = []
-            for row, voxel in zip(open_rows, queried):
-                points = np.flatnonzero(voxels.inverse == voxel)
-                queries.append({"round": int(row[0]), "voxel_key": row[1:4].tolist(),
-                                "bounds": [lo[voxel].tolist(), hi[voxel].tolist()],
-                                "point_indices": points.tolist(), "num_points": len(points)})
-            doc = {"scan": scan_id, "voxel_size": store.voxel_size, "queries": queries}
+        queries = store.open_query_points(scan)
+        if len(queries):
+            lo, hi = queries.bounds()
+            rows = []
+            for q, row in enumerate(queries.rows):
+                points = queries.points(q)
+                rows.append({"round": int(row[0]), "voxel_key": row[1:4].tolist(),
+                             "bounds": [lo[q].tolist(), hi[q].tolist()],
+                             "point_indices": points.tolist(), "num_points": len(points)})
+            doc = {"scan": scan_id, "voxel_size": store.voxel_size, "queries": rows}
             atomic_write_text(out / f"{scan_id}.json", json.dumps(doc, indent=1))
             colors = np.tile(np.array(OTHER_RGB), (scan.num_points, 1))
-            colors[np.isin(voxels.inverse, queried)] = QUERIED_RGB
+            colors[queries.mask] = QUERIED_RGB
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
                 np.asarray(scan.points[:, :3], dtype=np.float64)))
             cloud.colors = o3d.utility.Vector3dVector(colors)

@@ -13,9 +13,9 @@ from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
-from pcal.select.store import LabelStore, ScanLabels, Totals
+from pcal.select.store import LabelStore, Round, ScanLabels, Totals, voxels_of_queries
 from pcal.select.strategies import NEEDS_NO_PROBS, REDUCTIONS, STRATEGIES, select_top_k
-from pcal.voxel import VoxelMap, pack, voxelize
+from pcal.voxel import VoxelMap, voxelize
 
 #: scan -> (N, C) probabilities (unified classes 1..C in column order).
 ProbabilitySource = Callable[[Scan], np.ndarray]
@@ -24,19 +24,6 @@ ProbabilitySource = Callable[[Scan], np.ndarray]
 def scan_rng(seed: int, round_: int, scan_id: str) -> np.random.Generator:
     """The generator of one scan's selection: the same whatever order scans are visited in."""
     return np.random.default_rng([seed, round_, zlib.crc32(scan_id.encode())])
-
-
-def voxels_of_queries(voxels: VoxelMap, queries: np.ndarray) -> np.ndarray:
-    """Voxel indices (into ``voxels``) of query rows (round, i, j, k, ...)."""
-    if len(queries) == 0:
-        return np.zeros(0, dtype=np.int64)
-    keys = voxels.keys
-    wanted = pack(queries[:, 1:4])
-    index = np.searchsorted(keys, wanted)
-    if np.any(index >= len(keys)) or np.any(keys[np.minimum(index, len(keys) - 1)] != wanted):
-        raise OptionError("--store", "a stored query names a voxel the scan does not have "
-                                     "(was the dataset converted again?)")
-    return index
 
 
 def taken_voxels(voxels: VoxelMap, record: ScanLabels) -> np.ndarray:
@@ -67,7 +54,7 @@ def open_store(dataset: UnifiedDataset, store: LabelStore, split: str,
         raise OptionError("--split", f"{dataset.root} has no scans in split {split!r}")
     store.create_or_check(dataset, split, voxel_size)
     if store.open_round() is not None:
-        raise OptionError(store.root, f"round {store.open_round()['round']} has open queries: "
+        raise OptionError(store.root, f"round {store.open_round().round} has open queries: "
                                       "annotate them (pcal annotate) before the next round")
     return len(store.rounds) + 1
 
@@ -100,27 +87,10 @@ def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_i
     return queried, queried_points
 
 
-def commit_round(dataset: UnifiedDataset, store: LabelStore, entry: dict) -> dict:
-    """Append a selected round to the index (the commit point) with recounted totals."""
-    store.index["rounds"].append(entry)
-    store.index["totals"] = count_totals(dataset, store)
-    store.write_index()
-    return entry
-
-
-def count_totals(dataset: UnifiedDataset, store: LabelStore) -> dict:
-    """The store's totals, counted from its records (queries of the committed rounds)."""
-    totals = Totals(dataset.manifest.class_names)
-    for scan_id in dataset.scan_ids(store.split):
-        points, _ = dataset.paths(scan_id)
-        totals.add(store.load_scan(scan_id, kitti.read_points(points).shape[0]))
-    return totals.to_dict()
-
-
 def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
                  probabilities: ProbabilitySource | None, per_round: int = 1,
                  voxel_size: float = 0.25, reduce: str = "max", split: str = "train",
-                 seed: int = 0, on_scan: Callable[[], None] | None = None) -> dict:
+                 seed: int = 0, on_scan: Callable[[], None] | None = None) -> Round:
     """Choose ``per_round`` new voxels in every scan of ``split`` and commit them as a round.
 
     Returns the round's record (also appended to the store's index).
@@ -130,16 +100,15 @@ def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
     start = time.perf_counter()
     queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split), strategy,
                                    probabilities, per_round, reduce, seed, on_scan)
-    return commit_round(dataset, store, round_entry(round_, strategy, per_round, reduce, seed,
-                                                    queried, points, start))
+    return store.commit_round(dataset, round_entry(round_, strategy, per_round, reduce, seed,
+                                                   queried, points, start))
 
 
 def round_entry(round_: int, strategy: str, per_round: int, reduce: str, seed: int,
-                queried: int, points: int, start: float) -> dict:
-    """The index's record of a selected round."""
-    return {"round": round_, "strategy": strategy, "per_round": per_round, "reduce": reduce,
-            "seed": seed, "queried_voxels": queried, "queried_points": points,
-            "annotated": False, "seconds": round(time.perf_counter() - start, 3)}
+                queried: int, points: int, start: float) -> Round:
+    """The index's record of a round selected since ``start`` (a perf_counter time)."""
+    return Round(round_, strategy, per_round, reduce, seed, queried, points,
+                 seconds=round(time.perf_counter() - start, 3))
 
 
 def _checked(probs: np.ndarray, scan: Scan, dataset: UnifiedDataset) -> np.ndarray:
@@ -168,19 +137,6 @@ def probabilities_from_dir(root: Path) -> ProbabilitySource:
         return probs.astype(np.float32, copy=False)
 
     return read
-
-
-def probabilities_from_model(model, voxel_size: float, device) -> ProbabilitySource:
-    """Probabilities of a trained network (eval mode, no augmentation)."""
-    import torch
-
-    from pcal.train.inference import predict_logits
-
-    def infer(scan: Scan) -> np.ndarray:
-        logits = predict_logits(model, scan.points, voxel_size, device)
-        return torch.softmax(logits, dim=1).cpu().numpy()
-
-    return infer
 
 
 #: A source of annotations: (scan, its record, (N,) bool "in an open queried voxel") ->
@@ -226,27 +182,19 @@ def annotate_round(dataset: UnifiedDataset, store: LabelStore, source: LabelSour
     source has no labels keeps its queries open.
     """
     store.check(dataset)
-    split, voxel_size = store.split, store.voxel_size
     totals = Totals(dataset.manifest.class_names)
-    for scan_id in dataset.scan_ids(split):
+    for scan_id in dataset.scan_ids(store.split):
         scan = dataset.load(scan_id)
-        record = store.load_scan(scan_id, scan.num_points)
-        open_rows = record.open_queries
-        if len(open_rows):
-            voxels = voxelize(scan.points[:, :3], voxel_size)
-            queried = voxels_of_queries(voxels, open_rows)
-            labels = source(scan, record, np.isin(voxels.inverse, queried))
-            if labels is not None:
-                for row, voxel in zip(open_rows, queried):
-                    points = np.flatnonzero(voxels.inverse == voxel)
-                    record.annotate(int(row[0]), row[1:4], points, labels[points])
-                store.save_scan(record)
+        queries = store.open_query_points(scan)
+        record = queries.record
+        labels = source(scan, record, queries.mask) if len(queries) else None
+        if labels is not None:
+            for q, row in enumerate(queries.rows):
+                points = queries.points(q)
+                record.annotate(int(row[0]), row[1:4], points, labels[points])
+            store.save_scan(record)
         totals.add(record)
         if on_scan is not None:
             on_scan()
-    if store.rounds and totals.open_voxels == 0:
-        for entry in store.rounds:
-            entry["annotated"] = True
-    store.index["totals"] = totals.to_dict()
-    store.write_index()
-    return store.index["totals"]
+    store.mark_annotated(totals)
+    return store.totals

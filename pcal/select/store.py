@@ -12,15 +12,18 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from pcal.datasets import kitti
+from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import ManifestError, OptionError
 from pcal.fileio import atomic_write_bytes, atomic_write_text
+from pcal.voxel import VoxelMap, pack, voxelize
 
 FORMAT = 1
 INDEX_NAME = "store.json"
@@ -73,8 +76,106 @@ class ScanLabels:
         return buffer.getvalue()
 
 
+@dataclass
+class Round:
+    """The index's record of one committed selection round."""
+
+    round: int
+    strategy: str
+    per_round: int
+    reduce: str
+    seed: int
+    queried_voxels: int
+    queried_points: int
+    annotated: bool = False
+    seconds: float = 0.0
+
+
+@dataclass
+class StoreIndex:
+    """``store.json``: the dataset split it labels (``dataset``: task, source_path, split,
+    scans, classes), the selection voxel size, the committed rounds, and the totals."""
+
+    dataset: dict
+    voxel_size: float
+    rounds: list[Round] = field(default_factory=list)
+    totals: dict = field(default_factory=dict)
+    format: int = FORMAT
+
+    @classmethod
+    def from_dict(cls, data: dict, path: Path) -> StoreIndex:
+        """The index from its JSON data; raises :class:`ManifestError` naming ``path``."""
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise ManifestError(path, f"not a label store of format {FORMAT}")
+        try:
+            return cls(**{**data, "rounds": [Round(**r) for r in data["rounds"]]})
+        except (TypeError, KeyError) as e:
+            raise ManifestError(path, f"invalid label store index ({e})") from None
+
+    def to_dict(self) -> dict:
+        """Plain data for ``store.json`` (the format first)."""
+        data = asdict(self)
+        return {"format": data.pop("format"), **data}
+
+    @property
+    def split(self) -> str:
+        """The dataset split the store labels."""
+        return self.dataset["split"]
+
+
+@dataclass
+class ScanQueries:
+    """Queries of one scan (rows of its record) and where they are among its points.
+
+    ``voxels`` is the scan's selection grid (None where there are no rows) and ``voxel_index``
+    the voxel (into ``voxels``) of each row.
+    """
+
+    record: ScanLabels
+    rows: np.ndarray
+    voxels: VoxelMap | None
+    voxel_index: np.ndarray
+    voxel_size: float
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(N,) bool: points inside any of the queried voxels."""
+        if self.voxels is None:
+            return np.zeros(len(self.record.labels), dtype=bool)
+        return np.isin(self.voxels.inverse, self.voxel_index)
+
+    def points(self, q: int) -> np.ndarray:
+        """Point indices of query ``q``'s voxel."""
+        return np.flatnonzero(self.voxels.inverse == self.voxel_index[q])
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each queried voxel's (min corner, max corner), (Q, 3) float64 in metres."""
+        keys = self.rows[:, 1:4]
+        return keys * self.voxel_size, (keys + 1) * self.voxel_size
+
+
+def voxels_of_queries(voxels: VoxelMap, queries: np.ndarray) -> np.ndarray:
+    """Voxel indices (into ``voxels``) of query rows (round, i, j, k, ...)."""
+    if len(queries) == 0:
+        return np.zeros(0, dtype=np.int64)
+    keys = voxels.keys
+    wanted = pack(queries[:, 1:4])
+    index = np.searchsorted(keys, wanted)
+    if np.any(index >= len(keys)) or np.any(keys[np.minimum(index, len(keys) - 1)] != wanted):
+        raise OptionError("--store", "a stored query names a voxel the scan does not have "
+                                     "(was the dataset converted again?)")
+    return index
+
+
 class LabelStore:
-    """The label store at ``root`` for one dataset split and selection voxel size."""
+    """The label store at ``root`` for one dataset split and selection voxel size.
+
+    The index is read on first use and kept; :meth:`reload` reads it again (after another
+    process committed). Every change writes it atomically: that write is the commit point.
+    """
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
@@ -89,17 +190,20 @@ class LabelStore:
         return self.index_path.is_file()
 
     @cached_property
-    def index(self) -> dict:
+    def index(self) -> StoreIndex:
         """The index (read and checked on first use)."""
         try:
-            index = json.loads(self.index_path.read_text())
+            data = json.loads(self.index_path.read_text())
         except FileNotFoundError:
             raise ManifestError(self.index_path, "no such file (not a pcal label store)") from None
         except (OSError, json.JSONDecodeError) as e:
             raise ManifestError(self.index_path, f"unreadable label store index ({e})") from None
-        if not isinstance(index, dict) or index.get("format") != FORMAT:
-            raise ManifestError(self.index_path, f"not a label store of format {FORMAT}")
-        return index
+        return StoreIndex.from_dict(data, self.index_path)
+
+    def reload(self) -> LabelStore:
+        """Forget the index read so far (the next use reads it again); returns self."""
+        self.__dict__.pop("index", None)
+        return self
 
     @staticmethod
     def identity(dataset: UnifiedDataset, split: str) -> dict:
@@ -110,13 +214,11 @@ class LabelStore:
 
     def create_or_check(self, dataset: UnifiedDataset, split: str, voxel_size: float) -> None:
         """Create the index for this dataset split and voxel size, or check it matches."""
-        identity = self.identity(dataset, split)
         if not self.exists():
             if self.root.is_dir() and any(self.root.iterdir()):
                 raise OptionError(self.root, "is not empty and is not a label store")
-            self.__dict__["index"] = {"format": FORMAT, "dataset": identity,
-                                      "voxel_size": voxel_size, "rounds": [], "totals": {}}
-            self.write_index()
+            self.__dict__["index"] = StoreIndex(self.identity(dataset, split), voxel_size)
+            self._write_index()
             return
         self.check(dataset, split, voxel_size)
 
@@ -124,37 +226,67 @@ class LabelStore:
               voxel_size: float | None = None) -> None:
         """Refuse a store made for another dataset (or split, or voxel size)."""
         index = self.index
-        identity = self.identity(dataset, split or index["dataset"]["split"])
-        made_for = index["dataset"]
+        identity = self.identity(dataset, split or index.split)
+        made_for = index.dataset
         if made_for != identity:
             changed = sorted(k for k in identity if made_for.get(k) != identity[k])
             raise OptionError(self.root, f"was made for another dataset ({', '.join(changed)} "
                                          f"differ: {made_for.get('source_path')}, split "
                                          f"{made_for.get('split')})")
-        if voxel_size is not None and index["voxel_size"] != voxel_size:
-            raise OptionError(self.root, f"was made with voxel size {index['voxel_size']}, not "
+        if voxel_size is not None and index.voxel_size != voxel_size:
+            raise OptionError(self.root, f"was made with voxel size {index.voxel_size}, not "
                                          f"{voxel_size}")
 
     @property
     def voxel_size(self) -> float:
         """The selection voxel size."""
-        return float(self.index["voxel_size"])
+        return float(self.index.voxel_size)
 
     @property
     def split(self) -> str:
         """The dataset split the store labels."""
-        return self.index["dataset"]["split"]
+        return self.index.split
 
     @property
-    def rounds(self) -> list[dict]:
+    def rounds(self) -> list[Round]:
         """The committed rounds, oldest first."""
-        return self.index["rounds"]
+        return self.index.rounds
 
-    def open_round(self) -> dict | None:
+    @property
+    def totals(self) -> dict:
+        """Counts over the store's scans as of the last change (see :class:`Totals`)."""
+        return self.index.totals
+
+    def open_round(self) -> Round | None:
         """The last round if its queries are not all annotated yet."""
-        if self.rounds and not self.rounds[-1]["annotated"]:
+        if self.rounds and not self.rounds[-1].annotated:
             return self.rounds[-1]
         return None
+
+    def commit_round(self, dataset: UnifiedDataset, entry: Round) -> Round:
+        """Commit a round whose queries are saved: append it to the index, recount the
+        totals and write the index."""
+        self.index.rounds.append(entry)
+        self.index.totals = self.count(dataset).to_dict()
+        self._write_index()
+        return entry
+
+    def mark_annotated(self, totals: Totals) -> None:
+        """Record annotation: the new totals and, where no query is open, every round as
+        annotated; writes the index."""
+        if totals.open_voxels == 0:
+            for entry in self.index.rounds:
+                entry.annotated = True
+        self.index.totals = totals.to_dict()
+        self._write_index()
+
+    def count(self, dataset: UnifiedDataset) -> Totals:
+        """The totals counted from the records (queries of the committed rounds)."""
+        totals = Totals(dataset.manifest.class_names)
+        for scan_id in dataset.scan_ids(self.split):
+            points, _ = dataset.paths(scan_id)
+            totals.add(self.load_scan(scan_id, kitti.read_points(points).shape[0]))
+        return totals
 
     def scan_path(self, scan_id: str) -> Path:
         """``STORE/scans/SS/NNNNNN.npz``."""
@@ -180,13 +312,28 @@ class LabelStore:
         record.labels[stale], record.labelled_round[stale] = 0, 0
         return record
 
+    def query_points(self, scan: Scan, open_only: bool = False) -> ScanQueries:
+        """The scan's record and its queries (all, or only the open ones) located among its
+        points on the store's grid."""
+        record = self.load_scan(scan.scan_id, scan.num_points)
+        rows = record.open_queries if open_only else record.queries
+        if len(rows) == 0:
+            return ScanQueries(record, rows, None, np.zeros(0, np.int64), self.voxel_size)
+        voxels = voxelize(scan.points[:, :3], self.voxel_size)
+        return ScanQueries(record, rows, voxels, voxels_of_queries(voxels, rows),
+                           self.voxel_size)
+
+    def open_query_points(self, scan: Scan) -> ScanQueries:
+        """:meth:`query_points` of the queries not annotated yet."""
+        return self.query_points(scan, open_only=True)
+
     def save_scan(self, record: ScanLabels) -> None:
         """Write one scan's record atomically."""
         atomic_write_bytes(self.scan_path(record.scan_id), record.to_bytes())
 
-    def write_index(self) -> None:
-        """Write the index atomically (the commit point of every change)."""
-        atomic_write_text(self.index_path, json.dumps(self.index, indent=2), fsync=True)
+    def _write_index(self) -> None:
+        atomic_write_text(self.index_path, json.dumps(self.index.to_dict(), indent=2),
+                          fsync=True)
 
 
 @dataclass

@@ -6,17 +6,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
 from pcal.datasets.unified import UnifiedDataset
 from pcal.select.export import export_queries
 from pcal.select.rounds import (
     annotate_round,
     check_selection,
-    commit_round,
     open_store,
     oracle,
-    probabilities_from_model,
     round_entry,
     select_scans,
 )
@@ -24,6 +20,7 @@ from pcal.select.store import LabelStore
 from pcal.select.strategies import NEEDS_NO_PROBS
 from pcal.train.config import TrainConfig
 from pcal.train.distributed import ALONE, Ranks
+from pcal.train.predictor import Predictor
 
 STORE_NAME = "labels"
 
@@ -41,41 +38,39 @@ def label_store(cfg: TrainConfig) -> LabelStore:
     return LabelStore(Path(cfg.out) / STORE_NAME)
 
 
-def selection_step(cfg: TrainConfig, epoch: int, model: torch.nn.Module,
-                   data: UnifiedDataset, device: torch.device,
-                   ranks: Ranks = ALONE) -> dict | Paused | None:
-    """Select and annotate the round due before ``epoch``; None where no round is due.
+def selection_step(cfg: TrainConfig, epoch: int, predictor: Predictor, data: UnifiedDataset,
+                   store: LabelStore, ranks: Ranks = ALONE) -> dict | Paused | None:
+    """Select and annotate the round due before ``epoch`` in ``store``; None where no round
+    is due.
 
     Idempotent, so a resumed run repeats nothing: a round already committed is not selected
     again, and only its open queries are annotated. With several processes the scans are
     shared out for selection (each scan's choice depends only on seed, round and scan, so the
-    queries are those of one process) and rank 0 commits and annotates. With
-    ``pause_for_annotation`` the open queries are exported and :class:`Paused` returned.
+    queries are those of one process) and rank 0 commits and annotates; every rank then reads
+    the index again. With ``pause_for_annotation`` the open queries are exported and
+    :class:`Paused` returned.
     """
     round_ = cfg.round_at(epoch)
     if round_ is None:
         return None
-    store = label_store(cfg)
     if not store.exists() or len(store.rounds) < round_:
-        probabilities = None
-        if cfg.strategy not in NEEDS_NO_PROBS:
-            model.eval()
-            probabilities = probabilities_from_model(model, cfg.voxel_size, device)
+        probabilities = None if cfg.strategy in NEEDS_NO_PROBS else predictor.probabilities
         per_round = cfg.voxels_in_round(round_)
         check_selection(cfg.strategy, cfg.reduce, per_round, probabilities)
         if ranks.main:
             open_store(data, store, "train", cfg.select_voxel_size)
         ranks.barrier()
-        store, start = label_store(cfg), time.perf_counter()
+        store.reload()
+        start = time.perf_counter()
         counts = select_scans(data, store, round_, ranks.shard(data.scan_ids("train")),
                               cfg.strategy, probabilities, per_round, cfg.reduce, cfg.seed)
         queried, points = (int(v) for v in ranks.total(list(counts)))
         ranks.barrier()
         if ranks.main:
-            commit_round(data, store, round_entry(round_, cfg.strategy, per_round, cfg.reduce,
-                                                  cfg.seed, queried, points, start))
+            store.commit_round(data, round_entry(round_, cfg.strategy, per_round, cfg.reduce,
+                                                 cfg.seed, queried, points, start))
         ranks.barrier()
-        store = label_store(cfg)
+        store.reload()
     if store.open_round() is not None:
         if cfg.pause_for_annotation:
             queries = Path(cfg.out) / "queries" / f"round_{round_}"
@@ -86,7 +81,7 @@ def selection_step(cfg: TrainConfig, epoch: int, model: torch.nn.Module,
         if ranks.main:
             annotate_round(data, store, oracle)
         ranks.barrier()
-        store = label_store(cfg)
+        store.reload()
     entry = store.rounds[round_ - 1]
-    return {"round": round_, "strategy": entry["strategy"],
-            "queried_voxels": entry["queried_voxels"], **store.index["totals"]}
+    return {"round": round_, "strategy": entry.strategy,
+            "queried_voxels": entry.queried_voxels, **store.totals}

@@ -4,16 +4,62 @@ from __future__ import annotations
 
 import pickle
 import zipfile
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
+from pcal.datasets.classmaps import raw_id_table
+from pcal.datasets.manifest import Manifest
 from pcal.errors import BadFileError, OptionError
 from pcal.fileio import atomic_path
 from pcal.nn.models import MODELS
 
 FORMAT = 1
 _KEYS = ("format", "config", "task", "model", "epoch", "step")
+#: A run folder's checkpoints: the end of the last finished epoch, and the best one so far.
+LAST = "last.pt"
+BEST = "best.pt"
+
+
+@dataclass(frozen=True)
+class Task:
+    """The classes a model was trained for: the task, class names and colours of 1..C, and
+    the unified -> raw id map of the dataset it was trained on (``source_format``)."""
+
+    task: str
+    class_names: list[str]
+    colors: list[list[int]]
+    source_format: str
+    unified_to_raw: dict[int, int]
+
+    @classmethod
+    def of(cls, manifest: Manifest) -> Task:
+        """The task of a converted dataset."""
+        return cls(manifest.task, manifest.class_names, [c["color"] for c in manifest.classes],
+                   manifest.source_format, manifest.unified_to_raw)
+
+    @property
+    def num_classes(self) -> int:
+        """C."""
+        return len(self.class_names)
+
+    @property
+    def raw_ids(self) -> np.ndarray:
+        """(C + 1,) uint32: unified id -> raw id of ``source_format``."""
+        return raw_id_table(self.unified_to_raw, self.num_classes)
+
+    def check_same_classes(self, where: str | Path, class_names: list[str]) -> None:
+        """Raise :class:`OptionError` (naming ``where``) unless the classes are ``class_names``."""
+        if self.class_names != class_names:
+            raise OptionError(where, f"was trained for task {self.task} with "
+                                     f"{self.num_classes} classes; the data has "
+                                     f"{len(class_names)} ({', '.join(class_names[:3])}...)")
+
+    def to_dict(self) -> dict:
+        """Plain data, as a checkpoint stores it."""
+        return asdict(self)
 
 
 def save_checkpoint(path: str | Path, checkpoint: dict) -> None:
@@ -42,20 +88,3 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
 def build_model(config: dict, num_classes: int) -> torch.nn.Module:
     """The network a config describes (4 input features: x, y, z, intensity)."""
     return MODELS[config["model"]](4, num_classes, config["width"])
-
-
-def model_from_checkpoint(checkpoint: dict, device: torch.device) -> torch.nn.Module:
-    """The checkpoint's network with its weights, in eval mode on ``device``."""
-    model = build_model(checkpoint["config"], len(checkpoint["task"]["class_names"]))
-    model.load_state_dict(checkpoint["model"])
-    return model.to(device).eval()
-
-
-def check_same_classes(checkpoint_path: str | Path, checkpoint: dict,
-                       class_names: list[str]) -> None:
-    """Raise :class:`OptionError` if a checkpoint was trained for other classes."""
-    trained = checkpoint["task"]["class_names"]
-    if trained != class_names:
-        raise OptionError(checkpoint_path, f"was trained for task {checkpoint['task']['task']} "
-                                           f"with {len(trained)} classes; the data has "
-                                           f"{len(class_names)} ({', '.join(class_names[:3])}...)")

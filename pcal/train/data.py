@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -51,12 +50,12 @@ class ScanDataset(torch.utils.data.Dataset):
 
     With ``augment_seed`` set, scan ``i`` of epoch ``e`` is augmented with a generator seeded
     by (seed, e, i), so a run is reproducible whatever the loader's workers. With
-    ``label_store`` (a store folder), labels come from the store: the annotated points keep
-    theirs, every other point is 0 (ignored).
+    ``label_store``, labels come from the store (its committed rounds as the training loop
+    holds them): the annotated points keep theirs, every other point is 0 (ignored).
     """
 
     def __init__(self, dataset: UnifiedDataset, scan_ids: list[str], voxel_size: float,
-                 augment_seed: int | None = None, label_store: Path | None = None) -> None:
+                 augment_seed: int | None = None, label_store: LabelStore | None = None) -> None:
         self.dataset = dataset
         self.scan_ids = scan_ids
         self.voxel_size = voxel_size
@@ -70,8 +69,8 @@ class ScanDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> Sample:
         scan = self.dataset.load(self.scan_ids[i])
         labels = scan.labels
-        if self.label_store is not None:  # a fresh store object: rounds may have been added
-            record = LabelStore(self.label_store).load_scan(scan.scan_id, scan.num_points)
+        if self.label_store is not None:
+            record = self.label_store.load_scan(scan.scan_id, scan.num_points)
             labels = record.labels.astype(np.int64)
         points = np.asarray(scan.points)
         if self.augment_seed is not None:

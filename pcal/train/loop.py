@@ -25,13 +25,22 @@ import torch
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.fileio import atomic_write_text
+from pcal.select.store import LabelStore
 from pcal.train.active import Paused, label_store, selection_step
-from pcal.train.checkpoint import build_model, check_same_classes, load_checkpoint, save_checkpoint
+from pcal.train.checkpoint import (
+    BEST,
+    LAST,
+    Task,
+    build_model,
+    load_checkpoint,
+    save_checkpoint,
+)
 from pcal.train.config import TrainConfig
 from pcal.train.data import ScanDataset, collate
 from pcal.train.distributed import ALONE, Ranks, start, stop
-from pcal.train.inference import evaluate_split, resolve_device
+from pcal.train.evaluation import evaluate_split
 from pcal.train.losses import segmentation_loss
+from pcal.train.predictor import Predictor, resolve_device
 
 METRICS_NAME = "metrics.jsonl"
 
@@ -49,13 +58,6 @@ def learning_rate(step: int, steps_per_epoch: int, epochs: int, base_lr: float) 
         return base_lr * (step + 1) / warm
     total = max(1, steps_per_epoch * epochs - warm)
     return base_lr * 0.5 * (1 + math.cos(math.pi * (step - warm) / total))
-
-
-def _task_of(dataset: UnifiedDataset) -> dict:
-    m = dataset.manifest
-    return {"task": m.task, "class_names": m.class_names,
-            "colors": [c["color"] for c in m.classes], "source_format": m.source_format,
-            "unified_to_raw": m.unified_to_raw}
 
 
 def _rng_state() -> dict:
@@ -121,7 +123,7 @@ def _network(cfg: TrainConfig, data: UnifiedDataset, device: torch.device) -> to
     net = build_model(asdict(cfg), data.manifest.num_classes).to(device)
     if cfg.init is not None:
         init = load_checkpoint(cfg.init, device=str(device))
-        check_same_classes(cfg.init, init, data.manifest.class_names)
+        Task(**init["task"]).check_same_classes(cfg.init, data.manifest.class_names)
         net.load_state_dict(init["model"])
     return net
 
@@ -158,28 +160,29 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
     state = {"epoch": 0, "step": 0, "best_score": -math.inf}
     if resume:
-        state = _resume(out / "last.pt", cfg, net, optimizer, scaler, device, ranks)
-    elif (out / "last.pt").exists():
-        raise OptionError(out, "already holds a run (last.pt); pass --resume to continue it "
+        state = _resume(out / LAST, cfg, net, optimizer, scaler, device, ranks)
+    elif (out / LAST).exists():
+        raise OptionError(out, f"already holds a run ({LAST}); pass --resume to continue it "
                                "or choose another --out")
     ranks.barrier()
     if ranks.main:
         atomic_write_text(out / "config.json", json.dumps(asdict(cfg), indent=2))
+    store = label_store(cfg) if cfg.active else None
     scans = ScanDataset(data, train_ids, cfg.voxel_size,
-                        augment_seed=cfg.seed if cfg.augment else None,
-                        label_store=label_store(cfg).root if cfg.active else None)
+                        augment_seed=cfg.seed if cfg.augment else None, label_store=store)
+    predictor = Predictor(net, Task.of(data.manifest), cfg.voxel_size, device)
     steps_per_epoch = math.ceil(math.ceil(len(scans) / ranks.world) / cfg.batch_size)
     if (ranks.main and cfg.active and val is not None and state["epoch"] == 0
             and "initial_val_miou" not in state):
-        state["initial_val_miou"] = evaluate_split(net, val, "val", cfg.voxel_size,
-                                                   device).miou  # the round-0 model
+        state["initial_val_miou"] = evaluate_split(predictor, val, "val").miou  # round 0
     metrics: dict = {}
     for epoch in range(state["epoch"], cfg.epochs):
-        round_stats = selection_step(cfg, epoch, net, data, device, ranks)  # between epochs
+        round_stats = (selection_step(cfg, epoch, predictor, data, store, ranks)
+                       if store is not None else None)  # between epochs
         if isinstance(round_stats, Paused):
             if ranks.main:
-                save_checkpoint(out / "last.pt",
-                                _checkpoint(cfg, data, net, optimizer, scaler, {}, state))
+                save_checkpoint(out / LAST, _checkpoint(cfg, predictor, optimizer, scaler, {},
+                                                        state, store))
             ranks.barrier()
             return {**metrics, "paused": round_stats.round, "queries": str(round_stats.queries)}
         start_time = time.perf_counter()
@@ -190,7 +193,7 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
         if round_stats is not None:
             metrics["round"] = round_stats
         if ranks.main:
-            _end_epoch(cfg, data, val, net, optimizer, scaler, metrics, state, device)
+            _end_epoch(cfg, val, predictor, optimizer, scaler, metrics, state, store)
         state["epoch"] = epoch + 1
         ranks.barrier()
         if on_epoch is not None:
@@ -232,29 +235,31 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, stat
     return total / max(count, 1), lr
 
 
-def _end_epoch(cfg, data, val, net, optimizer, scaler, metrics: dict, state: dict,
-               device) -> None:
+def _end_epoch(cfg, val, predictor: Predictor, optimizer, scaler, metrics: dict, state: dict,
+               store: LabelStore | None) -> None:
     """Rank 0's end of an epoch: validation, the metrics line, best.pt and last.pt."""
     if "initial_val_miou" in state:
         metrics["initial_val_miou"] = state["initial_val_miou"]
     if val is not None:
-        metrics["val_miou"] = evaluate_split(net, val, "val", cfg.voxel_size, device).miou
+        metrics["val_miou"] = evaluate_split(predictor, val, "val").miou
     # best.pt: the best val mIoU (without val data: the lowest training loss)
     score = metrics.get("val_miou", -metrics["loss"])
     improved = score > state["best_score"]
     state["best_score"] = max(score, state["best_score"])
-    checkpoint = _checkpoint(cfg, data, net, optimizer, scaler, metrics,
-                             {**state, "epoch": metrics["epoch"]})
+    checkpoint = _checkpoint(cfg, predictor, optimizer, scaler, metrics,
+                             {**state, "epoch": metrics["epoch"]}, store)
     with open(Path(cfg.out) / METRICS_NAME, "a") as f:  # before last.pt: see _truncate_metrics
         f.write(json.dumps(metrics) + "\n")
     if improved:
-        save_checkpoint(Path(cfg.out) / "best.pt", checkpoint)
-    save_checkpoint(Path(cfg.out) / "last.pt", checkpoint)
+        save_checkpoint(Path(cfg.out) / BEST, checkpoint)
+    save_checkpoint(Path(cfg.out) / LAST, checkpoint)
 
 
-def _checkpoint(cfg, data, model, optimizer, scaler, metrics: dict, state: dict) -> dict:
-    rounds = len(label_store(cfg).rounds) if cfg.active and label_store(cfg).exists() else 0
-    return {"config": asdict(cfg), "task": _task_of(data), "model": model.state_dict(),
+def _checkpoint(cfg, predictor: Predictor, optimizer, scaler, metrics: dict, state: dict,
+                store: LabelStore | None) -> dict:
+    rounds = len(store.rounds) if store is not None and store.exists() else 0
+    return {"config": asdict(cfg), "task": predictor.task.to_dict(),
+            "model": predictor.model.state_dict(),
             "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
             "rng": _rng_state(), "metrics": metrics, "label_rounds": rounds, **state}
 

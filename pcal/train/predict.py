@@ -11,8 +11,7 @@ import torch
 from pcal.datasets import kitti
 from pcal.datasets.pointfile import read_point_file
 from pcal.fileio import atomic_path
-from pcal.train.checkpoint import load_checkpoint, model_from_checkpoint
-from pcal.train.inference import predict_logits, resolve_device
+from pcal.train.predictor import Predictor
 
 
 def _output_stem(path: Path) -> str:
@@ -29,21 +28,14 @@ def predict_files(checkpoint_path: str | Path, inputs: list[Path], out: Path,
     """Predict every scan in ``inputs``; write ``out/<name>.label`` (uint32 unified ids, or with
     ``native`` the training dataset's raw ids) and, with ``save_probs``, ``<name>.probs.npy``
     (N, C) float32. Every input is read and checked before anything is written."""
-    torch_device = resolve_device(device)
-    checkpoint = load_checkpoint(checkpoint_path, device=str(torch_device))
+    predictor = Predictor.load(checkpoint_path, device)
     scans = [(path, read_point_file(path)) for path in inputs]
-    model = model_from_checkpoint(checkpoint, torch_device)
-    task = checkpoint["task"]
-    to_raw = np.zeros(len(task["class_names"]) + 1, dtype=np.uint32)
-    for unified, raw in task["unified_to_raw"].items():
-        to_raw[int(unified)] = raw
-    voxel_size = checkpoint["config"]["voxel_size"]
     written = []
     for path, points in scans:
-        logits = predict_logits(model, points, voxel_size, torch_device)
+        logits = predictor.logits(points)
         pred = (logits.argmax(1).cpu().numpy() + 1).astype(np.uint32)
         label_path = out / f"{_output_stem(path)}.label"
-        kitti.write_labels(label_path, to_raw[pred] if native else pred)
+        kitti.write_labels(label_path, predictor.task.raw_ids[pred] if native else pred)
         written.append(label_path)
         if save_probs:
             probs_path = out / f"{_output_stem(path)}.probs.npy"

@@ -1,0 +1,76 @@
+"""A trained network ready for inference: its task, its training grid, logits to labels."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pcal.datasets.scan import Scan
+from pcal.errors import OptionError
+from pcal.train.checkpoint import Task, build_model, load_checkpoint
+from pcal.train.data import collate, voxelize_scan
+
+
+def resolve_device(name: str) -> torch.device:
+    """``torch.device(name)``; raises :class:`OptionError` where CUDA is asked for and absent.
+
+    ``name`` is cpu, cuda or cuda:N (one process of several).
+    """
+    if name != "cpu" and name.split(":")[0] != "cuda":
+        raise OptionError("--device", f"unknown device {name!r} (choose cpu or cuda)")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise OptionError("--device", "cuda was asked for but torch finds no CUDA device "
+                                      "(a CPU build of torch, or no GPU)")
+    return torch.device(name)
+
+
+class Predictor:
+    """``model`` (predicting ``task``'s classes 1..C) on its training grid ``voxel_size``.
+
+    Every call runs the model in eval mode on one scan, without augmentation; a scan is a
+    :class:`Scan` or raw (N, 4) points.
+    """
+
+    def __init__(self, model: torch.nn.Module, task: Task, voxel_size: float,
+                 device: torch.device) -> None:
+        self.model = model
+        self.task = task
+        self.voxel_size = voxel_size
+        self.device = device
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu",
+             class_names: list[str] | None = None) -> Predictor:
+        """The model of the checkpoint at ``path`` on ``device``; with ``class_names``, raises
+        :class:`OptionError` where it was trained for other classes."""
+        torch_device = resolve_device(device)
+        checkpoint = load_checkpoint(path, device=str(torch_device))
+        task = Task(**checkpoint["task"])
+        if class_names is not None:
+            task.check_same_classes(path, class_names)
+        model = build_model(checkpoint["config"], task.num_classes)
+        model.load_state_dict(checkpoint["model"])
+        return cls(model.to(torch_device).eval(), task, checkpoint["config"]["voxel_size"],
+                   torch_device)
+
+    @torch.no_grad()
+    def logits(self, scan: Scan | np.ndarray) -> torch.Tensor:
+        """(N, C) float32 logits, on the predictor's device."""
+        points = scan.points if isinstance(scan, Scan) else scan
+        batch = collate([voxelize_scan("scan", np.asarray(points), None, self.voxel_size)])
+        self.model.eval()
+        return self.model(batch.inputs.to(self.device)).float()
+
+    def probabilities(self, scan: Scan | np.ndarray) -> np.ndarray:
+        """(N, C) float32 softmax probabilities of classes 1..C (numpy, on the CPU)."""
+        return torch.softmax(self.logits(scan), dim=1).cpu().numpy()
+
+    def labels(self, scan: Scan | np.ndarray) -> np.ndarray:
+        """(N,) int64 predicted unified ids 1..C."""
+        return self.logits(scan).argmax(1).cpu().numpy() + 1
+
+    def raw_labels(self, scan: Scan | np.ndarray) -> np.ndarray:
+        """(N,) uint32 predicted raw ids of the dataset the model was trained on."""
+        return self.task.raw_ids[self.labels(scan)]
