@@ -17,7 +17,7 @@ import torch
 
 from benchmarks.common import REAL_SEQUENCE, median_time
 from pcal.datasets import kitti
-from pcal.nn.models import MODELS
+from pcal.nn import MODELS, build_network
 from pcal.train.data import collate, voxelize_scan
 from pcal.train.losses import segmentation_loss
 
@@ -39,7 +39,7 @@ def main() -> None:
           f"{args.runs}")
     for width in args.widths:
         torch.manual_seed(0)
-        model = MODELS[args.model](4, 19, width)
+        model = build_network(args.model, 4, 19, width)
         optimizer = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
 
         def step(model=model, optimizer=optimizer):

@@ -39,6 +39,12 @@ def reports_errors(command: Callable) -> Callable:
     return wrapper
 
 
+def listed(names) -> str:
+    """Names for a help text: ``"a, b or c"``."""
+    names = list(names)
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
 def split_list(value: str | None) -> list[str] | None:
     """``"00,01"`` -> ``["00", "01"]``; None stays None."""
     if value is None:

@@ -19,17 +19,18 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from cli.common import console, reports_errors, split_list
+from cli.common import console, listed, reports_errors, split_list
 from pcal.datasets.classmaps import RAW_CLASSES, TASKS, ClassMap, get_task, load_class_map
 from pcal.datasets.convert import ConversionSummary, convert
 from pcal.datasets.formats import FORMATS
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
+from pcal.fileio import atomic_write_text
 
 app = typer.Typer()
 
-_FORMATS = ", ".join(FORMATS)
-_TASKS = ", ".join(TASKS)
+_FORMATS = listed(FORMATS)
+_TASKS = listed(TASKS)
 
 
 def resolve_class_map(task: str | None, map_file: Path | None) -> ClassMap:
@@ -39,15 +40,16 @@ def resolve_class_map(task: str | None, map_file: Path | None) -> ClassMap:
     return get_task(task) if task is not None else load_class_map(map_file)
 
 
-@app.command("convert", epilog="Example: pcal convert /data/SemanticKITTI kitti_u "
+@app.command("convert", epilog="Example: pcal convert --data /data/SemanticKITTI --out kitti_u "
                               "--format semantickitti --task syn2kitti --side target")
 @reports_errors
 def convert_cmd(
-    src: Annotated[Path, typer.Argument(help="Native dataset folder, e.g. /data/SemanticKITTI "
-                                             "(holding sequences/) or /data/nuscenes.")],
-    out: Annotated[Path, typer.Argument(help="Output folder for the unified layout, e.g. "
-                                             "kitti_u. Must be new, empty, or (with "
-                                             "--overwrite) an earlier conversion.")],
+    data: Annotated[Path, typer.Option(help="Native dataset folder (holding sequences/, or "
+                                       "nuScenes' samples/ and lidarseg/). E.g. --data "
+                                       "/data/SemanticKITTI.")],
+    out: Annotated[Path, typer.Option(help="Output folder for the unified layout: new, empty, "
+                                      "or (with --overwrite) an earlier conversion. E.g. "
+                                      "--out kitti_u.")],
     format: Annotated[str, typer.Option("--format", "-f", help=f"Native format: {_FORMATS}. "
                                         "E.g. --format nuscenes.")],
     task: Annotated[str | None, typer.Option(help=f"Built-in task: {_TASKS}. "
@@ -59,10 +61,10 @@ def convert_cmd(
                                                   "of --task (see pcal classmap --yaml). E.g. "
                                                   "--map my_map.yaml.")] = None,
     sequences: Annotated[str | None, typer.Option(help="Only these sequences (or nuScenes "
-                                                  "scenes), comma-separated. E.g. "
+                                                  "scenes), by name, comma-separated. E.g. "
                                                   "--sequences 00,08.")] = None,
     pairs: Annotated[Path | None, typer.Option(help="nuScenes without json tables: a CSV of "
-                                               "scan_path,label_path rows relative to SRC. "
+                                               "scan_path,label_path rows relative to --data. "
                                                "E.g. --pairs pairs.csv.")] = None,
     workers: Annotated[int, typer.Option(min=1, help="Scans converted in parallel. E.g. "
                                          "--workers 4.")] = 1,
@@ -85,7 +87,7 @@ def convert_cmd(
 
     try:
         summary = convert(
-            src, out, format, class_map, side=side, sequences=split_list(sequences),
+            data, out, format, class_map, side=side, sequences=split_list(sequences),
             pairs=pairs, workers=workers, seed=seed, overwrite=overwrite,
             on_plan=on_plan, on_scan=lambda nbytes: progress.advance(bar, nbytes),
         )
@@ -132,19 +134,19 @@ def class_table(title: str, point_counts: dict[str, dict[str, int]]) -> Table:
     return table
 
 
-@app.command("info", epilog="Example: pcal info kitti_u")
+@app.command("info", epilog="Example: pcal info --data kitti_u --json kitti_u.json")
 @reports_errors
 def info_cmd(
-    root: Annotated[Path, typer.Argument(help="A dataset made by pcal convert, e.g. kitti_u.")],
-    as_json: Annotated[bool, typer.Option("--json", help="Print the manifest as JSON.")] = False,
+    data: Annotated[Path, typer.Option(help="A dataset made by pcal convert. E.g. --data "
+                                       "kitti_u.")],
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the manifest as "
+                                                  "JSON here. E.g. --json kitti_u.json.")
+                        ] = None,
 ) -> None:
     """Print the manifest and per-split, per-class statistics of a converted dataset."""
-    ds = UnifiedDataset(root)
+    ds = UnifiedDataset(data)
     m = ds.manifest
-    if as_json:
-        print(json.dumps(asdict(m), indent=2))
-        return
-    facts = Table(show_header=False, title=f"{root}")
+    facts = Table(show_header=False, title=f"{data}")
     for key in ("dataset", "source_format", "source_path", "task", "side", "intensity_scale",
                 "seed"):
         facts.add_row(key, str(getattr(m, key)))
@@ -156,6 +158,8 @@ def info_cmd(
         facts.add_row(f"split {split}", f"{on_disk} scans{note}; sequences {', '.join(seqs)}")
     console.print(facts)
     console.print(class_table("Points per class", m.point_counts))
+    if json_out is not None:
+        atomic_write_text(json_out, json.dumps(asdict(m), indent=2))
 
 
 @app.command("classmap", epilog="Example: pcal classmap syn2kitti --yaml > my_map.yaml")

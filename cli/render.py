@@ -8,21 +8,25 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from cli.common import console, reports_errors
+from cli.common import console, listed, reports_errors
 from pcal.datasets import kitti
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
+from pcal.render.scans import VIEWS
+from pcal.train.config import DEVICES
 
 app = typer.Typer()
 
-_VIEW = Annotated[str, typer.Option(help="bev (bird's eye) or chase (behind the sensor). E.g. "
-                                    "--view chase.")]
+_VIEW = Annotated[str, typer.Option(help=f"{listed(VIEWS)} (bird's eye, or behind the "
+                                    "sensor). E.g. --view chase.")]
 _SIZE = Annotated[str, typer.Option(help="Image size WIDTHxHEIGHT. E.g. --size 1600x900.")]
 _POINT_SIZE = Annotated[float, typer.Option(help="Point size in pixels. E.g. --point-size 2.")]
 _EXTENT = Annotated[float, typer.Option(help="Metres around the sensor in view. E.g. "
                                         "--extent 40.")]
-_DEVICE = Annotated[str, typer.Option(help="cpu or cuda, for --checkpoint inference. E.g. "
-                                      "--device cuda.")]
+_DEVICE = Annotated[str, typer.Option(help=f"{listed(DEVICES)}, for --checkpoint inference. "
+                                      "E.g. --device cuda.")]
+#: What render-scan colours points by.
+COLOR_BY = ("gt", "pred", "selection")
 
 
 def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None, pred: Path | None,
@@ -93,7 +97,7 @@ def render_scan_cmd(
     data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
     scan: Annotated[str, typer.Option(help="Scan id SS/NNNNNN. E.g. --scan 00/000000.")],
     out: Annotated[Path, typer.Option(help="PNG to write. E.g. --out scan.png.")],
-    color_by: Annotated[str, typer.Option(help="gt, pred or selection. E.g. --color-by gt.")
+    color_by: Annotated[str, typer.Option(help=f"{listed(COLOR_BY)}. E.g. --color-by gt.")
                         ] = "gt",
     checkpoint: Annotated[Path | None, typer.Option(help="For --color-by pred. E.g. "
                                                     "--checkpoint runs/src/best.pt.")] = None,
@@ -125,8 +129,8 @@ def render_scan_cmd(
             raise OptionError("--store", "--color-by selection needs --store DIR")
         panel = selection_panel(dataset, loaded, store, boxes)
     else:
-        raise OptionError("--color-by", f"unknown value {color_by!r} (choose gt, pred or "
-                                        "selection)")
+        raise OptionError("--color-by", f"unknown value {color_by!r} (choose "
+                                        f"{listed(COLOR_BY)})")
     _render([panel], out, view, size, point_size, extent)
 
 

@@ -10,10 +10,13 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from cli.common import console, counting_progress, reports_errors
+from cli.common import console, counting_progress, listed, reports_errors
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
+from pcal.fileio import atomic_write_text
 from pcal.select.store import LabelStore
+from pcal.select.strategies import REDUCTIONS, STRATEGIES
+from pcal.train.config import DEVICES
 
 app = typer.Typer()
 
@@ -38,7 +41,7 @@ def select_cmd(
     data: Annotated[Path, typer.Option(help="Converted dataset (the pool). E.g. --data kitti_u.")],
     store: Annotated[Path, typer.Option(help="Label store folder (made on first use). E.g. "
                                         "--store labels.")],
-    strategy: Annotated[str, typer.Option(help="random, entropy, margin or vcd. E.g. "
+    strategy: Annotated[str, typer.Option(help=f"{listed(STRATEGIES)}. E.g. "
                                           "--strategy vcd.")],
     checkpoint: Annotated[Path | None, typer.Option(help="Score with this network's "
                                                     "predictions. E.g. --checkpoint "
@@ -48,16 +51,16 @@ def select_cmd(
                                                "probs/.")] = None,
     per_round: Annotated[int, typer.Option(help="Voxels chosen per scan this round. E.g. "
                                            "--per-round 1.")] = 1,
-    voxel_size: Annotated[float, typer.Option(help="Selection voxel size in metres. E.g. "
-                                              "--voxel-size 0.25.")] = 0.25,
-    reduce: Annotated[str, typer.Option(help="Reduction of point scores per voxel: max or "
-                                        "mean. E.g. --reduce mean.")] = "max",
+    select_voxel_size: Annotated[float, typer.Option(help="Selection voxel size in metres. "
+                                                     "E.g. --select-voxel-size 0.25.")] = 0.25,
+    reduce: Annotated[str, typer.Option(help="Reduction of point scores per voxel: "
+                                        f"{listed(REDUCTIONS)}. E.g. --reduce mean.")] = "max",
     split: Annotated[str, typer.Option(help="Split to select in. E.g. --split train.")
                      ] = "train",
     seed: Annotated[int, typer.Option(help="Seed of random scores and tie breaks. E.g. "
                                       "--seed 0.")] = 0,
-    device: Annotated[str, typer.Option(help="cpu or cuda, for --checkpoint. E.g. --device "
-                                        "cuda.")] = "cpu",
+    device: Annotated[str, typer.Option(help=f"{listed(DEVICES)}, for --checkpoint. E.g. "
+                                        "--device cuda.")] = "cpu",
 ) -> None:
     """Score every scan's voxels and record a new round of queries (one voxel per scan by default) in the label store."""  # noqa: E501
     from pcal.select.rounds import probabilities_from_dir, select_round
@@ -75,7 +78,7 @@ def select_cmd(
     progress, advance = counting_progress("selecting", len(dataset.scan_ids(split)))
     with progress:
         entry = select_round(dataset, LabelStore(store), strategy, source, per_round,
-                             voxel_size, reduce, split, seed, on_scan=advance)
+                             select_voxel_size, reduce, split, seed, on_scan=advance)
     console.print(f"Round {entry.round} ({strategy}, reduce {reduce}): "
                   f"{entry.queried_voxels:,} voxels queried, "
                   f"{entry.queried_points:,} points, in {entry.seconds:.1f} s. "
@@ -132,17 +135,16 @@ def export_cmd(
                   f"points, then: pcal annotate --data {data} --store {store} --import DIR")
 
 
-@app.command("store-info", epilog="Example: pcal store-info labels/")
+@app.command("store-info", epilog="Example: pcal store-info --store labels --json store.json")
 @reports_errors
 def store_info_cmd(
-    store: Annotated[Path, typer.Argument(help="Label store folder, e.g. labels.")],
-    as_json: Annotated[bool, typer.Option("--json", help="Print the index as JSON.")] = False,
+    store: Annotated[Path, typer.Option(help="Label store folder. E.g. --store labels.")],
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the index as "
+                                                  "JSON here. E.g. --json store.json.")
+                        ] = None,
 ) -> None:
     """Show a label store: rounds, budget spent, labelled share, per-class counts."""
     index = LabelStore(store).index
-    if as_json:
-        print(json.dumps(index.to_dict(), indent=2))
-        return
     made_for = index.dataset
     console.print(f"Label store {store}: task {made_for['task']}, {made_for['source_path']} "
                   f"split {made_for['split']} ({made_for['scans']} scans), voxel size "
@@ -155,3 +157,5 @@ def store_info_cmd(
     console.print(table)
     if index.totals:
         print_totals(index.totals, "Totals")
+    if json_out is not None:
+        atomic_write_text(json_out, json.dumps(index.to_dict(), indent=2))

@@ -9,26 +9,26 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from cli.common import console, reports_errors
+from cli.common import console, listed, reports_errors
 from pcal.sim.domains import DOMAINS
 
 app = typer.Typer()
 
 
-@app.command("simulate", epilog="Example: pcal simulate sim/kitti64 --sensor kitti64 --scans 20 "
-                               "--sequences 2 --seed 0")
+@app.command("simulate", epilog="Example: pcal simulate --out sim/kitti64 --sensor kitti64 "
+                               "--scans 20 --num-sequences 2 --seed 0")
 @reports_errors
 def simulate_cmd(
-    out: Annotated[Path, typer.Argument(help="Output folder (new, empty, or an interrupted run "
-                                             "of the same command, which resumes), e.g. "
-                                             "sim/kitti64.")],
-    sensor: Annotated[str, typer.Option(help=f"Sensor and domain: {', '.join(DOMAINS)}. "
+    out: Annotated[Path, typer.Option(help="Output folder: new, empty, or an interrupted run "
+                                      "of the same command, which resumes. E.g. --out "
+                                      "sim/kitti64.")],
+    sensor: Annotated[str, typer.Option(help=f"Sensor and domain: {listed(DOMAINS)}. "
                                         "E.g. --sensor nuscenes32.")],
     scans: Annotated[int, typer.Option(help="Number of scans, spread over the sequences. "
                                        "E.g. --scans 20.")],
-    sequences: Annotated[int, typer.Option(help="Number of sequences (or nuScenes scenes); "
-                                           "with two or more, one is a val sequence. E.g. "
-                                           "--sequences 2.")] = 1,
+    num_sequences: Annotated[int, typer.Option(help="Number of sequences (or nuScenes "
+                                               "scenes); with two or more, one is a val "
+                                               "sequence. E.g. --num-sequences 2.")] = 1,
     seed: Annotated[int, typer.Option(help="Random seed; the same arguments give "
                                       "byte-identical files on one machine. E.g. --seed 0.")] = 0,
     range_max: Annotated[float | None, typer.Option(help="Maximum range in metres (default: "
@@ -43,7 +43,7 @@ def simulate_cmd(
     with Progress(TextColumn("simulating"), BarColumn(), MofNCompleteColumn(),
                   TimeRemainingColumn(), console=console, transient=True) as progress:
         bar = progress.add_task("simulate", total=scans)
-        summary = simulate(out, sensor, scans, sequences=sequences, seed=seed,
+        summary = simulate(out, sensor, scans, sequences=num_sequences, seed=seed,
                            range_max=range_max, workers=workers,
                            on_scan=lambda: progress.advance(bar))
     resumed = f" ({summary.resumed} kept from an earlier run)" if summary.resumed else ""

@@ -13,31 +13,33 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cli.common import console, counting_progress, reports_errors
-from pcal.errors import OptionError
-from pcal.train.config import ACTIVE
+from cli.common import console, counting_progress, listed, reports_errors
+from pcal.nn import MODELS
+from pcal.select.strategies import REDUCTIONS, STRATEGIES
+from pcal.train.config import ACTIVE, DEVICES, LOSSES, SUPERVISED
 
 app = typer.Typer()
+
+_DEVICE = Annotated[str, typer.Option(help=f"{listed(DEVICES)}. E.g. --device cuda.")]
 
 
 @app.command("train", epilog="Examples: pcal train --setting target-only --data kitti_u "
                             "--out runs/target --width 0.5 --epochs 20 --batch-size 2 | "
-                            "pcal train --setting asfda --target kitti_u --init runs/src/best.pt "
+                            "pcal train --setting asfda --data kitti_u --init runs/src/best.pt "
                             "--strategy vcd --budget 5 --out runs/asfda")
 @reports_errors
 def train_cmd(
-    setting: Annotated[str, typer.Option(help="source-only or target-only (supervised on "
-                                         "--data), or al, asfda, ada (active on --target). "
-                                         "E.g. --setting asfda.")],
+    setting: Annotated[str, typer.Option(help=f"{listed(SUPERVISED)} (supervised: every "
+                                         f"label of --data), or {listed(ACTIVE)} (active: "
+                                         "--data's train split is the pool to label). E.g. "
+                                         "--setting asfda.")],
+    data: Annotated[Path, typer.Option(help="Converted dataset to train on (its train split; "
+                                       "in the active settings, the target). E.g. --data "
+                                       "kitti_u.")],
     out: Annotated[Path, typer.Option(help="Run folder: config, checkpoints last.pt / best.pt, "
                                       "metrics.jsonl, and the label store labels/. E.g. "
                                       "--out runs/src.")],
-    data: Annotated[Path | None, typer.Option(help="Converted dataset to train on (its train "
-                                              "split). E.g. --data syn_u.")] = None,
-    target: Annotated[Path | None, typer.Option(help="Active settings: the target dataset whose "
-                                                "train split is the pool to label. E.g. "
-                                                "--target kitti_u.")] = None,
-    strategy: Annotated[str, typer.Option(help="Active: random, entropy, margin or vcd. E.g. "
+    strategy: Annotated[str, typer.Option(help=f"Active: {listed(STRATEGIES)}. E.g. "
                                           "--strategy vcd.")] = "vcd",
     budget: Annotated[int, typer.Option(help="Active: voxels labelled per scan in all. E.g. "
                                         "--budget 5.")] = 5,
@@ -50,7 +52,7 @@ def train_cmd(
                                                      "metres. E.g. --select-voxel-size 0.25.")
                                  ] = 0.25,
     reduce: Annotated[str, typer.Option(help="Active: reduction of point scores per voxel, "
-                                        "max or mean. E.g. --reduce max.")] = "max",
+                                        f"{listed(REDUCTIONS)}. E.g. --reduce max.")] = "max",
     init: Annotated[Path | None, typer.Option(help="asfda / ada: the source-pretrained "
                                               "checkpoint. E.g. --init runs/src/best.pt.")
                     ] = None,
@@ -70,7 +72,7 @@ def train_cmd(
     val: Annotated[Path | None, typer.Option(help="Dataset whose val split is evaluated each "
                                              "epoch (default: --data's own val split). E.g. "
                                              "--val kitti_u.")] = None,
-    model: Annotated[str, typer.Option(help="minkunet or spvcnn. E.g. --model spvcnn.")
+    model: Annotated[str, typer.Option(help=f"{listed(MODELS)}. E.g. --model spvcnn.")
                      ] = "minkunet",
     width: Annotated[float, typer.Option(help="Channel width multiplier; 0.5 or 0.25 for CPU. "
                                          "E.g. --width 0.5.")] = 1.0,
@@ -78,10 +80,12 @@ def train_cmd(
     batch_size: Annotated[int, typer.Option(help="Scans per step. E.g. --batch-size 16.")] = 16,
     lr: Annotated[float, typer.Option(help="Peak learning rate (SGD, cosine). E.g. --lr 0.01.")
                   ] = 0.01,
-    loss: Annotated[str, typer.Option(help="ce or ce+lovasz. E.g. --loss ce+lovasz.")] = "ce",
-    voxel_size: Annotated[float, typer.Option(help="Training grid in metres. E.g. "
+    loss: Annotated[str, typer.Option(help=f"{listed(LOSSES)}. E.g. --loss ce+lovasz.")
+                    ] = "ce",
+    voxel_size: Annotated[float, typer.Option(help="Training grid in metres (the selection "
+                                              "grid is --select-voxel-size). E.g. "
                                               "--voxel-size 0.05.")] = 0.05,
-    device: Annotated[str, typer.Option(help="cpu or cuda. E.g. --device cuda.")] = "cpu",
+    device: _DEVICE = "cpu",
     amp: Annotated[bool, typer.Option(help="Mixed precision (float16 on CUDA, bfloat16 on "
                                       "CPU).")] = False,
     seed: Annotated[int, typer.Option(help="Seed of weights, order and augmentation. E.g. "
@@ -102,14 +106,8 @@ def train_cmd(
 
     if nproc > 1 and "WORLD_SIZE" not in os.environ:
         raise typer.Exit(_launch_torchrun(nproc))
-    if (data is None) == (target is None):
-        raise OptionError("--data", "give --data ROOT (supervised) or --target ROOT (active)")
-    if target is not None and setting not in ACTIVE:
-        raise OptionError("--target", f"--setting {setting} trains on --data, not --target")
-    if data is not None and setting in ACTIVE:
-        raise OptionError("--data", f"--setting {setting} labels --target ROOT, not --data")
     optional = {"val": val, "init": init, "source": source}
-    cfg = TrainConfig(setting=setting, data=str(data or target), out=str(out),
+    cfg = TrainConfig(setting=setting, data=str(data), out=str(out),
                       model=model, width=width, epochs=epochs,
                       batch_size=batch_size, lr=lr, loss=loss, voxel_size=voxel_size,
                       device=device, amp=amp, seed=seed, workers=workers, augment=augment,
@@ -183,7 +181,7 @@ def iou_table(evaluation, title: str) -> Table:
 
 
 @app.command("evaluate", epilog="Example: pcal evaluate --checkpoint runs/src/best.pt "
-                               "--data kitti_u --split val --write-labels preds/")
+                               "--data kitti_u --split val --out preds --json eval.json")
 @reports_errors
 def evaluate_cmd(
     checkpoint: Annotated[Path, typer.Option(help="A checkpoint of pcal train. E.g. "
@@ -191,13 +189,12 @@ def evaluate_cmd(
     data: Annotated[Path, typer.Option(help="Converted dataset with ground truth. E.g. "
                                        "--data kitti_u.")],
     split: Annotated[str, typer.Option(help="Split to evaluate. E.g. --split val.")] = "val",
-    write_labels: Annotated[Path | None, typer.Option(help="Also write native predictions "
-                                                      "(raw ids) as DIR/sequences/SS/"
-                                                      "predictions/NNNNNN.label. E.g. "
-                                                      "--write-labels preds.")] = None,
-    device: Annotated[str, typer.Option(help="cpu or cuda. E.g. --device cuda.")] = "cpu",
-    json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as JSON "
-                                                  "here. E.g. --json eval.json.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Also write native predictions (raw ids) "
+                                             "as OUT/sequences/SS/predictions/NNNNNN.label. "
+                                             "E.g. --out preds.")] = None,
+    device: _DEVICE = "cpu",
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the result as "
+                                                  "JSON here. E.g. --json eval.json.")] = None,
 ) -> None:
     """Evaluate a checkpoint on a split: confusion matrix, per-class IoU and mIoU over all points."""  # noqa: E501
     from pcal.datasets.unified import UnifiedDataset
@@ -206,8 +203,7 @@ def evaluate_cmd(
 
     progress, advance = counting_progress("evaluating", len(UnifiedDataset(data).scan_ids(split)))
     with progress:
-        result = evaluate_checkpoint(checkpoint, data, split, device, write_labels,
-                                     on_scan=advance)
+        result = evaluate_checkpoint(checkpoint, data, split, device, out, on_scan=advance)
     console.print(iou_table(result, f"{data} {split} ({result.scans} scans)"))
     missing = [n for n, v in zip(result.class_names, result.ious) if v != v]
     if missing:
@@ -231,7 +227,7 @@ def predict_cmd(
                                          "of unified train ids.")] = False,
     save_probs: Annotated[bool, typer.Option(help="Also write NAME.probs.npy, (N, C) "
                                              "float32 class probabilities.")] = False,
-    device: Annotated[str, typer.Option(help="cpu or cuda. E.g. --device cuda.")] = "cpu",
+    device: _DEVICE = "cpu",
 ) -> None:
     """Predict per-point classes of unlabelled scans (no labels needed)."""
     from pcal.train.predict import predict_files

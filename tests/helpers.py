@@ -1,13 +1,16 @@
-"""Small native datasets for tests, written with pcal's own writers."""
+"""What the tests share: small native datasets written with pcal's own writers, the sample
+data, the spec's tables, and checks of CLI errors and of regenerated datasets."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 
 from pcal.datasets import kitti, nuscenes
-from pcal.datasets.classmaps import RAW_CLASSES
+from pcal.datasets.classmaps import RAW_CLASSES, TASKS
+from pcal.datasets.convert import convert
 
 #: The repository's root.
 REPO = Path(__file__).resolve().parents[1]
@@ -85,3 +88,56 @@ def dataset_differences(made: Path, reference: Path, atol: float = 1e-4) -> list
         elif ours[name] != theirs[name]:
             problems.append(f"{name}: bytes differ")
     return problems
+
+
+def assert_one_line_error(result, *fragments):
+    """The command failed with exit code 2 and one ``pcal: error:`` line holding
+    ``fragments``, and no traceback."""
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("pcal: error: ")
+    for fragment in fragments:
+        assert fragment in lines[0]
+    assert "Traceback" not in result.output
+
+
+#: The committed kitti64 sample's train sequence.
+SAMPLE = SAMPLE_DATA / "kitti64" / "sequences" / "00"
+
+
+def small_dataset(root, points: int, sequences=("00",), radius: float = 20.0):
+    """A converted dataset of one cropped, subsampled kitti64 sample scan per sequence."""
+    xyz = kitti.read_points(SAMPLE / "velodyne" / "000000.bin")
+    labels = kitti.read_labels(SAMPLE / "labels" / "000000.label")
+    near = np.flatnonzero(np.linalg.norm(xyz[:, :2], axis=1) < radius)
+    keep = np.sort(np.random.default_rng(0).choice(near, points, replace=False))
+    for seq in sequences:
+        kitti.write_scan(root / "native", seq, 0, xyz[keep], labels[keep])
+    convert(root / "native", root / "u", "semantickitti", TASKS["syn2kitti"])
+    return root / "u"
+
+
+_DATASET_COLUMNS = {"SemanticKITTI": "semantickitti", "SynLiDAR": "synlidar",
+                    "SemanticPOSS": "semanticposs", "nuScenes": "nuscenes"}
+
+
+def parse_spec_tables(text: str) -> dict[str, dict[str, dict[int, set[int]]]]:
+    """task -> format -> class id -> raw ids, read from the spec's markdown tables."""
+    tables, tasks, columns = {}, [], []
+    for line in text.splitlines():
+        if line.startswith("## Task"):
+            tasks = re.findall(r"`(\w+)`", line)
+            columns = []
+        elif tasks and line.startswith("| id |"):
+            columns = [c.strip().removesuffix(" raw") for c in line.strip("|").split("|")]
+        elif tasks and columns and re.match(r"\| [1-9]", line):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            class_id = int(cells[0])
+            for column, cell in zip(columns[2:], cells[2:]):
+                raw = {int(x) for x in re.findall(r"\d+", cell.split("(")[0])}
+                for task in tasks:
+                    tables.setdefault(task, {}).setdefault(_DATASET_COLUMNS[column], {})[
+                        class_id] = raw
+                    tables[task].setdefault("names", {})[class_id] = cells[1]
+    return tables

@@ -134,7 +134,7 @@ def test_pause_for_annotation_then_resume(domains, tmp_path, run_cli):
 
 def test_sigkill_during_training_then_resume(domains, tmp_path):
     target, _, _ = domains
-    args = [sys.executable, "-m", "cli.main", "train", "--setting", "al", "--target",
+    args = [sys.executable, "-m", "cli.main", "train", "--setting", "al", "--data",
             str(target), "--width", "0.25", "--epochs", "6", "--batch-size", "1",
             "--voxel-size", "0.1", "--budget", "2", "--per-round", "1", "--rounds-every", "1",
             "--strategy", "entropy", "--lr", "0.05", "--no-augment"]
@@ -161,7 +161,7 @@ def test_sigkill_during_training_then_resume(domains, tmp_path):
 
 def test_two_processes_select_what_one_selects_and_train(domains, tmp_path):
     target, _, _ = domains
-    args = ["train", "--setting", "al", "--target", str(target), "--width", "0.25",
+    args = ["train", "--setting", "al", "--data", str(target), "--width", "0.25",
             "--epochs", "3", "--batch-size", "1", "--voxel-size", "0.1", "--budget", "3",
             "--per-round", "3", "--strategy", "vcd", "--lr", "0.05", "--no-augment"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}

@@ -16,30 +16,7 @@ from pcal.datasets.classmaps import (
     load_class_map,
 )
 from pcal.errors import OptionError
-
-_DATASET_COLUMNS = {"SemanticKITTI": "semantickitti", "SynLiDAR": "synlidar",
-                    "SemanticPOSS": "semanticposs", "nuScenes": "nuscenes"}
-
-
-def parse_spec_tables(text: str) -> dict[str, dict[str, dict[int, set[int]]]]:
-    """task -> format -> class id -> raw ids, read from the spec's markdown tables."""
-    tables, tasks, columns = {}, [], []
-    for line in text.splitlines():
-        if line.startswith("## Task"):
-            tasks = re.findall(r"`(\w+)`", line)
-            columns = []
-        elif tasks and line.startswith("| id |"):
-            columns = [c.strip().removesuffix(" raw") for c in line.strip("|").split("|")]
-        elif tasks and columns and re.match(r"\| [1-9]", line):
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            class_id = int(cells[0])
-            for column, cell in zip(columns[2:], cells[2:]):
-                raw = {int(x) for x in re.findall(r"\d+", cell.split("(")[0])}
-                for task in tasks:
-                    tables.setdefault(task, {}).setdefault(_DATASET_COLUMNS[column], {})[
-                        class_id] = raw
-                    tables[task].setdefault("names", {})[class_id] = cells[1]
-    return tables
+from tests.helpers import parse_spec_tables
 
 
 def test_every_raw_id_of_every_spec_table(spec):

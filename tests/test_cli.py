@@ -1,47 +1,47 @@
 """The pcal command line: every bad input gives one line on stderr and exit code 2."""
 
+import json
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+import typer
 
+from cli.main import app
 from pcal.datasets import kitti
-from tests.helpers import make_kitti, make_nuscenes
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.formats import FORMATS
+from pcal.nn import MODELS
+from pcal.render.scans import VIEWS
+from pcal.select.strategies import REDUCTIONS, STRATEGIES
+from pcal.sim.domains import DOMAINS
+from pcal.train.config import LOSSES, SETTINGS
+from tests.helpers import assert_one_line_error, make_kitti, make_nuscenes
 
 CONVERT = ("convert", "--format", "semantickitti", "--task", "syn2kitti")
 
 
-def assert_one_line_error(result, *fragments):
-    assert result.exit_code == 2, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert lines[0].startswith("pcal: error: ")
-    for fragment in fragments:
-        assert fragment in lines[0]
-    assert "Traceback" not in result.output
-
-
 def test_convert_and_info(tmp_path, run_cli):
     src = make_kitti(tmp_path / "src", {"00": 2, "08": 1})
-    result = run_cli(*CONVERT, src, tmp_path / "out")
+    result = run_cli(*CONVERT, "--data", src, "--out", tmp_path / "out")
     assert result.exit_code == 0, result.output
     assert "Converted 3 scans, 600 points" in result.stdout
-    info = run_cli("info", tmp_path / "out")
+    info = run_cli("info", "--data", tmp_path / "out", "--json", tmp_path / "m.json")
     assert info.exit_code == 0
     for text in ("syn2kitti", "split train", "2 scans", "traffic-sign"):
         assert text in info.stdout
-    assert '"task": "syn2kitti"' in run_cli("info", tmp_path / "out", "--json").stdout
+    assert json.loads((tmp_path / "m.json").read_text())["task"] == "syn2kitti"
 
 
 def test_convert_nuscenes_and_map_file(tmp_path, run_cli):
     src = make_nuscenes(tmp_path / "src", {"scene-0001": 2})
     yaml_text = run_cli("classmap", "nus2kitti", "--yaml").stdout
     (tmp_path / "map.yaml").write_text(yaml_text)
-    result = run_cli("convert", src, tmp_path / "out", "-f", "nuscenes", "--map",
+    result = run_cli("convert", "--data", src, "--out", tmp_path / "out", "-f", "nuscenes", "--map",
                      tmp_path / "map.yaml")
     assert result.exit_code == 0, result.output
-    assert "manmade" in run_cli("info", tmp_path / "out").stdout
+    assert "manmade" in run_cli("info", "--data", tmp_path / "out").stdout
 
 
 def _write_bad(src, kind):
@@ -71,7 +71,7 @@ def _write_bad(src, kind):
 def test_convert_bad_files(tmp_path, run_cli, kind, fragments):
     src = make_kitti(tmp_path / "src", {"00": 2})
     _write_bad(src, kind)
-    assert_one_line_error(run_cli(*CONVERT, src, tmp_path / "out"), *fragments)
+    assert_one_line_error(run_cli(*CONVERT, "--data", src, "--out", tmp_path / "out"), *fragments)
     assert not (tmp_path / "out").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]
 
@@ -84,29 +84,47 @@ def test_convert_bad_files(tmp_path, run_cli, kind, fragments):
 ])
 def test_convert_bad_options(tmp_path, run_cli, args, fragments):
     src = make_kitti(tmp_path / "src", {"00": 1})
-    assert_one_line_error(run_cli("convert", src, tmp_path / "out", *args), *fragments)
+    assert_one_line_error(run_cli("convert", "--data", src, "--out", tmp_path / "out", *args),
+                          *fragments)
 
 
 def test_convert_missing_source(tmp_path, run_cli):
-    assert_one_line_error(run_cli(*CONVERT, tmp_path / "nope", tmp_path / "out"),
+    assert_one_line_error(run_cli(*CONVERT, "--data", tmp_path / "nope", "--out", tmp_path / "out"),
                           "nope", "no such folder")
 
 
 def test_info_unreadable_manifest(tmp_path, run_cli):
     (tmp_path / "pcal.yaml").write_text("classes: [")
-    assert_one_line_error(run_cli("info", tmp_path), "pcal.yaml", "not valid YAML")
-    assert_one_line_error(run_cli("info", tmp_path / "none"), "pcal.yaml", "no such file")
+    assert_one_line_error(run_cli("info", "--data", tmp_path), "pcal.yaml", "not valid YAML")
+    assert_one_line_error(run_cli("info", "--data", tmp_path / "none"), "pcal.yaml",
+                          "no such file")
+
+
+COMMANDS = typer.main.get_command(app).commands
 
 
 def test_every_command_documents_its_options(run_cli):
-    commands = ("convert", "info", "classmap", "simulate", "train", "evaluate", "predict",
-                "select", "annotate", "export-queries", "store-info", "render-errors",
-                "render-scan", "render-frequency", "demo")
-    for command in commands:
-        result = run_cli(command, "--help")
+    assert len(COMMANDS) >= 15
+    for name, command in COMMANDS.items():
+        result = run_cli(name, "--help")
         assert result.exit_code == 0
         text = " ".join(result.stdout.split())
-        assert "Example" in text and "pcal " + command in text, command
+        assert "Example" in text and "pcal " + name in text, name
+        for param in command.params:
+            assert param.name == "help" or getattr(param, "help", None), (name, param.name)
+
+
+@pytest.mark.parametrize("command, option, registry", [
+    ("train", "strategy", STRATEGIES), ("select", "strategy", STRATEGIES),
+    ("train", "model", MODELS), ("train", "loss", LOSSES), ("train", "setting", SETTINGS),
+    ("train", "reduce", REDUCTIONS), ("select", "reduce", REDUCTIONS),
+    ("render-errors", "view", VIEWS), ("render-scan", "view", VIEWS),
+    ("convert", "format", FORMATS), ("convert", "task", TASKS), ("simulate", "sensor", DOMAINS),
+])
+def test_choice_lists_in_help_come_from_the_registries(command, option, registry):
+    (param,) = [p for p in COMMANDS[command].params if p.name == option]
+    for name in registry:
+        assert name in param.help, (command, option, name)
 
 
 def test_console_script_runs():

@@ -8,7 +8,7 @@ from pcal.datasets.convert import convert
 from pcal.datasets.pointfile import read_point_file
 from pcal.datasets.real import convert_real_semantickitti
 from pcal.datasets.unified import UnifiedDataset
-from tests.test_classmaps import parse_spec_tables
+from tests.helpers import parse_spec_tables
 
 
 def test_semantickitti_counts_match_the_spec(real, spec, tmp_path):

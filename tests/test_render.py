@@ -10,6 +10,7 @@ from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import OptionError
 from pcal.render.frequency import frequency_groups, log_heights, render_frequency
 from pcal.render.scans import (
     CORRECT_RGB,
@@ -22,8 +23,7 @@ from pcal.render.scans import (
 )
 from pcal.select import rounds
 from pcal.select.store import LabelStore
-from tests.test_cli import assert_one_line_error
-from tests.test_train import SAMPLE
+from tests.helpers import SAMPLE, assert_one_line_error
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +138,7 @@ def test_render_cli_errors(sample, tmp_path, run_cli):
     assert_one_line_error(run_cli("render-scan", "--data", dataset.root, "--scan", "00/000000",
                                   "--out", tmp_path / "y.png", "--size", "big"), "--size")
     assert not (tmp_path / "x.png").exists() and not (tmp_path / "y.png").exists()
-    with pytest.raises(Exception, match="WIDTHxHEIGHT"):
+    with pytest.raises(OptionError, match="WIDTHxHEIGHT"):
         parse_size("12")
 
 

@@ -16,7 +16,7 @@ from pcal.errors import OptionError
 from pcal.select import rounds
 from pcal.select.store import LabelStore, voxels_of_queries
 from pcal.voxel import voxelize
-from tests.test_cli import assert_one_line_error
+from tests.helpers import assert_one_line_error
 
 
 @pytest.fixture(scope="module")
@@ -179,9 +179,9 @@ def test_select_cli_with_probs_dir_and_store_info(pool, tmp_path, run_cli):
     assert result.exit_code == 0, result.output
     assert "Round 1 (margin, reduce mean): 3 voxels" in " ".join(result.stdout.split())
     assert run_cli("annotate", "--data", pool.root, "--store", store, "--oracle").exit_code == 0
-    info = run_cli("store-info", store)
+    info = run_cli("store-info", "--store", store, "--json", tmp_path / "index.json")
     assert info.exit_code == 0 and "margin (mean)" in info.stdout and "yes" in info.stdout
-    assert json.loads(run_cli("store-info", store, "--json").stdout)["totals"]["scans"] == 3
+    assert json.loads((tmp_path / "index.json").read_text())["totals"]["scans"] == 3
 
 
 def test_select_cli_errors(pool, tmp_path, run_cli):
@@ -192,7 +192,55 @@ def test_select_cli_errors(pool, tmp_path, run_cli):
     np.save(tmp_path / "p/00/000000.npy", np.ones((3, 19), np.float32))
     assert_one_line_error(run_cli(*base, "--strategy", "vcd", "--probs", tmp_path / "p"),
                           "probabilities have shape (3, 19)")
-    assert_one_line_error(run_cli("store-info", tmp_path / "nowhere"), "store.json",
+    assert_one_line_error(run_cli("store-info", "--store", tmp_path / "nowhere"), "store.json",
                           "not a pcal label store")
     assert_one_line_error(run_cli("annotate", "--data", pool.root, "--store", tmp_path / "s"),
                           "give either --oracle or --import")
+
+
+def test_store_api_commits_marks_and_reloads(pool, tmp_path):
+    store = LabelStore(tmp_path / "s")
+    rounds.select_round(pool, store, "random", None, per_round=2)
+    entry = store.open_round()
+    assert entry.round == 1 and entry.queried_voxels == 6 and not entry.annotated
+    other = LabelStore(tmp_path / "s")  # another process's view of the same store
+    assert other.rounds[0] == entry
+    rounds.annotate_round(pool, store, rounds.oracle)
+    assert store.open_round() is None and store.totals["annotated_voxels"] == 6
+    assert other.rounds[0].annotated is False  # its index was read before the annotation
+    assert other.reload().rounds[0].annotated is True
+    assert other.totals == store.totals
+    index = json.loads(store.index_path.read_text())
+    assert list(index) == ["format", "dataset", "voxel_size", "rounds", "totals"]
+    assert index["rounds"][0]["annotated"] is True
+
+
+def test_open_query_points_are_the_points_of_the_open_voxels(pool, tmp_path):
+    store = LabelStore(tmp_path / "s")
+    rounds.select_round(pool, store, "random", None, per_round=2, seed=3)
+    scan = pool.load(pool.scan_ids("train")[0])
+    queries = store.open_query_points(scan)
+    assert len(queries) == 2
+    voxels = voxelize(scan.points[:, :3], 0.25)
+    lo, hi = queries.bounds()
+    for q, row in enumerate(queries.rows):
+        points = queries.points(q)
+        assert len(points) and np.all(voxels.coords[voxels.inverse[points]] == row[1:4])
+        xyz = scan.points[points, :3]
+        assert np.all((xyz >= lo[q] - 1e-6) & (xyz < hi[q] + 1e-6))
+    assert queries.mask.sum() == sum(len(queries.points(q)) for q in range(2))
+    rounds.annotate_round(pool, store, rounds.oracle)
+    assert len(store.open_query_points(scan)) == 0 and not store.open_query_points(scan).mask.any()
+    assert len(store.query_points(scan)) == 2  # annotated queries stay in the record
+
+
+def test_store_index_with_a_missing_key_is_one_error(pool, tmp_path):
+    from pcal.errors import ManifestError
+
+    store = LabelStore(tmp_path / "s")
+    rounds.select_round(pool, store, "random", None)
+    index = json.loads(store.index_path.read_text())
+    del index["rounds"][0]["strategy"]
+    store.index_path.write_text(json.dumps(index))
+    with pytest.raises(ManifestError, match="invalid label store index"):
+        LabelStore(tmp_path / "s").open_round()

@@ -175,12 +175,12 @@ def test_bad_arguments(tmp_path):
 
 
 def test_simulate_cli(tmp_path, run_cli):
-    result = run_cli("simulate", tmp_path / "s", "--sensor", "kitti64", "--scans", "2",
-                     "--sequences", "2")
+    result = run_cli("simulate", "--out", tmp_path / "s", "--sensor", "kitti64", "--scans", "2",
+                     "--num-sequences", "2")
     assert result.exit_code == 0, result.output
     assert "Simulated 2 kitti64 scans" in result.stdout and "40 road" in result.stdout
     assert kitti.list_sequences(tmp_path / "s") == ["00", "08"]
-    bad = run_cli("simulate", tmp_path / "t", "--sensor", "hdl32", "--scans", "1")
+    bad = run_cli("simulate", "--out", tmp_path / "t", "--sensor", "hdl32", "--scans", "1")
     assert bad.exit_code == 2 and bad.stderr.count("\n") == 1
     assert "unknown sensor 'hdl32'" in bad.stderr
 

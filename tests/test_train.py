@@ -8,8 +8,8 @@ import torch
 
 from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
-from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import OptionError
 from pcal.nn.models import SPVCNN, VoxelInput
 from pcal.train.checkpoint import Task
 from pcal.train.config import TrainConfig
@@ -19,21 +19,7 @@ from pcal.train.loop import fit
 from pcal.train.losses import lovasz_softmax, segmentation_loss
 from pcal.train.metrics import confusion_matrix, iou_per_class, mean_iou
 from pcal.train.predictor import Predictor
-from tests.helpers import SAMPLE_DATA
-
-SAMPLE = SAMPLE_DATA / "kitti64" / "sequences" / "00"
-
-
-def small_dataset(root, points: int, sequences=("00",), radius: float = 20.0):
-    """A converted dataset of one cropped, subsampled kitti64 sample scan per sequence."""
-    xyz = kitti.read_points(SAMPLE / "velodyne" / "000000.bin")
-    labels = kitti.read_labels(SAMPLE / "labels" / "000000.label")
-    near = np.flatnonzero(np.linalg.norm(xyz[:, :2], axis=1) < radius)
-    keep = np.sort(np.random.default_rng(0).choice(near, points, replace=False))
-    for seq in sequences:
-        kitti.write_scan(root / "native", seq, 0, xyz[keep], labels[keep])
-    convert(root / "native", root / "u", "semantickitti", TASKS["syn2kitti"])
-    return root / "u"
+from tests.helpers import small_dataset
 
 
 def config(data, out, **kw):
@@ -80,7 +66,7 @@ def _stop_after(steps):
 def test_resume_refuses_other_options(tmp_path):
     data = small_dataset(tmp_path, 2_000)
     fit(config(data, tmp_path / "run", epochs=1))
-    with pytest.raises(Exception, match="other options"):
+    with pytest.raises(OptionError, match="other options"):
         fit(config(data, tmp_path / "run", epochs=1, lr=0.5), resume=True)
 
 

@@ -5,9 +5,7 @@ import torch
 
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
-from tests.helpers import make_kitti
-from tests.test_cli import assert_one_line_error
-from tests.test_train import small_dataset
+from tests.helpers import assert_one_line_error, make_kitti, small_dataset
 
 TRAIN = ("train", "--setting", "target-only", "--width", "0.25", "--epochs", "1",
          "--batch-size", "1", "--voxel-size", "0.1")

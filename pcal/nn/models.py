@@ -151,5 +151,3 @@ class SPVCNN(MinkUNet):
                     y = self._to_voxels(y, z, index)
         return self.classifier(z)
 
-
-MODELS = {"minkunet": MinkUNet, "spvcnn": SPVCNN}

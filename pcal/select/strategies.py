@@ -15,7 +15,6 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-import torch
 
 from pcal.voxel import VoxelMap
 
@@ -30,6 +29,8 @@ def point_entropy(probs: np.ndarray) -> np.ndarray:
     >>> [round(float(h), 4) for h in point_entropy(np.array([[1.0, 0.0], [0.5, 0.5]]))]
     [0.0, 0.6931]
     """
+    import torch  # late: listing STRATEGIES (pcal --help) needs no torch
+
     p = torch.from_numpy(np.ascontiguousarray(probs, dtype=np.float32))
     ones = torch.ones(p.shape[1])
     p_log_p = torch.log(p).mul_(p)
@@ -83,6 +84,8 @@ def reduce_per_voxel(values: np.ndarray, voxels: VoxelMap, reduce: str) -> np.nd
         return np.bincount(voxels.inverse, weights=values, minlength=voxels.num_voxels) \
             / voxels.counts
     if reduce == "max":
+        import torch
+
         out = torch.full((voxels.num_voxels,), -torch.inf, dtype=torch.float64)
         out.scatter_reduce_(0, torch.from_numpy(voxels.inverse),
                             torch.from_numpy(np.asarray(values, dtype=np.float64)), "amax")

@@ -14,7 +14,7 @@ from pcal.datasets.classmaps import raw_id_table
 from pcal.datasets.manifest import Manifest
 from pcal.errors import BadFileError, OptionError
 from pcal.fileio import atomic_path
-from pcal.nn.models import MODELS
+from pcal.nn import build_network
 
 FORMAT = 1
 _KEYS = ("format", "config", "task", "model", "epoch", "step")
@@ -87,4 +87,4 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
 
 def build_model(config: dict, num_classes: int) -> torch.nn.Module:
     """The network a config describes (4 input features: x, y, z, intensity)."""
-    return MODELS[config["model"]](4, num_classes, config["width"])
+    return build_network(config["model"], 4, num_classes, config["width"])

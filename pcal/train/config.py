@@ -5,11 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from pcal.errors import OptionError
+from pcal.nn import MODELS
 
 SUPERVISED = ("source-only", "target-only")
 ACTIVE = ("al", "asfda", "ada")
 SETTINGS = SUPERVISED + ACTIVE
 LOSSES = ("ce", "ce+lovasz")
+DEVICES = ("cpu", "cuda")
 
 
 @dataclass(frozen=True)
@@ -74,10 +76,8 @@ class TrainConfig:
         return min(self.per_round, self.budget - self.per_round * (round_ - 1))
     def check(self) -> TrainConfig:
         """Raise :class:`OptionError` for a value pcal does not know; returns self."""
-        from pcal.nn.models import MODELS
-
         choices = {"--setting": (self.setting, SETTINGS), "--model": (self.model, MODELS),
-                   "--loss": (self.loss, LOSSES), "--device": (self.device, ("cpu", "cuda"))}
+                   "--loss": (self.loss, LOSSES), "--device": (self.device, DEVICES)}
         for option, (value, allowed) in choices.items():
             if value not in allowed:
                 raise OptionError(option, f"unknown value {value!r} (choose from "
