@@ -5,6 +5,8 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.pcal-installed
 # A CPU build of torch (a bare `torch` requirement pulls a multi-GB CUDA build).
 TORCH ?= torch==2.13.0
+# Real sample scans beside the repository, where present: the demo also evaluates on them.
+REAL_DATA ?= $(wildcard ../shared/data/real)
 
 .PHONY: install test demo bench lint clean
 
@@ -28,7 +30,7 @@ test: install
 	$(BIN)/pytest
 
 demo: install
-	$(BIN)/pcal demo
+	$(BIN)/pcal demo $(if $(REAL_DATA),--real-data $(REAL_DATA))
 
 bench: install
 	$(BIN)/python -m benchmarks.convert

@@ -67,6 +67,7 @@ def check_budget(target, out, budget):
                               np.isin(vm.inverse, voxels_of_queries(vm, record.queries)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("setting", ["al", "asfda", "ada"])
 def test_setting_spends_the_budget_and_beats_its_round_0_model(domains, tmp_path, setting):
     target, source, init = domains
@@ -91,6 +92,7 @@ def test_active_options_are_checked(domains, tmp_path):
         fit(config(target, tmp_path / "c", "ada", init="x.pt"))
 
 
+@pytest.mark.slow
 def test_interrupted_active_run_resumes_to_the_same_result(domains, tmp_path):
     target, _, _ = domains
     full = fit(config(target, tmp_path / "full", "al", augment=True))
@@ -111,6 +113,7 @@ def test_interrupted_active_run_resumes_to_the_same_result(domains, tmp_path):
                      for r in json.loads(b)["rounds"]]
 
 
+@pytest.mark.slow
 def test_pause_for_annotation_then_resume(domains, tmp_path, run_cli):
     target, _, _ = domains
     cfg = config(target, tmp_path / "run", "al", pause_for_annotation=True)
@@ -132,6 +135,7 @@ def test_pause_for_annotation_then_resume(domains, tmp_path, run_cli):
     assert again["paused"] == 2  # trained epoch 0, paused before round 2
 
 
+@pytest.mark.slow
 def test_sigkill_during_training_then_resume(domains, tmp_path):
     target, _, _ = domains
     args = [sys.executable, "-m", "cli.main", "train", "--setting", "al", "--data",
@@ -159,6 +163,7 @@ def test_sigkill_during_training_then_resume(domains, tmp_path):
     assert full[-1]["val_miou"] == pytest.approx(part[-1]["val_miou"])
 
 
+@pytest.mark.slow
 def test_two_processes_select_what_one_selects_and_train(domains, tmp_path):
     target, _, _ = domains
     args = ["train", "--setting", "al", "--data", str(target), "--width", "0.25",
@@ -196,6 +201,7 @@ select_round(UnifiedDataset(target), LabelStore(store), "entropy", slow, per_rou
 """
 
 
+@pytest.mark.slow
 def test_sigkill_during_a_selection_round(domains, tmp_path):
     target, _, _ = domains
     env = {**os.environ, "PYTHONPATH": str(REPO)}

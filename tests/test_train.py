@@ -28,6 +28,7 @@ def config(data, out, **kw):
     return TrainConfig(**{**base, **kw})
 
 
+@pytest.mark.slow
 def test_training_overfits_one_scan(tmp_path):
     data = small_dataset(tmp_path, 10_000)
     losses = []
