@@ -5,7 +5,11 @@ The CLI prints ``str(error)`` as one line and exits with code 2.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
 
 
 class PcalError(Exception):
@@ -27,3 +31,21 @@ class ManifestError(PcalError):
 
 class OptionError(PcalError):
     """An option has a value pcal does not know (format, task, side, ...)."""
+
+
+def lookup(registry: Mapping[str, T], name: str, option: str, what: str) -> T:
+    """``registry[name]``; raises :class:`OptionError` naming ``option`` and the choices for an
+    unknown ``name`` (``what`` it is: "task", "sensor", ...).
+
+    Examples
+    --------
+    >>> lookup({"a": 1}, "b", "--letter", "letter")
+    Traceback (most recent call last):
+    ...
+    pcal.errors.OptionError: --letter: unknown letter 'b' (choose from a)
+    """
+    try:
+        return registry[name]
+    except KeyError:
+        raise OptionError(option, f"unknown {what} {name!r} (choose from "
+                                  f"{', '.join(registry)})") from None

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
-from pcal.errors import OptionError
+from pcal.errors import OptionError, lookup
 from pcal.select.strategies import STRATEGIES
 from pcal.sim.domains import DOMAINS
 from pcal.sim.simulate import simulate
@@ -105,11 +105,7 @@ def make_task_data(work: Path, task: str, scale: Scale, seed: int = 0,
 
 def get_task(name: str) -> SimulatedTask:
     """The simulated task ``name``; raises :class:`OptionError` for an unknown one."""
-    try:
-        return SIMULATED_TASKS[name]
-    except KeyError:
-        raise OptionError("--tasks", f"unknown task {name!r} (choose from "
-                                     f"{', '.join(SIMULATED_TASKS)})") from None
+    return lookup(SIMULATED_TASKS, name, "--tasks", "task")
 
 
 def active_cells(settings: tuple[str, ...] = ACTIVE,

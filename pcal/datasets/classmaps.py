@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pcal.errors import OptionError
+from pcal.errors import OptionError, lookup
 
 #: Native formats and the raw ids each defines (id -> name).
 RAW_CLASSES: dict[str, dict[int, str]] = {
@@ -252,11 +252,7 @@ TASKS: dict[str, ClassMap] = {
 
 def get_task(name: str) -> ClassMap:
     """The built-in task ``name``; raises :class:`OptionError` for an unknown one."""
-    try:
-        return TASKS[name]
-    except KeyError:
-        choices = ", ".join(TASKS)
-        raise OptionError("--task", f"unknown task {name!r} (choose from {choices})") from None
+    return lookup(TASKS, name, "--task", "task")
 
 
 def _bad(path: Path, reason: str) -> OptionError:

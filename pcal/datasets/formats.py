@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pcal.errors import OptionError
+from pcal.errors import lookup
 
 
 @dataclass(frozen=True)
@@ -50,9 +50,4 @@ FORMATS: dict[str, NativeFormat] = {
 
 def get_format(name: str) -> NativeFormat:
     """The native format ``name``; raises :class:`OptionError` for an unknown one."""
-    try:
-        return FORMATS[name]
-    except KeyError:
-        raise OptionError(
-            "--format", f"unknown format {name!r} (choose from {', '.join(FORMATS)})"
-        ) from None
+    return lookup(FORMATS, name, "--format", "format")

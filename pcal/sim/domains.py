@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pcal.errors import OptionError
+from pcal.errors import OptionError, lookup
 from pcal.sim.scene import SceneStats
 from pcal.sim.sensors import SENSORS, Sensor
 
@@ -65,8 +65,4 @@ DOMAINS: dict[str, Domain] = {
 
 def get_domain(name: str) -> Domain:
     """The domain of sensor ``name``; raises :class:`OptionError` for an unknown one."""
-    try:
-        return DOMAINS[name]
-    except KeyError:
-        raise OptionError("--sensor", f"unknown sensor {name!r} (choose from "
-                                      f"{', '.join(DOMAINS)})") from None
+    return lookup(DOMAINS, name, "--sensor", "sensor")
