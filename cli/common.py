@@ -9,6 +9,7 @@ from collections.abc import Callable
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+from typer.core import TyperGroup
 
 from pcal.errors import PcalError
 
@@ -43,6 +44,35 @@ def listed(names) -> str:
     """Names for a help text: ``"a, b or c"``."""
     names = list(names)
     return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
+#: Click's UsageError as Typer raises it (recent Typers bundle their own Click).
+UsageError = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError")
+
+
+class OneLineErrors(TyperGroup):
+    """The app's command group: a usage error (an unknown option, a missing or malformed value,
+    a number out of range) is one line and exit 2, like every other bad input, instead of
+    Click's box."""
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        """Run the command line; one line on stderr for a usage error."""
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except UsageError as e:
+            if type(e).__name__ == "NoArgsIsHelpError":  # plain `pcal`: the help
+                print(e.ctx.get_help())
+                sys.exit(0)
+            command = f" (see {e.ctx.command_path} --help)" if e.ctx is not None else ""
+            print(f"pcal: error: {' '.join(e.format_message().split())}{command}",
+                  file=sys.stderr)
+            sys.exit(EXIT_BAD_INPUT)
+        except typer.Abort:
+            print("pcal: aborted", file=sys.stderr)
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
 
 
 def split_list(value: str | None) -> list[str] | None:

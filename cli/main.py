@@ -5,9 +5,11 @@ from __future__ import annotations
 import typer
 
 from cli import data, demo, render, select, sim, train
+from cli.common import OneLineErrors
 
 app = typer.Typer(
     name="pcal",
+    cls=OneLineErrors,
     help="pcal: voxel-centric active learning for LiDAR semantic segmentation.",
     no_args_is_help=True,
     add_completion=False,

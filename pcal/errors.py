@@ -5,6 +5,7 @@ The CLI prints ``str(error)`` as one line and exits with code 2.
 
 from __future__ import annotations
 
+import errno
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TypeVar
@@ -31,6 +32,22 @@ class ManifestError(PcalError):
 
 class OptionError(PcalError):
     """An option has a value pcal does not know (format, task, side, ...)."""
+
+
+class BusyError(PcalError):
+    """Another process holds the lock of a label store, run folder or conversion."""
+
+
+class WriteError(PcalError):
+    """A file could not be written (disk full, no permission, a folder in the way)."""
+
+    @classmethod
+    def of(cls, path: str | Path, error: OSError) -> WriteError:
+        """The error of writing ``path`` that raised ``error``, said in words."""
+        if error.errno == errno.ENOSPC:
+            return cls(path, "cannot write: no space left on device (the disk is full)")
+        reason = error.strerror or str(error)
+        return cls(path, f"cannot write: {reason[:1].lower()}{reason[1:]}")
 
 
 def lookup(registry: Mapping[str, T], name: str, option: str, what: str) -> T:

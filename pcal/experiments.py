@@ -146,7 +146,7 @@ def run_cell(cfg: TrainConfig, title: str, stage: Stage = no_progress) -> list[d
     metrics lines."""
     out = Path(cfg.out)
     with stage(f"training {title}", cfg.epochs) as advance:
-        fit(cfg, resume=(out / LAST).exists(), on_epoch=lambda _: advance())
+        fit(cfg, resume=True, on_epoch=lambda _: advance())
     return [json.loads(line) for line in (out / METRICS_NAME).read_text().splitlines()]
 
 

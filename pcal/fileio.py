@@ -1,14 +1,22 @@
-"""Atomic file writes: write to a temporary file beside the target, then rename."""
+"""Atomic file writes (a temporary file beside the target, then a rename) and exclusive locks.
+
+A failed write raises :class:`~pcal.errors.WriteError` naming the target, never the temporary
+file, and leaves the target as it was.
+"""
 
 from __future__ import annotations
 
+import fcntl
 import os
+import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+
+from pcal.errors import BadFileError, BusyError, WriteError
 
 
 def _read_umask() -> int:
@@ -22,10 +30,13 @@ _FILE_MODE = 0o666 & ~_read_umask()
 
 
 def _temp_beside(path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # the temporary name keeps the suffix: writers such as Open3D choose the format by it
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.",
-                                suffix=f".tmp{path.suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # the temporary name keeps the suffix: writers such as Open3D choose the format by it
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.",
+                                    suffix=f".tmp{path.suffix}")
+    except OSError as e:
+        raise WriteError.of(path, e) from None
     os.fchmod(fd, _FILE_MODE)
     os.close(fd)
     return Path(name)
@@ -42,18 +53,11 @@ def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = False) ->
     >>> p.read_bytes()
     b'hello'
     """
-    path = Path(path)
-    tmp = _temp_beside(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+        if fsync:
+            f.flush()
+            os.fsync(f.fileno())
 
 
 def atomic_write_text(path: str | Path, text: str, *, fsync: bool = False) -> None:
@@ -64,12 +68,16 @@ def atomic_write_text(path: str | Path, text: str, *, fsync: bool = False) -> No
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path`` to write to; renamed to ``path`` when the block ends
-    without an error, removed otherwise."""
+    without an error, removed otherwise. An OSError of the block or the rename becomes a
+    :class:`~pcal.errors.WriteError` naming ``path``."""
     path = Path(path)
     tmp = _temp_beside(path)
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise WriteError.of(path, e) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -79,3 +87,64 @@ def atomic_write_array(path: str | Path, array: np.ndarray) -> None:
     """Write ``array`` as raw C-order bytes (``ndarray.tofile``) atomically."""
     with atomic_path(path) as tmp:
         np.ascontiguousarray(array).tofile(tmp)
+
+
+def lock_path(path: str | Path) -> Path:
+    """Where the lock of ``path`` (a folder or file) lives: ``.NAME.lock`` beside it."""
+    path = Path(path)
+    return path.parent / f".{path.name}.lock"
+
+
+@contextmanager
+def exclusive(path: str | Path) -> Iterator[None]:
+    """Hold the exclusive lock of ``path`` (the file :func:`lock_path`, there while held).
+
+    Raises :class:`~pcal.errors.BusyError` naming ``path`` and the holding process where
+    another process holds it. The lock is the operating system's (``flock``): a killed holder
+    releases it. Not reentrant: a process takes each lock once.
+    """
+    lock = lock_path(path)
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        fd = _locked_fd(lock, path)
+    except OSError as e:
+        raise WriteError.of(lock, e) from None
+    try:
+        command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"process {os.getpid()} ({command})".encode(), 0)
+        yield
+    finally:
+        lock.unlink(missing_ok=True)  # still holding it: a waiting process sees a new file
+        os.close(fd)
+
+
+def _locked_fd(lock: Path, path: str | Path) -> int:
+    """An fd of ``lock`` holding its flock, retried where a releasing holder removed it."""
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, _FILE_MODE)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 1024, 0).decode(errors="replace").strip()
+            os.close(fd)
+            raise BusyError(path, f"in use by {holder or 'another process'}; wait for it to "
+                                  "finish") from None
+        try:
+            if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+                return fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)  # the file was removed while we waited: lock the one there now
+
+
+def read_text(path: str | Path) -> str:
+    """The UTF-8 text of ``path``; raises :class:`~pcal.errors.BadFileError` naming it where it
+    cannot be read or is not UTF-8."""
+    try:
+        return Path(path).read_bytes().decode("utf-8")
+    except OSError as e:
+        raise BadFileError(path, f"cannot read ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise BadFileError(path, f"not UTF-8 text (byte {e.object[e.start]:#04x} at offset "
+                                 f"{e.start})") from None

@@ -10,10 +10,31 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcal.errors import OptionError
+
 #: Bits per packed coordinate; coordinates must lie in [-2**(BITS-1), 2**(BITS-1)).
 COORD_BITS = 18
 _OFFSET = 1 << (COORD_BITS - 1)
 _MASK = (1 << COORD_BITS) - 1
+
+
+#: Voxel sizes pcal takes, in metres: every key of a scan within +-1000 m fits down to 0.01 m.
+VOXEL_SIZE_RANGE = (0.01, 100.0)
+
+
+def check_voxel_size(option: str, size: float) -> float:
+    """``size`` if it is a number of metres in :data:`VOXEL_SIZE_RANGE`; else raises
+    :class:`~pcal.errors.OptionError` naming ``option``.
+
+    Examples
+    --------
+    >>> check_voxel_size("--select-voxel-size", 0.25)
+    0.25
+    """
+    low, high = VOXEL_SIZE_RANGE
+    if not low <= size <= high:  # NaN fails too
+        raise OptionError(option, f"must be {low:g} to {high:g} metres, got {size}")
+    return size
 
 
 def voxel_coords(xyz: np.ndarray, size: float) -> np.ndarray:

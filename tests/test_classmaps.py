@@ -15,7 +15,7 @@ from pcal.datasets.classmaps import (
     kitti_rgb,
     load_class_map,
 )
-from pcal.errors import OptionError
+from pcal.errors import BadFileError, OptionError
 from tests.helpers import parse_spec_tables
 
 
@@ -96,8 +96,11 @@ def test_unreadable_map_names_the_file(tmp_path):
     bad.write_text("classes: [unclosed")
     with pytest.raises(OptionError, match=r"bad.yaml: invalid class map: not valid YAML"):
         load_class_map(bad)
-    with pytest.raises(OptionError, match="cannot read class map"):
+    with pytest.raises(BadFileError, match="missing.yaml: cannot read"):
         load_class_map(tmp_path / "missing.yaml")
+    (tmp_path / "latin1.yaml").write_bytes("task: caf\xe9".encode("latin-1"))
+    with pytest.raises(BadFileError, match=r"latin1.yaml: not UTF-8 text \(byte 0xe9 at offset 9"):
+        load_class_map(tmp_path / "latin1.yaml")
 
 
 def test_unknown_task():

@@ -189,7 +189,7 @@ def test_select_cli_errors(pool, tmp_path, run_cli):
     assert_one_line_error(run_cli(*base, "--strategy", "bald"), "--strategy", "unknown strategy")
     assert_one_line_error(run_cli(*base, "--strategy", "vcd"), "needs --checkpoint or --probs")
     (tmp_path / "p" / "00").mkdir(parents=True)
-    np.save(tmp_path / "p/00/000000.npy", np.ones((3, 19), np.float32))
+    np.save(tmp_path / "p/00/000000.npy", np.full((3, 19), 1 / 19, np.float32))
     assert_one_line_error(run_cli(*base, "--strategy", "vcd", "--probs", tmp_path / "p"),
                           "probabilities have shape (3, 19)")
     assert_one_line_error(run_cli("store-info", "--store", tmp_path / "nowhere"), "store.json",
@@ -242,5 +242,5 @@ def test_store_index_with_a_missing_key_is_one_error(pool, tmp_path):
     index = json.loads(store.index_path.read_text())
     del index["rounds"][0]["strategy"]
     store.index_path.write_text(json.dumps(index))
-    with pytest.raises(ManifestError, match="invalid label store index"):
+    with pytest.raises(ManifestError, match="invalid label store round: missing key .strategy."):
         LabelStore(tmp_path / "s").open_round()

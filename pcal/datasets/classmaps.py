@@ -13,6 +13,7 @@ import numpy as np
 import yaml
 
 from pcal.errors import OptionError, lookup
+from pcal.fileio import read_text
 
 #: Native formats and the raw ids each defines (id -> name).
 RAW_CLASSES: dict[str, dict[int, str]] = {
@@ -307,9 +308,7 @@ def load_class_map(path: str | Path) -> ClassMap:
     """Read a user class map from YAML (the shape of :meth:`ClassMap.to_dict`)."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise OptionError(path, f"cannot read class map: {e.strerror}") from None
+        data = yaml.safe_load(read_text(path))
     except yaml.YAMLError as e:
         raise _bad(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
     return class_map_from_dict(data, path)

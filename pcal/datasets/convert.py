@@ -28,7 +28,7 @@ from pcal.datasets.formats import VAL_SHARE, NativeFormat, get_format
 from pcal.datasets.manifest import Manifest, write_manifest
 from pcal.datasets.scan import check_label_count, check_points
 from pcal.errors import BadFileError, OptionError
-from pcal.fileio import atomic_write_text
+from pcal.fileio import atomic_write_text, exclusive
 
 SUMMARY_NAME = "conversion.json"
 
@@ -232,7 +232,7 @@ class _ScanConverter:
     def __call__(self, p: PlannedScan) -> _ScanResult:
         read_points, read_labels, _, _ = _LAYOUTS[self.fmt.layout]
         native = read_points(p.scan)
-        check_points(p.scan, native[:, :3])
+        check_points(p.scan, native[:, :4])
         points = np.empty((len(native), 4), dtype=np.float32)
         points[:, :3] = native[:, :3]
         intensity = native[:, 3] * np.float32(self.fmt.intensity_scale)
@@ -287,6 +287,19 @@ def _check_out(out: Path, overwrite: bool) -> None:
                                    "replace it)")
 
 
+def _recover(out: Path) -> None:
+    """Finish a conversion killed between the two renames of :func:`_put_in_place` (OUT moved
+    to ``.OUT.old``, the new dataset still in ``.OUT.converting``)."""
+    old, staging = out.with_name(f".{out.name}.old"), out.with_name(f".{out.name}.converting")
+    if out.exists() or not old.is_dir():
+        return
+    if (staging / "pcal.yaml").is_file():  # the new dataset was complete: it wins
+        os.replace(staging, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(old, out)
+
+
 def _put_in_place(staging: Path, out: Path) -> None:
     """Rename the finished staging folder to ``out``, replacing an empty or old ``out``."""
     old = None
@@ -319,36 +332,38 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
     side = _resolve_side(class_map, native, side)
     if not src.is_dir():
         raise BadFileError(src, "no such folder")
-    _check_out(out, overwrite)
-    planned, skipped = plan_conversion(src, native, sequences,
-                                       Path(pairs) if pairs is not None else None, seed)
-    total_bytes = check_sizes(planned, native)
-    if on_plan is not None:
-        on_plan(len(planned), total_bytes)
+    with exclusive(out):  # one conversion into OUT at a time
+        _recover(out)
+        _check_out(out, overwrite)
+        planned, skipped = plan_conversion(src, native, sequences,
+                                           Path(pairs) if pairs is not None else None, seed)
+        total_bytes = check_sizes(planned, native)
+        if on_plan is not None:
+            on_plan(len(planned), total_bytes)
 
-    defined = np.zeros(1 << 16, dtype=bool)
-    defined[list(RAW_CLASSES[native.name])] = True
-    staging = out.with_name(f".{out.name}.converting")
-    shutil.rmtree(staging, ignore_errors=True)
-    converter = _ScanConverter(staging, native, class_map.lookup_table(side), defined,
-                               class_map.num_classes)
-    summary = ConversionSummary(out=out, class_names=list(class_map.classes), skipped=skipped)
-    try:
-        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-            for result in pool.map(converter, planned):
-                _add(summary, result)
-                if on_scan is not None:
-                    on_scan(result.bytes_read)
-        summary.seconds = time.perf_counter() - start
-        splits = {split: sorted({p.sequence for p in planned if p.split == split})
-                  for split in ("train", "val", "test") if summary.scans[split]}
-        atomic_write_text(staging / SUMMARY_NAME, json.dumps(summary.to_dict(), indent=2))
-        write_manifest(staging, _manifest(src, native, class_map, side, splits, summary, seed))
-        _put_in_place(staging, out)
-    except BaseException:
+        defined = np.zeros(1 << 16, dtype=bool)
+        defined[list(RAW_CLASSES[native.name])] = True
+        staging = out.with_name(f".{out.name}.converting")
         shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return summary
+        converter = _ScanConverter(staging, native, class_map.lookup_table(side), defined,
+                                   class_map.num_classes)
+        summary = ConversionSummary(out=out, class_names=list(class_map.classes), skipped=skipped)
+        try:
+            with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+                for result in pool.map(converter, planned):
+                    _add(summary, result)
+                    if on_scan is not None:
+                        on_scan(result.bytes_read)
+            summary.seconds = time.perf_counter() - start
+            splits = {split: sorted({p.sequence for p in planned if p.split == split})
+                      for split in ("train", "val", "test") if summary.scans[split]}
+            atomic_write_text(staging / SUMMARY_NAME, json.dumps(summary.to_dict(), indent=2))
+            write_manifest(staging, _manifest(src, native, class_map, side, splits, summary, seed))
+            _put_in_place(staging, out)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        return summary
 
 
 def _add(summary: ConversionSummary, r: _ScanResult) -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import MISSING, asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +10,8 @@ import yaml
 
 from pcal.datasets.classmaps import raw_id_table
 from pcal.errors import ManifestError
-from pcal.fileio import atomic_write_text
+from pcal.fileio import atomic_write_text, read_text
+from pcal.schema import from_dict
 
 MANIFEST_NAME = "pcal.yaml"
 FORMAT_VERSION = 1
@@ -78,9 +79,7 @@ def read_manifest(root: str | Path) -> Manifest:
     if not path.is_file():
         raise ManifestError(path, "no such file (not a dataset converted by pcal convert)")
     try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise ManifestError(path, f"cannot read ({e.strerror})") from None
+        data = yaml.safe_load(read_text(path))
     except yaml.YAMLError as e:
         raise ManifestError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(data, dict):
@@ -88,16 +87,8 @@ def read_manifest(root: str | Path) -> Manifest:
     if data.get("format_version") != FORMAT_VERSION:
         raise ManifestError(path, f"format_version {data.get('format_version')!r} is not "
                                   f"{FORMAT_VERSION}")
-    known = {f.name: f for f in fields(Manifest)}
-    missing = [k for k, f in known.items()
-               if k not in data and f.default is MISSING and f.default_factory is MISSING]
-    if missing:
-        raise ManifestError(path, f"missing key {missing[0]!r}")
-    unknown = sorted(set(data) - set(known))
-    if unknown:
-        raise ManifestError(path, f"unknown key {unknown[0]!r}")
+    manifest = from_dict(Manifest, data, path, "manifest")
     try:
-        manifest = Manifest(**data)
         _check_types(manifest)
     except (TypeError, ValueError, KeyError) as e:
         raise ManifestError(path, f"invalid manifest ({e})") from None
@@ -105,19 +96,15 @@ def read_manifest(root: str | Path) -> Manifest:
 
 
 def _check_types(m: Manifest) -> None:
-    if not isinstance(m.classes, list) or not all(
+    """What :func:`~pcal.schema.from_dict` cannot see: the classes' keys, ids and colours."""
+    if not all(
         isinstance(c, dict) and {"id", "name", "color"} <= set(c) for c in m.classes
     ):
         raise ValueError("classes must be a list of {id, name, color}")
     if [c["id"] for c in m.classes] != list(range(1, len(m.classes) + 1)):
         raise ValueError("class ids must be 1..C in order")
-    if not isinstance(m.splits, dict) or not all(
-        isinstance(v, list) and all(isinstance(s, str) for s in v) for v in m.splits.values()
-    ):
-        raise ValueError("splits must map a split name to a list of sequence names")
-    for key in ("raw_to_unified", "unified_to_raw"):
-        table = getattr(m, key)
-        if not isinstance(table, dict) or not all(
-            isinstance(k, int) and isinstance(v, int) for k, v in table.items()
-        ):
-            raise ValueError(f"{key} must map integers to integers")
+    for c in m.classes:
+        rgb = c["color"]
+        if not (isinstance(rgb, list) and len(rgb) == 3 and
+                all(isinstance(v, int) and 0 <= v <= 255 for v in rgb)):
+            raise ValueError(f"class {c['name']!r} has colour {rgb!r}, not [r, g, b] in 0..255")

@@ -18,7 +18,7 @@ import numpy as np
 
 from pcal.datasets.binfiles import read_records
 from pcal.errors import BadFileError
-from pcal.fileio import atomic_write_array, atomic_write_text
+from pcal.fileio import atomic_write_array, atomic_write_text, read_text
 
 POINT_COLUMNS = 5
 INTENSITY_MAX = 255.0
@@ -73,9 +73,7 @@ def read_lidarseg(path: str | Path) -> np.ndarray:
 
 def _load_table(path: Path) -> list[dict]:
     try:
-        table = json.loads(path.read_text())
-    except OSError as e:
-        raise BadFileError(path, f"cannot read ({e.strerror})") from None
+        table = json.loads(read_text(path))
     except json.JSONDecodeError as e:
         raise BadFileError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
     if not isinstance(table, list) or not all(isinstance(r, dict) for r in table):
@@ -131,10 +129,7 @@ def samples_from_tables(root: str | Path, version_dir: Path) -> list[Sample]:
 def samples_from_pairs(root: str | Path, pairs_csv: str | Path) -> list[Sample]:
     """Pair scans and labels from a CSV of ``scan_path,label_path`` rows (relative to ROOT)."""
     root, pairs_csv = Path(root), Path(pairs_csv)
-    try:
-        rows = list(csv.reader(pairs_csv.read_text().splitlines()))
-    except OSError as e:
-        raise BadFileError(pairs_csv, f"cannot read ({e.strerror})") from None
+    rows = list(csv.reader(read_text(pairs_csv).splitlines()))
     if rows and rows[0][:2] == ["scan_path", "label_path"]:
         rows = rows[1:]
     samples = []

@@ -77,7 +77,7 @@ def read_point_file(path: str | Path, columns: int | None = None,
     else:
         raise BadFileError(path, f"unknown point file type {suffix!r} "
                                  f"(pcal reads {', '.join(SUFFIXES)})")
-    check_points(path, xyz)
+    check_points(path, xyz if intensity is None else np.column_stack([xyz, intensity]))
     points = np.zeros((len(xyz), 4), dtype=np.float32)
     points[:, :3] = xyz
     if intensity is not None:

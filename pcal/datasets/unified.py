@@ -9,7 +9,7 @@ import numpy as np
 
 from pcal.datasets import kitti
 from pcal.datasets.manifest import Manifest, read_manifest
-from pcal.datasets.scan import Scan, check_label_count
+from pcal.datasets.scan import Scan, check_label_count, check_labels, check_points
 from pcal.errors import BadFileError, OptionError
 
 
@@ -59,14 +59,17 @@ class UnifiedDataset:
         return points, kitti.label_path(self.root, sequence, index)
 
     def load(self, scan_id: str, with_labels: bool = True) -> Scan:
-        """Load one scan: memory-mapped float32 (N, 4) points and int64 unified labels."""
+        """Load one scan: memory-mapped float32 (N, 4) points and int64 unified labels, checked
+        (finite, in range; labels 0..C)."""
         points_path, labels_path = self.paths(scan_id)
         points = kitti.read_points(points_path)
+        check_points(points_path, points)
         labels = None
         if with_labels:
             raw = kitti.read_labels(labels_path)
             check_label_count(labels_path, len(raw), len(points))
             labels = kitti.semantic(raw).astype(np.int64)
+            check_labels(labels_path, labels, self.manifest.num_classes)
         return Scan(scan_id=scan_id, points=points, labels=labels)
 
     def __len__(self) -> int:

@@ -93,6 +93,9 @@ def render(panels: list[Panel], out: str | Path, view: str = "bev",
     """
     if view not in VIEWS:
         raise OptionError("--view", f"unknown view {view!r} (choose bev or chase)")
+    for option, value in (("--point-size", point_size), ("--extent", extent)):
+        if not 0 < value < float("inf"):
+            raise OptionError(option, f"must be a positive number, got {value}")
     pv = quiet_pyvista()
     out = Path(out)
     plotter = pv.Plotter(off_screen=True, window_size=list(size), shape=(1, len(panels)),

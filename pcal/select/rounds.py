@@ -15,7 +15,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
 from pcal.select.store import LabelStore, Round, ScanLabels, Totals, voxels_of_queries
 from pcal.select.strategies import NEEDS_NO_PROBS, REDUCTIONS, STRATEGIES, select_top_k
-from pcal.voxel import VoxelMap, voxelize
+from pcal.voxel import VoxelMap, check_voxel_size, voxelize
 
 #: scan -> (N, C) probabilities (unified classes 1..C in column order).
 ProbabilitySource = Callable[[Scan], np.ndarray]
@@ -34,7 +34,8 @@ def taken_voxels(voxels: VoxelMap, record: ScanLabels) -> np.ndarray:
     return taken
 
 
-def check_selection(strategy: str, reduce: str, per_round: int, probabilities) -> None:
+def check_selection(strategy: str, reduce: str, per_round: int, probabilities,
+                    voxel_size: float = 0.25) -> None:
     """Raise :class:`OptionError` for options a selection round cannot run with."""
     if strategy not in STRATEGIES:
         raise OptionError("--strategy", f"unknown strategy {strategy!r} (choose from "
@@ -43,6 +44,7 @@ def check_selection(strategy: str, reduce: str, per_round: int, probabilities) -
         raise OptionError("--reduce", f"unknown reduction {reduce!r} (choose max or mean)")
     if per_round < 1:
         raise OptionError("--per-round", f"must be at least 1, got {per_round}")
+    check_voxel_size("--select-voxel-size", voxel_size)
     if probabilities is None and strategy not in NEEDS_NO_PROBS:
         raise OptionError("--strategy", f"{strategy} needs --checkpoint or --probs")
 
@@ -93,15 +95,17 @@ def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
                  seed: int = 0, on_scan: Callable[[], None] | None = None) -> Round:
     """Choose ``per_round`` new voxels in every scan of ``split`` and commit them as a round.
 
-    Returns the round's record (also appended to the store's index).
+    Returns the round's record (also appended to the store's index). Holds the store's lock
+    throughout: a second writer is refused, naming this process.
     """
-    check_selection(strategy, reduce, per_round, probabilities)
-    round_ = open_store(dataset, store, split, voxel_size)
-    start = time.perf_counter()
-    queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split), strategy,
-                                   probabilities, per_round, reduce, seed, on_scan)
-    return store.commit_round(dataset, round_entry(round_, strategy, per_round, reduce, seed,
-                                                   queried, points, start))
+    check_selection(strategy, reduce, per_round, probabilities, voxel_size)
+    with store.locked():
+        round_ = open_store(dataset, store, split, voxel_size)
+        start = time.perf_counter()
+        queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split),
+                                       strategy, probabilities, per_round, reduce, seed, on_scan)
+        return store.commit_round(dataset, round_entry(round_, strategy, per_round, reduce,
+                                                       seed, queried, points, start))
 
 
 def round_entry(round_: int, strategy: str, per_round: int, reduce: str, seed: int,
@@ -119,6 +123,23 @@ def _checked(probs: np.ndarray, scan: Scan, dataset: UnifiedDataset) -> np.ndarr
     return probs
 
 
+def check_probabilities(path: str | Path, probs: np.ndarray) -> None:
+    """Raise :class:`BadFileError` unless ``probs`` (N, C) are finite, in [0, 1] and each row
+    sums to 1 (within 1e-3)."""
+    if probs.dtype.kind not in "fiu":
+        raise BadFileError(path, f"probabilities must be numbers, not {probs.dtype}")
+    if not np.isfinite(probs).all():
+        raise BadFileError(path, "probabilities hold NaN or inf")
+    if probs.size and (probs.min() < 0 or probs.max() > 1):
+        raise BadFileError(path, f"probabilities lie outside [0, 1] ({probs.min():g} to "
+                                 f"{probs.max():g})")
+    sums = probs.sum(axis=1, dtype=np.float64)
+    off = np.flatnonzero(np.abs(sums - 1) > 1e-3)
+    if len(off):
+        raise BadFileError(path, f"probability rows must sum to 1; row {off[0]} sums to "
+                                 f"{sums[off[0]]:g} ({len(off)} rows off)")
+
+
 def probabilities_from_dir(root: Path) -> ProbabilitySource:
     """Probabilities saved as ``ROOT/SS/NNNNNN.npy`` (N, C) float."""
 
@@ -132,8 +153,7 @@ def probabilities_from_dir(root: Path) -> ProbabilitySource:
             raise BadFileError(path, f"not a readable .npy array ({e})") from None
         if probs.ndim != 2:
             raise BadFileError(path, f"expected (N, C) probabilities, got shape {probs.shape}")
-        if not np.isfinite(probs).all():
-            raise BadFileError(path, "probabilities hold NaN or inf")
+        check_probabilities(path, probs)
         return probs.astype(np.float32, copy=False)
 
     return read
@@ -154,10 +174,15 @@ def labels_from_dir(root: Path, num_classes: int) -> LabelSource:
     bits, one per point of the scan). Only the queried points are taken; a label on any other
     point (other than the same label it already has) is refused."""
 
+    if not Path(root).is_dir():
+        raise BadFileError(root, "no such folder of imported labels")
+
     def read(scan: Scan, record: ScanLabels, inside: np.ndarray) -> np.ndarray | None:
         path = Path(root) / f"{scan.scan_id}.label"
-        if not path.is_file():
+        if not path.exists():
             return None
+        if not path.is_file():
+            raise BadFileError(path, "is not a file (a .label file of the scan's labels)")
         labels = kitti.semantic(kitti.read_labels(path)).astype(np.int64)
         if len(labels) != scan.num_points:
             raise BadFileError(path, f"has {len(labels)} labels but scan {scan.scan_id} has "
@@ -179,22 +204,35 @@ def annotate_round(dataset: UnifiedDataset, store: LabelStore, source: LabelSour
     """Label the open queries of the store from ``source``; returns the store's totals.
 
     Imported labels outside the queried voxels are refused (naming the scan). A scan whose
-    source has no labels keeps its queries open.
+    source has no labels keeps its queries open. Every scan's labels are read and checked
+    before any record is written; the store's lock is held throughout.
     """
-    store.check(dataset)
-    totals = Totals(dataset.manifest.class_names)
-    for scan_id in dataset.scan_ids(store.split):
-        scan = dataset.load(scan_id)
-        queries = store.open_query_points(scan)
-        record = queries.record
-        labels = source(scan, record, queries.mask) if len(queries) else None
-        if labels is not None:
-            for q, row in enumerate(queries.rows):
-                points = queries.points(q)
-                record.annotate(int(row[0]), row[1:4], points, labels[points])
-            store.save_scan(record)
-        totals.add(record)
-        if on_scan is not None:
-            on_scan()
-    store.mark_annotated(totals)
-    return store.totals
+    with store.locked():
+        store.check(dataset)
+        answered = []
+        for scan_id in dataset.scan_ids(store.split):
+            answered.append(_answer(dataset.load(scan_id), store, source))
+            if on_scan is not None:
+                on_scan()
+        store.begin_annotation()
+        totals = Totals(dataset.manifest.class_names)
+        for record, changed in answered:
+            if changed:
+                store.save_scan(record)
+            totals.add(record)
+        store.mark_annotated(totals)
+        return store.totals
+
+
+def _answer(scan: Scan, store: LabelStore, source: LabelSource) -> tuple[ScanLabels, bool]:
+    """The scan's record with its open queries labelled from ``source`` (not saved), and
+    whether it changed."""
+    queries = store.open_query_points(scan)
+    record = queries.record
+    labels = source(scan, record, queries.mask) if len(queries) else None
+    if labels is None:
+        return record, False
+    for q, row in enumerate(queries.rows):
+        points = queries.points(q)
+        record.annotate(int(row[0]), row[1:4], points, labels[points])
+    return record, True

@@ -12,6 +12,10 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
+import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -22,11 +26,14 @@ from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import ManifestError, OptionError
-from pcal.fileio import atomic_write_bytes, atomic_write_text
+from pcal.fileio import atomic_write_bytes, atomic_write_text, exclusive, read_text
+from pcal.schema import from_dict
 from pcal.voxel import VoxelMap, pack, voxelize
 
 FORMAT = 1
 INDEX_NAME = "store.json"
+#: What ties a store to a dataset split (:meth:`LabelStore.identity`).
+_IDENTITY_KEYS = ("task", "source_path", "split", "scans", "classes")
 
 
 @dataclass
@@ -107,10 +114,16 @@ class StoreIndex:
         """The index from its JSON data; raises :class:`ManifestError` naming ``path``."""
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise ManifestError(path, f"not a label store of format {FORMAT}")
-        try:
-            return cls(**{**data, "rounds": [Round(**r) for r in data["rounds"]]})
-        except (TypeError, KeyError) as e:
-            raise ManifestError(path, f"invalid label store index ({e})") from None
+        index = from_dict(cls, data, path, "label store index")
+        index.rounds = [from_dict(Round, r, path, "label store round") for r in index.rounds]
+        missing = sorted(set(_IDENTITY_KEYS) - set(index.dataset))
+        if missing:
+            raise ManifestError(path, f"invalid label store index: 'dataset' has no "
+                                      f"{missing[0]!r}")
+        if not 0 < index.voxel_size < float("inf"):
+            raise ManifestError(path, f"invalid label store index: voxel_size "
+                                      f"{index.voxel_size}")
+        return index
 
     def to_dict(self) -> dict:
         """Plain data for ``store.json`` (the format first)."""
@@ -175,10 +188,31 @@ class LabelStore:
 
     The index is read on first use and kept; :meth:`reload` reads it again (after another
     process committed). Every change writes it atomically: that write is the commit point.
+    Writers hold :meth:`locked`, so that two processes never change one store at once.
     """
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
+        self._lock_depth = 0
+
+    @contextmanager
+    def locked(self) -> Iterator[LabelStore]:
+        """Hold the store's lock for the block, with the index read afresh; raises
+        :class:`~pcal.errors.BusyError` naming the process that holds it. Reentrant within
+        this object (a round's selection and its annotation share one hold)."""
+        if self._lock_depth:
+            self._lock_depth += 1
+            try:
+                yield self
+            finally:
+                self._lock_depth -= 1
+            return
+        with exclusive(self.root):
+            self._lock_depth = 1
+            try:
+                yield self.reload()
+            finally:
+                self._lock_depth = 0
 
     @property
     def index_path(self) -> Path:
@@ -192,11 +226,11 @@ class LabelStore:
     @cached_property
     def index(self) -> StoreIndex:
         """The index (read and checked on first use)."""
+        if not self.index_path.is_file():
+            raise ManifestError(self.index_path, "no such file (not a pcal label store)")
         try:
-            data = json.loads(self.index_path.read_text())
-        except FileNotFoundError:
-            raise ManifestError(self.index_path, "no such file (not a pcal label store)") from None
-        except (OSError, json.JSONDecodeError) as e:
+            data = json.loads(read_text(self.index_path))
+        except json.JSONDecodeError as e:
             raise ManifestError(self.index_path, f"unreadable label store index ({e})") from None
         return StoreIndex.from_dict(data, self.index_path)
 
@@ -209,8 +243,8 @@ class LabelStore:
     def identity(dataset: UnifiedDataset, split: str) -> dict:
         """What ties a store to a dataset split."""
         m = dataset.manifest
-        return {"task": m.task, "source_path": m.source_path, "split": split,
-                "scans": len(dataset.scan_ids(split)), "classes": m.class_names}
+        values = (m.task, m.source_path, split, len(dataset.scan_ids(split)), m.class_names)
+        return dict(zip(_IDENTITY_KEYS, values))
 
     def create_or_check(self, dataset: UnifiedDataset, split: str, voxel_size: float) -> None:
         """Create the index for this dataset split and voxel size, or check it matches."""
@@ -271,6 +305,12 @@ class LabelStore:
         self._write_index()
         return entry
 
+    def begin_annotation(self) -> None:
+        """Forget the totals before records change (so that a killed annotation leaves no
+        stale totals: they are counted again when it is rerun); writes the index."""
+        self.index.totals = {}
+        self._write_index()
+
     def mark_annotated(self, totals: Totals) -> None:
         """Record annotation: the new totals and, where no query is open, every round as
         annotated; writes the index."""
@@ -298,13 +338,15 @@ class LabelStore:
         if not path.is_file():
             return ScanLabels.empty(scan_id, num_points)
         try:
-            with np.load(path) as data:
+            with np.load(path, allow_pickle=False) as data:
                 record = ScanLabels(scan_id, data["queries"], data["labels"],
                                     data["labelled_round"])
-        except (OSError, KeyError, ValueError) as e:
-            raise ManifestError(path, f"unreadable label store record ({e})") from None
-        if len(record.labels) != num_points:
-            raise ManifestError(path, f"has {len(record.labels)} points, the scan {num_points}")
+        except (OSError, KeyError, ValueError, EOFError, NotImplementedError,
+                zipfile.BadZipFile, zlib.error) as e:
+            raise ManifestError(path, f"unreadable label store record "
+                                      f"({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+                                ) from None
+        _check_record(path, record, num_points)
         committed = len(self.rounds)
         keep = record.queries[:, 0] <= committed
         record.queries = record.queries[keep]
@@ -334,6 +376,21 @@ class LabelStore:
     def _write_index(self) -> None:
         atomic_write_text(self.index_path, json.dumps(self.index.to_dict(), indent=2),
                           fsync=True)
+
+
+def _check_record(path: Path, record: ScanLabels, num_points: int) -> None:
+    """Raise :class:`ManifestError` unless the record's arrays have the shapes and types of
+    one for a scan of ``num_points``."""
+    arrays = {"queries": record.queries, "labels": record.labels,
+              "labelled_round": record.labelled_round}
+    if any(a.dtype.kind not in "iu" for a in arrays.values()):
+        raise ManifestError(path, "label store record holds non-integer arrays")
+    if record.queries.ndim != 2 or record.queries.shape[1] != 5:
+        raise ManifestError(path, f"queries have shape {record.queries.shape}, not (Q, 5)")
+    for name in ("labels", "labelled_round"):
+        if arrays[name].shape != (num_points,):
+            raise ManifestError(path, f"has {name} of shape {arrays[name].shape}, the scan "
+                                      f"{num_points} points")
 
 
 @dataclass

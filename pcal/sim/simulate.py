@@ -23,7 +23,7 @@ import numpy as np
 from pcal.datasets import kitti, nuscenes
 from pcal.datasets.classmaps import RAW_CLASSES
 from pcal.errors import OptionError
-from pcal.fileio import atomic_write_text
+from pcal.fileio import atomic_write_text, read_text
 from pcal.sim.classes import NO_POINT, SIM_CLASSES, raw_id
 from pcal.sim.domains import Domain, get_domain
 from pcal.sim.lidar import SimScan, cast
@@ -156,7 +156,7 @@ def _check_state(out: Path, state: dict) -> None:
     path = out / STATE_NAME
     if path.is_file():
         try:
-            earlier = json.loads(path.read_text())["arguments"]
+            earlier = json.loads(read_text(path))["arguments"]
         except (json.JSONDecodeError, KeyError, TypeError):
             raise OptionError(path, "unreadable state of an earlier simulation") from None
         if earlier != state:
@@ -171,7 +171,7 @@ def simulate(out: str | Path, sensor: str, scans: int, sequences: int = 1, seed:
     """Simulate ``scans`` scans of ``sensor`` into ``out`` (resuming an interrupted run)."""
     out = Path(out)
     domain = get_domain(sensor)
-    if range_max is not None and range_max <= domain.sensor.range_min:
+    if range_max is not None and not domain.sensor.range_min < range_max < float("inf"):
         raise OptionError("--range-max", f"must exceed the sensor's minimum range "
                                          f"{domain.sensor.range_min} m")
     jobs = plan_jobs(domain, scans, sequences)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +54,12 @@ def selection_step(cfg: TrainConfig, epoch: int, predictor: Predictor, data: Uni
     round_ = cfg.round_at(epoch)
     if round_ is None:
         return None
+    with store.locked() if ranks.main else contextlib.nullcontext():
+        return _select_and_annotate(cfg, round_, predictor, data, store, ranks)
+
+
+def _select_and_annotate(cfg: TrainConfig, round_: int, predictor: Predictor,
+                         data: UnifiedDataset, store: LabelStore, ranks: Ranks) -> dict | Paused:
     if not store.exists() or len(store.rounds) < round_:
         probabilities = None if cfg.strategy in NEEDS_NO_PROBS else predictor.probabilities
         per_round = cfg.voxels_in_round(round_)

@@ -12,12 +12,14 @@ import torch
 
 from pcal.datasets.classmaps import raw_id_table
 from pcal.datasets.manifest import Manifest
-from pcal.errors import BadFileError, OptionError
+from pcal.errors import BadFileError, OptionError, WriteError
 from pcal.fileio import atomic_path
-from pcal.nn import build_network
+from pcal.nn import MODELS, build_network
+from pcal.schema import from_dict
 
 FORMAT = 1
 _KEYS = ("format", "config", "task", "model", "epoch", "step")
+_CONFIG_KEYS = ("model", "width", "voxel_size")
 #: A run folder's checkpoints: the end of the last finished epoch, and the best one so far.
 LAST = "last.pt"
 BEST = "best.pt"
@@ -65,7 +67,12 @@ class Task:
 def save_checkpoint(path: str | Path, checkpoint: dict) -> None:
     """Write ``checkpoint`` with ``torch.save`` atomically (temp file + rename)."""
     with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, **checkpoint}, tmp)
+        try:
+            torch.save({"format": FORMAT, **checkpoint}, tmp)
+        except RuntimeError as e:  # torch reports a failed write (a full disk) this way
+            reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise WriteError(path, f"cannot write the checkpoint ({reason}); is the disk "
+                                   "full?") from None
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
@@ -82,7 +89,26 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
         raise BadFileError(path, "not a pcal checkpoint (missing model, config or task)")
     if checkpoint["format"] != FORMAT:
         raise BadFileError(path, f"checkpoint format {checkpoint['format']} is not {FORMAT}")
+    checkpoint["task"] = from_dict(Task, checkpoint["task"], path, "checkpoint task",
+                                   BadFileError).to_dict()
+    config = checkpoint["config"]
+    if not isinstance(config, dict) or any(k not in config for k in _CONFIG_KEYS):
+        raise BadFileError(path, f"invalid checkpoint: its config lacks one of "
+                                 f"{', '.join(_CONFIG_KEYS)}")
+    if config["model"] not in MODELS or not isinstance(checkpoint["model"], dict):
+        raise BadFileError(path, f"invalid checkpoint: no weights of a known network "
+                                 f"({config['model']!r})")
     return checkpoint
+
+
+def load_weights(model: torch.nn.Module, checkpoint: dict, path: str | Path) -> None:
+    """Put the checkpoint's weights into ``model``; raises :class:`BadFileError` where they
+    do not fit it (another width, network or class count)."""
+    try:
+        model.load_state_dict(checkpoint["model"])
+    except (RuntimeError, KeyError, TypeError) as e:
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise BadFileError(path, f"its weights do not fit the network ({reason[:120]})") from None
 
 
 def build_model(config: dict, num_classes: int) -> torch.nn.Module:

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from pcal.errors import OptionError
 from pcal.nn import MODELS
+from pcal.voxel import check_voxel_size
 
 SUPERVISED = ("source-only", "target-only")
 ACTIVE = ("al", "asfda", "ada")
@@ -89,11 +90,11 @@ class TrainConfig:
                 raise OptionError(option, f"must be at least 1, got {value}")
         if self.active:
             self._check_active()
-        for option, value in (("--width", self.width), ("--lr", self.lr),
-                              ("--voxel-size", self.voxel_size),
-                              ("--select-voxel-size", self.select_voxel_size)):
-            if not value > 0:
-                raise OptionError(option, f"must be positive, got {value}")
+        for option, value in (("--width", self.width), ("--lr", self.lr)):
+            if not 0 < value < float("inf"):
+                raise OptionError(option, f"must be a positive number, got {value}")
+        check_voxel_size("--voxel-size", self.voxel_size)
+        check_voxel_size("--select-voxel-size", self.select_voxel_size)
         return self
 
     def _check_active(self) -> None:

@@ -10,6 +10,7 @@ written atomically, and one JSON line of metrics per epoch in ``metrics.jsonl``.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
@@ -24,7 +25,7 @@ import torch
 
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
-from pcal.fileio import atomic_write_text
+from pcal.fileio import atomic_write_text, exclusive
 from pcal.select.store import LabelStore
 from pcal.train.active import Paused, label_store, selection_step
 from pcal.train.checkpoint import (
@@ -33,6 +34,7 @@ from pcal.train.checkpoint import (
     Task,
     build_model,
     load_checkpoint,
+    load_weights,
     save_checkpoint,
 )
 from pcal.train.config import TrainConfig
@@ -43,6 +45,7 @@ from pcal.train.losses import segmentation_loss
 from pcal.train.predictor import Predictor, resolve_device
 
 METRICS_NAME = "metrics.jsonl"
+CONFIG_NAME = "config.json"
 
 
 def learning_rate(step: int, steps_per_epoch: int, epochs: int, base_lr: float) -> float:
@@ -124,7 +127,7 @@ def _network(cfg: TrainConfig, data: UnifiedDataset, device: torch.device) -> to
     if cfg.init is not None:
         init = load_checkpoint(cfg.init, device=str(device))
         Task(**init["task"]).check_same_classes(cfg.init, data.manifest.class_names)
-        net.load_state_dict(init["model"])
+        load_weights(net, init, cfg.init)
     return net
 
 
@@ -142,8 +145,9 @@ def fit(cfg: TrainConfig, resume: bool = False,
     cfg.check()
     ranks, device_name = start(cfg.device)
     try:
-        return _fit(cfg, resume, ranks, resolve_device(device_name),
-                    on_step if ranks.main else None, on_epoch if ranks.main else None)
+        with exclusive(cfg.out) if ranks.main else contextlib.nullcontext():  # one run per folder
+            return _fit(cfg, resume, ranks, resolve_device(device_name),
+                        on_step if ranks.main else None, on_epoch if ranks.main else None)
     finally:
         stop(ranks)
 
@@ -158,15 +162,10 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     model = torch.nn.parallel.DistributedDataParallel(net) if ranks.world > 1 else net
     optimizer = torch.optim.SGD(net.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
-    state = {"epoch": 0, "step": 0, "best_score": -math.inf}
-    if resume:
-        state = _resume(out / LAST, cfg, net, optimizer, scaler, device, ranks)
-    elif (out / LAST).exists():
-        raise OptionError(out, f"already holds a run ({LAST}); pass --resume to continue it "
-                               "or choose another --out")
+    state = _start(out, cfg, resume, net, optimizer, scaler, device, ranks)
     ranks.barrier()
     if ranks.main:
-        atomic_write_text(out / "config.json", json.dumps(asdict(cfg), indent=2))
+        atomic_write_text(out / CONFIG_NAME, json.dumps(asdict(cfg), indent=2))
     store = label_store(cfg) if cfg.active else None
     scans = ScanDataset(data, train_ids, cfg.voxel_size,
                         augment_seed=cfg.seed if cfg.augment else None, label_store=store)
@@ -241,15 +240,18 @@ def _end_epoch(cfg, val, predictor: Predictor, optimizer, scaler, metrics: dict,
     if "initial_val_miou" in state:
         metrics["initial_val_miou"] = state["initial_val_miou"]
     if val is not None:
-        metrics["val_miou"] = evaluate_split(predictor, val, "val").miou
-    # best.pt: the best val mIoU (without val data: the lowest training loss)
-    score = metrics.get("val_miou", -metrics["loss"])
-    improved = score > state["best_score"]
-    state["best_score"] = max(score, state["best_score"])
+        miou = evaluate_split(predictor, val, "val").miou
+        metrics["val_miou"] = miou if math.isfinite(miou) else None  # None: no labelled point
+    # best.pt: the best val mIoU where it is defined, else the lowest training loss
+    metrics["best_by"] = "val_miou" if metrics.get("val_miou") is not None else "loss"
+    score = metrics["val_miou"] if metrics["best_by"] == "val_miou" else -metrics["loss"]
+    improved = not (Path(cfg.out) / BEST).exists() or score > state["best_score"]
+    if improved:
+        state["best_score"] = score
     checkpoint = _checkpoint(cfg, predictor, optimizer, scaler, metrics,
                              {**state, "epoch": metrics["epoch"]}, store)
     with open(Path(cfg.out) / METRICS_NAME, "a") as f:  # before last.pt: see _truncate_metrics
-        f.write(json.dumps(metrics) + "\n")
+        f.write(json.dumps(_strict_json(metrics), allow_nan=False) + "\n")
     if improved:
         save_checkpoint(Path(cfg.out) / BEST, checkpoint)
     save_checkpoint(Path(cfg.out) / LAST, checkpoint)
@@ -264,13 +266,42 @@ def _checkpoint(cfg, predictor: Predictor, optimizer, scaler, metrics: dict, sta
             "rng": _rng_state(), "metrics": metrics, "label_rounds": rounds, **state}
 
 
+def _strict_json(value):
+    """``value`` with every non-finite float as None (a metrics line is strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _strict_json(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _start(out: Path, cfg: TrainConfig, resume: bool, model, optimizer, scaler, device,
+           ranks: Ranks) -> dict:
+    """Where the run starts: from ``last.pt`` (``resume``), else from epoch 0, in a new folder
+    or, with ``resume``, in one whose run stopped before its first checkpoint."""
+    if resume and (out / LAST).exists():
+        return _resume(out / LAST, cfg, model, optimizer, scaler, device, ranks)
+    if (out / CONFIG_NAME).exists() or (out / LAST).exists():
+        if not resume:
+            raise OptionError(out, "already holds a run; pass --resume to continue it or "
+                                   "choose another --out")
+        _check_config(out / CONFIG_NAME, json.loads((out / CONFIG_NAME).read_text()), cfg)
+    if ranks.main:
+        _truncate_metrics(out / METRICS_NAME, 0)
+    return {"epoch": 0, "step": 0, "best_score": -math.inf}
+
+
+def _check_config(path: Path, made_with: dict, cfg: TrainConfig) -> None:
+    if made_with != asdict(cfg):
+        changed = sorted(k for k, v in asdict(cfg).items() if made_with.get(k) != v)
+        raise OptionError(path, f"was made with other options ({', '.join(changed)}); resume "
+                                "with the same command")
+
+
 def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device,
             ranks: Ranks = ALONE) -> dict:
     checkpoint = load_checkpoint(path, device=str(device))
-    if checkpoint["config"] != asdict(cfg):
-        changed = sorted(k for k, v in asdict(cfg).items() if checkpoint["config"].get(k) != v)
-        raise OptionError(path, f"was made with other options ({', '.join(changed)}); resume "
-                                "with the same command")
+    _check_config(path, checkpoint["config"], cfg)
     model.load_state_dict(checkpoint["model"])
     optimizer.load_state_dict(checkpoint["optimizer"])
     scaler.load_state_dict(checkpoint["scaler"])

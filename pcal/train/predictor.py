@@ -9,7 +9,7 @@ import torch
 
 from pcal.datasets.scan import Scan
 from pcal.errors import OptionError
-from pcal.train.checkpoint import Task, build_model, load_checkpoint
+from pcal.train.checkpoint import Task, build_model, load_checkpoint, load_weights
 from pcal.train.data import collate, voxelize_scan
 
 
@@ -51,7 +51,7 @@ class Predictor:
         if class_names is not None:
             task.check_same_classes(path, class_names)
         model = build_model(checkpoint["config"], task.num_classes)
-        model.load_state_dict(checkpoint["model"])
+        load_weights(model, checkpoint, path)
         return cls(model.to(torch_device).eval(), task, checkpoint["config"]["voxel_size"],
                    torch_device)
 
