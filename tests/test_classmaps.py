@@ -96,7 +96,7 @@ def test_unreadable_map_names_the_file(tmp_path):
     bad.write_text("classes: [unclosed")
     with pytest.raises(OptionError, match=r"bad.yaml: invalid class map: not valid YAML"):
         load_class_map(bad)
-    with pytest.raises(BadFileError, match="missing.yaml: cannot read"):
+    with pytest.raises(BadFileError, match=r"missing.yaml: cannot read"):
         load_class_map(tmp_path / "missing.yaml")
     (tmp_path / "latin1.yaml").write_bytes("task: caf\xe9".encode("latin-1"))
     with pytest.raises(BadFileError, match=r"latin1.yaml: not UTF-8 text \(byte 0xe9 at offset 9"):

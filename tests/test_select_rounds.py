@@ -242,5 +242,5 @@ def test_store_index_with_a_missing_key_is_one_error(pool, tmp_path):
     index = json.loads(store.index_path.read_text())
     del index["rounds"][0]["strategy"]
     store.index_path.write_text(json.dumps(index))
-    with pytest.raises(ManifestError, match="invalid label store round: missing key .strategy."):
+    with pytest.raises(ManifestError, match=r"invalid label store round: missing key .strategy."):
         LabelStore(tmp_path / "s").open_round()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from stat import S_ISREG
 
 import numpy as np
 
@@ -13,11 +14,14 @@ from pcal.errors import BadFileError
 def file_size(path: Path) -> int:
     """Size of ``path`` in bytes; raises :class:`BadFileError` if it cannot be read."""
     try:
-        return os.stat(path).st_size
+        stat = os.stat(path)
     except FileNotFoundError:
         raise BadFileError(path, "no such file") from None
     except OSError as e:
         raise BadFileError(path, f"cannot read ({e.strerror})") from None
+    if not S_ISREG(stat.st_mode):
+        raise BadFileError(path, "is not a file (a folder or a device in its place)")
+    return stat.st_size
 
 
 def record_count(path: Path, dtype: np.dtype | type, columns: int = 1) -> int:

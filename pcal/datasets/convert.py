@@ -28,7 +28,7 @@ from pcal.datasets.formats import VAL_SHARE, NativeFormat, get_format
 from pcal.datasets.manifest import Manifest, write_manifest
 from pcal.datasets.scan import check_label_count, check_points
 from pcal.errors import BadFileError, OptionError
-from pcal.fileio import atomic_write_text, exclusive
+from pcal.fileio import atomic_write_text, exclusive, read_text
 
 SUMMARY_NAME = "conversion.json"
 
@@ -287,6 +287,20 @@ def _check_out(out: Path, overwrite: bool) -> None:
                                    "replace it)")
 
 
+def _check_finished_simulation(src: Path) -> None:
+    """Refuse a folder that ``pcal simulate`` is still writing (or was stopped in): its
+    ``simulate.json`` gets its summary only at the end."""
+    state = src / "simulate.json"
+    if state.is_file():
+        try:
+            finished = "summary" in json.loads(read_text(state))
+        except json.JSONDecodeError:
+            finished = False
+        if not finished:
+            raise BadFileError(state, "an unfinished simulation: run the same pcal simulate "
+                                      "again to finish it, then convert")
+
+
 def _recover(out: Path) -> None:
     """Finish a conversion killed between the two renames of :func:`_put_in_place` (OUT moved
     to ``.OUT.old``, the new dataset still in ``.OUT.converting``)."""
@@ -332,6 +346,7 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
     side = _resolve_side(class_map, native, side)
     if not src.is_dir():
         raise BadFileError(src, "no such folder")
+    _check_finished_simulation(src)
     with exclusive(out):  # one conversion into OUT at a time
         _recover(out)
         _check_out(out, overwrite)

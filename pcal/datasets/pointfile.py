@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +35,11 @@ def _bin_columns(path: Path, columns: int | None) -> int:
 def _read_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     import open3d as o3d  # heavy import, only for PLY / PCD
 
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    with _native_stderr() as said:
+        cloud = o3d.t.io.read_point_cloud(str(path))
+    if said:  # the PLY / PCD parsers print their errors and go on with what they have
+        raise BadFileError(path, f"Open3D could not read it ({said[0]})")
     if "positions" not in cloud.point:
         raise BadFileError(path, "Open3D read no points (unreadable or empty point cloud)")
     xyz = cloud.point.positions.numpy()
@@ -38,11 +47,34 @@ def _read_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return xyz, intensity
 
 
+@contextmanager
+def _native_stderr() -> Iterator[list[str]]:
+    """Catch what native code writes to file descriptor 2 during the block (Open3D's parsers
+    print there), instead of letting it break pcal's one-line errors; yields a list that
+    holds the lines written once the block ends."""
+    sys.stderr.flush()
+    lines: list[str] = []
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            text = capture.read().decode(errors="replace")
+            lines.extend(line.strip() for line in text.splitlines() if line.strip())
+
+
 def _read_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         array = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise BadFileError(path, f"not a readable .npy array ({e})") from None
+    except (OSError, ValueError, SyntaxError, EOFError) as e:
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise BadFileError(path, f"not a readable .npy array ({reason})") from None
+    if array.dtype.kind not in "fiu":
+        raise BadFileError(path, f"expected numbers, got an array of {array.dtype}")
     if array.ndim != 2 or array.shape[1] < 3:
         raise BadFileError(path, f"expected an (N, 3+) array, got shape {array.shape}")
     return array[:, :3], array[:, 3] if array.shape[1] > 3 else None
