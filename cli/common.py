@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from typer.core import TyperGroup
 
-from pcal.errors import PcalError
+from pcal.errors import PcalError, os_reason
 
 console = Console()
 
@@ -35,7 +35,7 @@ def reports_errors(command: Callable) -> Callable:
         except PcalError as e:
             raise fail(str(e)) from None
         except OSError as e:
-            raise fail(f"{e.filename or ''}: {e.strerror or e}") from None
+            raise fail(f"{e.filename}: {os_reason(e)}" if e.filename else os_reason(e)) from None
 
     return wrapper
 

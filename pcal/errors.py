@@ -44,10 +44,16 @@ class WriteError(PcalError):
     @classmethod
     def of(cls, path: str | Path, error: OSError) -> WriteError:
         """The error of writing ``path`` that raised ``error``, said in words."""
-        if error.errno == errno.ENOSPC:
-            return cls(path, "cannot write: no space left on device (the disk is full)")
-        reason = error.strerror or str(error)
-        return cls(path, f"cannot write: {reason[:1].lower()}{reason[1:]}")
+        return cls(path, f"cannot write: {os_reason(error)}")
+
+
+def os_reason(error: OSError) -> str:
+    """What an OSError means, in lower-case words ("no space left on device (the disk is
+    full)", "permission denied", ...)."""
+    if error.errno == errno.ENOSPC:
+        return "no space left on device (the disk is full)"
+    reason = error.strerror or str(error)
+    return reason[:1].lower() + reason[1:]
 
 
 def lookup(registry: Mapping[str, T], name: str, option: str, what: str) -> T:
@@ -66,3 +72,11 @@ def lookup(registry: Mapping[str, T], name: str, option: str, what: str) -> T:
     except KeyError:
         raise OptionError(option, f"unknown {what} {name!r} (choose from "
                                   f"{', '.join(registry)})") from None
+
+
+def check_seed(seed: int, option: str = "--seed") -> int:
+    """``seed`` if it can seed numpy's generators (a non-negative integer); else raises
+    :class:`OptionError` naming ``option``."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise OptionError(option, f"must be a whole number 0 or more, got {seed!r}")
+    return seed

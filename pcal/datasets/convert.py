@@ -27,7 +27,7 @@ from pcal.datasets.classmaps import RAW_CLASSES, ClassMap, check_side
 from pcal.datasets.formats import VAL_SHARE, NativeFormat, get_format
 from pcal.datasets.manifest import Manifest, write_manifest
 from pcal.datasets.scan import check_label_count, check_points
-from pcal.errors import BadFileError, OptionError
+from pcal.errors import BadFileError, OptionError, check_seed
 from pcal.fileio import atomic_write_text, exclusive, read_text
 
 SUMMARY_NAME = "conversion.json"
@@ -342,6 +342,7 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
     """
     start = time.perf_counter()
     src, out = Path(src), Path(out)
+    check_seed(seed)
     native = get_format(fmt)
     side = _resolve_side(class_map, native, side)
     if not src.is_dir():

@@ -12,7 +12,7 @@ import numpy as np
 from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import BadFileError, OptionError
+from pcal.errors import BadFileError, OptionError, check_seed
 from pcal.select.store import LabelStore, Round, ScanLabels, Totals, voxels_of_queries
 from pcal.select.strategies import NEEDS_NO_PROBS, REDUCTIONS, STRATEGIES, select_top_k
 from pcal.voxel import VoxelMap, check_voxel_size, voxelize
@@ -99,6 +99,7 @@ def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
     throughout: a second writer is refused, naming this process.
     """
     check_selection(strategy, reduce, per_round, probabilities, voxel_size)
+    check_seed(seed)
     with store.locked():
         round_ = open_store(dataset, store, split, voxel_size)
         start = time.perf_counter()

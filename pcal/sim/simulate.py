@@ -22,7 +22,7 @@ import numpy as np
 
 from pcal.datasets import kitti, nuscenes
 from pcal.datasets.classmaps import RAW_CLASSES
-from pcal.errors import OptionError
+from pcal.errors import OptionError, check_seed
 from pcal.fileio import atomic_write_text, read_text
 from pcal.sim.classes import NO_POINT, SIM_CLASSES, raw_id
 from pcal.sim.domains import Domain, get_domain
@@ -171,6 +171,7 @@ def simulate(out: str | Path, sensor: str, scans: int, sequences: int = 1, seed:
     """Simulate ``scans`` scans of ``sensor`` into ``out`` (resuming an interrupted run)."""
     out = Path(out)
     domain = get_domain(sensor)
+    check_seed(seed)
     if range_max is not None and not domain.sensor.range_min < range_max < float("inf"):
         raise OptionError("--range-max", f"must exceed the sensor's minimum range "
                                          f"{domain.sensor.range_min} m")

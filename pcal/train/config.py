@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pcal.errors import OptionError
+from pcal.errors import OptionError, check_seed
 from pcal.nn import MODELS
 from pcal.voxel import check_voxel_size
 
@@ -94,6 +94,7 @@ class TrainConfig:
             if not 0 < value < float("inf"):
                 raise OptionError(option, f"must be a positive number, got {value}")
         check_voxel_size("--voxel-size", self.voxel_size)
+        check_seed(self.seed)
         check_voxel_size("--select-voxel-size", self.select_voxel_size)
         return self
 

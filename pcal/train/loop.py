@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import OptionError
-from pcal.fileio import atomic_write_text, exclusive
+from pcal.errors import BadFileError, OptionError
+from pcal.fileio import atomic_write_text, exclusive, read_text
 from pcal.select.store import LabelStore
 from pcal.train.active import Paused, label_store, selection_step
 from pcal.train.checkpoint import (
@@ -157,8 +157,8 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     data, train_ids, val = _datasets(cfg)
     source_scans = _source_scans(cfg, data)
     out = Path(cfg.out)
+    net = _network(cfg, data, device)  # an unusable --init is refused before OUT is made
     out.mkdir(parents=True, exist_ok=True)
-    net = _network(cfg, data, device)
     model = torch.nn.parallel.DistributedDataParallel(net) if ranks.world > 1 else net
     optimizer = torch.optim.SGD(net.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
@@ -285,10 +285,20 @@ def _start(out: Path, cfg: TrainConfig, resume: bool, model, optimizer, scaler, 
         if not resume:
             raise OptionError(out, "already holds a run; pass --resume to continue it or "
                                    "choose another --out")
-        _check_config(out / CONFIG_NAME, json.loads((out / CONFIG_NAME).read_text()), cfg)
+        _check_config(out / CONFIG_NAME, _read_config(out / CONFIG_NAME), cfg)
     if ranks.main:
         _truncate_metrics(out / METRICS_NAME, 0)
     return {"epoch": 0, "step": 0, "best_score": -math.inf}
+
+
+def _read_config(path: Path) -> dict:
+    """A run folder's ``config.json`` (empty where the run was killed before writing it)."""
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(read_text(path))
+    except json.JSONDecodeError as e:
+        raise BadFileError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
 
 
 def _check_config(path: Path, made_with: dict, cfg: TrainConfig) -> None:
