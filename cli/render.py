@@ -12,7 +12,7 @@ from cli.common import console, listed, reports_errors
 from pcal.datasets import kitti
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
-from pcal.render.scans import VIEWS
+from pcal.render.scans import VIEWS, check_png
 from pcal.train.config import DEVICES
 
 app = typer.Typer()
@@ -74,6 +74,7 @@ def render_errors_cmd(
     """Draw error maps of a scan: correct points blue, wrong red, ignored grey; several predictions side by side."""  # noqa: E501
     from pcal.render.scans import error_panel
 
+    check_png(out)
     dataset = UnifiedDataset(data)
     loaded = dataset.load(scan)
     sources = [(c, None) for c in checkpoint or []] + [(None, p) for p in pred or []]
@@ -113,6 +114,7 @@ def render_scan_cmd(
     """Draw a scan coloured by ground truth, by prediction, or by selection (the selected voxels' points in their class colours, the rest grey)."""  # noqa: E501
     from pcal.render.scans import class_panel, selection_panel
 
+    check_png(out)
     dataset = UnifiedDataset(data)
     loaded = dataset.load(scan)
     m = dataset.manifest
@@ -153,6 +155,7 @@ def render_frequency_cmd(
     from pcal.render.scans import parse_size
     from pcal.select.store import LabelStore
 
+    check_png(out)
     dataset = UnifiedDataset(data)
     m = dataset.manifest
     counts, names = [], list(title or [])

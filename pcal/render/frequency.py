@@ -41,8 +41,9 @@ def render_frequency(names: list[str], groups: np.ndarray, group_titles: list[st
     log scale for bars, which start at 0), with the y ticks labelled as powers of ten. Returns
     the chart's bar plots (their ``y`` are the drawn heights) for inspection.
     """
-    from pcal.render.scans import quiet_pyvista
+    from pcal.render.scans import check_png, quiet_pyvista
 
+    out = check_png(out)
     pv = quiet_pyvista()
     chart = pv.Chart2D()
     width = len(groups) + 1

@@ -62,6 +62,15 @@ def quiet_pyvista():
     return pv
 
 
+def check_png(path: str | Path) -> Path:
+    """``path`` if it names a ``.png`` file (what every picture is written as); else raises
+    :class:`OptionError`."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise OptionError("--out", f"{path} must be a .png file")
+    return path
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """'1600x900' -> (1600, 900)."""
     try:
@@ -93,11 +102,11 @@ def render(panels: list[Panel], out: str | Path, view: str = "bev",
     """
     if view not in VIEWS:
         raise OptionError("--view", f"unknown view {view!r} (choose bev or chase)")
+    out = check_png(out)
     for option, value in (("--point-size", point_size), ("--extent", extent)):
         if not 0 < value < float("inf"):
             raise OptionError(option, f"must be a positive number, got {value}")
     pv = quiet_pyvista()
-    out = Path(out)
     plotter = pv.Plotter(off_screen=True, window_size=list(size), shape=(1, len(panels)),
                          border=False)
     plotter.disable_anti_aliasing(all_renderers=True)  # exact class colours, no blending
