@@ -118,6 +118,12 @@ CASES = [
                          "v1.0-trainval/sample_data.json").write_bytes(b"[\xff]") and
      ["convert", "--data", t / "nus", "--out", t / "o", "-f", "nuscenes", "--task",
       "nus2kitti"], ["sample_data.json", "not UTF-8"], ["o"]),
+    ("nuScenes table field of the wrong type",
+     lambda t, u, s, c: _edit_json(make_nuscenes(t / "nus", {"scene-0001": 1}) /
+                                   "v1.0-trainval/sample_data.json",
+                                   lambda d: d[0].update(filename=5)) or
+     ["convert", "--data", t / "nus", "--out", t / "o", "-f", "nuscenes", "--task",
+      "nus2kitti"], ["sample_data.json", "'filename' is 5, not a str"], ["o"]),
     ("a point 100 km away",
      lambda t, u, s, c: ["convert", "--data", _native(t, lambda p: p.__setitem__((3, 0), 1e5)),
                          "--out", t / "o", "-f", "semantickitti", "--task", "syn2kitti"],

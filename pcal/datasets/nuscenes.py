@@ -81,11 +81,17 @@ def _load_table(path: Path) -> list[dict]:
     return table
 
 
-def _field(path: Path, record: dict, key: str):
+def _field(path: Path, record: dict, key: str, kind: type = str, default=None):
+    """``record[key]``, which must be a ``kind`` (``default`` where absent, if given)."""
+    if key not in record and default is not None:
+        return default
     try:
-        return record[key]
+        value = record[key]
     except KeyError:
         raise BadFileError(path, f"a record has no {key!r} field") from None
+    if not isinstance(value, kind) or isinstance(value, bool):
+        raise BadFileError(path, f"a record's {key!r} is {value!r}, not a {kind.__name__}")
+    return value
 
 
 def table_versions(root: str | Path) -> list[Path]:
@@ -121,7 +127,7 @@ def samples_from_tables(root: str | Path, version_dir: Path) -> list[Sample]:
             scan=root / _field(sd_json, sd, "filename"),
             label=root / _field(seg_json, record, "filename"),
             scene=scenes.get(sd.get("sample_token")),
-            timestamp=int(sd.get("timestamp", 0)),
+            timestamp=_field(sd_json, sd, "timestamp", int, default=0),
         ))
     return sorted(samples, key=lambda s: (s.scene or "", s.timestamp, str(s.scan)))
 

@@ -23,7 +23,7 @@ import numpy as np
 from pcal.datasets import kitti, nuscenes
 from pcal.datasets.classmaps import RAW_CLASSES
 from pcal.errors import OptionError, check_seed
-from pcal.fileio import atomic_write_text, read_text
+from pcal.fileio import atomic_write_text, exclusive, read_text
 from pcal.sim.classes import NO_POINT, SIM_CLASSES, raw_id
 from pcal.sim.domains import Domain, get_domain
 from pcal.sim.lidar import SimScan, cast
@@ -178,23 +178,24 @@ def simulate(out: str | Path, sensor: str, scans: int, sequences: int = 1, seed:
     jobs = plan_jobs(domain, scans, sequences)
     state = {"sensor": sensor, "scans": scans, "sequences": sequences, "seed": seed,
              "range_max": range_max}
-    _check_state(out, state)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / STATE_NAME, json.dumps({"arguments": state}, indent=2))
-    summary = SimulationSummary(out=out, sensor=sensor, dataset=domain.dataset)
-    tasks = [(out, sensor, seed, range_max, job) for job in jobs]
-    with ProcessPoolExecutor(workers) if workers > 1 else _InProcess() as pool:
-        for job, (counts, resumed) in zip(jobs, pool.map(run_job, tasks)):
-            summary.resumed += resumed
-            summary.raw_counts += counts
-            summary.scans[job.sequence] = summary.scans.get(job.sequence, 0) + 1
-            if on_scan is not None:
-                on_scan()
-    if domain.dataset == "nuscenes":
-        _write_tables(out, domain, seed, jobs)
-    atomic_write_text(out / STATE_NAME, json.dumps(
-        {"arguments": state, "summary": summary.to_dict()}, indent=2))
-    return summary
+    with exclusive(out):  # one simulation into OUT at a time
+        _check_state(out, state)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / STATE_NAME, json.dumps({"arguments": state}, indent=2))
+        summary = SimulationSummary(out=out, sensor=sensor, dataset=domain.dataset)
+        tasks = [(out, sensor, seed, range_max, job) for job in jobs]
+        with ProcessPoolExecutor(workers) if workers > 1 else _InProcess() as pool:
+            for job, (counts, resumed) in zip(jobs, pool.map(run_job, tasks)):
+                summary.resumed += resumed
+                summary.raw_counts += counts
+                summary.scans[job.sequence] = summary.scans.get(job.sequence, 0) + 1
+                if on_scan is not None:
+                    on_scan()
+        if domain.dataset == "nuscenes":
+            _write_tables(out, domain, seed, jobs)
+        atomic_write_text(out / STATE_NAME, json.dumps(
+            {"arguments": state, "summary": summary.to_dict()}, indent=2))
+        return summary
 
 
 def _write_tables(out: Path, domain: Domain, seed: int, jobs: list[Job]) -> None:
