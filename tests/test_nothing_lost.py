@@ -291,3 +291,13 @@ def test_store_records_fail_only_with_pcal_errors(data, tmp_path_factory, body):
     store.scan_path("00/000000").write_bytes(_NPZ_HEAD + body)
     with contextlib.suppress(PcalError):
         store.load_scan("00/000000", 1_500)
+
+
+def test_nan_probabilities_name_the_scan_instead_of_skipping_it(data, tmp_path):
+    def diverged(scan):
+        probs = _uniform(scan)
+        probs[7] = np.nan
+        return probs
+
+    with pytest.raises(PcalError, match=r"00/000000: probabilities hold NaN or inf at 1 of 1500"):
+        rounds.select_round(UnifiedDataset(data), LabelStore(tmp_path / "s"), "vcd", diverged)

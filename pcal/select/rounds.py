@@ -121,6 +121,10 @@ def _checked(probs: np.ndarray, scan: Scan, dataset: UnifiedDataset) -> np.ndarr
     if probs.ndim != 2 or probs.shape != (scan.num_points, num_classes):
         raise BadFileError(scan.scan_id, f"probabilities have shape {probs.shape}, expected "
                                          f"({scan.num_points}, {num_classes})")
+    if not np.isfinite(probs).all():  # a diverged or overflowed model: never skip the scan
+        bad = int((~np.isfinite(probs)).any(axis=1).sum())
+        raise BadFileError(scan.scan_id, f"probabilities hold NaN or inf at {bad} of "
+                                         f"{scan.num_points} points (did training diverge?)")
     return probs
 
 
