@@ -16,7 +16,7 @@ from rich.table import Table
 from cli.common import console, counting_progress, listed, reports_errors
 from pcal.nn import MODELS
 from pcal.select.strategies import REDUCTIONS, STRATEGIES
-from pcal.train.config import ACTIVE, DEVICES, LOSSES, SUPERVISED
+from pcal.train.config import ACTIVE, DEVICES, LOSSES, SCHEDULES, SUPERVISED
 
 app = typer.Typer()
 
@@ -61,9 +61,9 @@ def train_cmd(
     source_batch_size: Annotated[int | None, typer.Option(help="ada: source scans per step "
                                                           "(default: --batch-size). E.g. "
                                                           "--source-batch-size 2.")] = None,
-    source_epochs: Annotated[int | None, typer.Option(help="ada: stop the source term after "
-                                                      "this many epochs (default: never). E.g. "
-                                                      "--source-epochs 10.")] = None,
+    source_epochs: Annotated[int, typer.Option(help="ada: stop the source term after this "
+                                               "many epochs (the official 30). E.g. "
+                                               "--source-epochs 10.")] = 30,
     pause_for_annotation: Annotated[bool, typer.Option(
         "--pause-for-annotation/--oracle",
         help="Active: stop after exporting each round's queries for a person (then pcal "
@@ -76,12 +76,29 @@ def train_cmd(
                      ] = "minkunet",
     width: Annotated[float, typer.Option(help="Channel width multiplier; 0.5 or 0.25 for CPU. "
                                          "E.g. --width 0.5.")] = 1.0,
-    epochs: Annotated[int, typer.Option(help="Epochs. E.g. --epochs 50.")] = 50,
-    batch_size: Annotated[int, typer.Option(help="Scans per step. E.g. --batch-size 16.")] = 16,
-    lr: Annotated[float, typer.Option(help="Peak learning rate (SGD, cosine). E.g. --lr 0.01.")
-                  ] = 0.01,
-    loss: Annotated[str, typer.Option(help=f"{listed(LOSSES)}. E.g. --loss ce+lovasz.")
-                    ] = "ce",
+    epochs: Annotated[int | None, typer.Option(help="Epochs (default: the official 10 for "
+                                               "source-only / target-only, 50 for the active "
+                                               "settings). E.g. --epochs 20.")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Scans per step (default: 16; ada 8, "
+                                                   "plus 8 source scans). E.g. --batch-size "
+                                                   "4.")] = None,
+    lr: Annotated[float | None, typer.Option(help="Peak learning rate (SGD); default: "
+                                             "--lr-per-sample x scans per step x processes. "
+                                             "E.g. --lr 0.05.")] = None,
+    lr_per_sample: Annotated[float, typer.Option(help="The official rule's learning rate per "
+                                                 "scan of a step (0.16 at batch 16). E.g. "
+                                                 "--lr-per-sample 0.01.")] = 0.01,
+    schedule: Annotated[str, typer.Option(help=f"{listed(SCHEDULES)}: one warm-up epoch, then "
+                                          "cosine (official: from and down to 0.001 x lr). "
+                                          "E.g. --schedule official.")] = "official",
+    loss: Annotated[str, typer.Option(help=f"{listed(LOSSES)}. E.g. --loss ce.")
+                    ] = "ce+lovasz",
+    label_smoothing: Annotated[float, typer.Option(help="Label smoothing of the "
+                                                   "cross-entropy. E.g. --label-smoothing "
+                                                   "0.1.")] = 0.1,
+    clip_grad_norm: Annotated[float, typer.Option(help="Clip the gradients' norm to this (0: "
+                                                  "no clipping). E.g. --clip-grad-norm 10.")
+                              ] = 10.0,
     voxel_size: Annotated[float, typer.Option(help="Training grid in metres (the selection "
                                               "grid is --select-voxel-size). E.g. "
                                               "--voxel-size 0.05.")] = 0.05,
@@ -108,8 +125,10 @@ def train_cmd(
         raise typer.Exit(_launch_torchrun(nproc))
     optional = {"val": val, "init": init, "source": source}
     cfg = TrainConfig(setting=setting, data=str(data), out=str(out),
-                      model=model, width=width, epochs=epochs,
-                      batch_size=batch_size, lr=lr, loss=loss, voxel_size=voxel_size,
+                      model=model, width=width, epochs=epochs, batch_size=batch_size, lr=lr,
+                      lr_per_sample=lr_per_sample, schedule=schedule, loss=loss,
+                      label_smoothing=label_smoothing, clip_grad_norm=clip_grad_norm or None,
+                      voxel_size=voxel_size,
                       device=device, amp=amp, seed=seed, workers=workers, augment=augment,
                       strategy=strategy, budget=budget, per_round=per_round,
                       rounds_every=rounds_every, select_voxel_size=select_voxel_size,

@@ -29,6 +29,11 @@ from pcal.train.loop import METRICS_NAME, fit
 
 #: Voxels per scan that an active cell labels in all (the paper's 5), one per round.
 BUDGET = 5
+#: The recipe the recorded demo and label-efficiency figures were made with (pcal's earlier
+#: defaults: plain cross-entropy, no clipping, cosine to zero, the source term in every ADA
+#: epoch); the learning rates are each Scale's.
+RECORDED_RECIPE = dict(loss="ce", label_smoothing=0.0, clip_grad_norm=None,
+                       schedule="cosine-to-zero", source_epochs=None)
 
 
 @dataclass(frozen=True)
@@ -120,7 +125,7 @@ def cell_config(cell: str, data: TaskData, runs: Path, scale: Scale, seed: int =
     target), ``Target-only``, or ``SETTING-strategy`` (ASFDA / ADA from Source-only's last.pt,
     ADA with the source's labels)."""
     common = dict(width=scale.width, voxel_size=scale.voxel_size, batch_size=scale.batch_size,
-                  device=device, seed=seed)
+                  device=device, seed=seed, **RECORDED_RECIPE)
     out = str(runs / cell.lower())
     if cell == "Source-only":
         return TrainConfig("source-only", str(data.source), out, val=str(data.target),
@@ -145,7 +150,7 @@ def run_cell(cfg: TrainConfig, title: str, stage: Stage = no_progress) -> list[d
     """Train one run (or finish it, where an earlier run in its folder stopped); returns its
     metrics lines."""
     out = Path(cfg.out)
-    with stage(f"training {title}", cfg.epochs) as advance:
+    with stage(f"training {title}", cfg.num_epochs) as advance:
         fit(cfg, resume=True, on_epoch=lambda _: advance())
     return [json.loads(line) for line in (out / METRICS_NAME).read_text().splitlines()]
 

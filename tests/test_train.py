@@ -1,5 +1,6 @@
 """Supervised training, checkpoints, evaluation and prediction."""
 
+import itertools
 import json
 
 import numpy as np
@@ -32,8 +33,9 @@ def config(data, out, **kw):
 def test_training_overfits_one_scan(tmp_path):
     data = small_dataset(tmp_path, 10_000)
     losses = []
-    fit(config(data, tmp_path / "run", epochs=40), on_epoch=lambda m: losses.append(m["loss"]))
-    assert losses[0] / losses[-1] > 5, losses  # the loss falls by more than 5x
+    fit(config(data, tmp_path / "run", epochs=40, loss="ce", label_smoothing=0.0),
+        on_epoch=lambda m: losses.append(m["loss"]))
+    assert losses[0] / losses[-1] > 5, losses  # plain cross-entropy falls by more than 5x
     result = evaluate_split(Predictor.load(tmp_path / "run/last.pt"), UnifiedDataset(data),
                             "train")
     assert result.miou > 0.3, result.to_dict()["iou"]
@@ -176,3 +178,50 @@ def test_mixed_precision_on_cpu_trains(tmp_path):
     data = small_dataset(tmp_path, 2_000)
     metrics = fit(config(data, tmp_path / "run", epochs=1, amp=True))
     assert np.isfinite(metrics["loss"])
+
+
+def test_the_official_recipe_is_the_default():
+    cfg = TrainConfig("al", "d", "o")
+    assert (cfg.num_epochs, cfg.scans_per_step, cfg.peak_lr()) == (50, 16, 0.16)
+    assert TrainConfig("source-only", "d", "o").num_epochs == 10
+    ada = TrainConfig("ada", "d", "o", init="i", source="s")
+    assert (ada.scans_per_step, ada.peak_lr(), ada.source_epochs) == (8, 0.08, 30)
+    assert TrainConfig("al", "d", "o").peak_lr(processes=2) == 0.32
+    assert TrainConfig("al", "d", "o", lr=0.05).peak_lr(processes=2) == 0.05
+    assert (cfg.loss, cfg.label_smoothing, cfg.clip_grad_norm, cfg.schedule) == (
+        "ce+lovasz", 0.1, 10.0, "official")
+
+
+def test_official_schedule_warms_up_from_and_decays_to_the_floor():
+    from pcal.train.loop import learning_rate
+
+    lrs = [learning_rate(s, 10, 5, 0.16) for s in range(50)]
+    assert lrs[0] == pytest.approx(0.16 * 0.001) and lrs[10] == pytest.approx(0.16)
+    assert all(a < b for a, b in itertools.pairwise(lrs[:11]))  # warm-up rises
+    assert all(a > b for a, b in itertools.pairwise(lrs[10:]))  # then decays
+    assert min(lrs) >= 0.16 * 0.001  # never below the floor
+
+
+def test_label_smoothing_raises_the_loss_of_confident_right_answers():
+    logits = torch.full((4, 19), -10.0)
+    logits[torch.arange(4), torch.tensor([0, 1, 2, 3])] = 10.0
+    labels = torch.tensor([1, 2, 3, 4])
+    plain = segmentation_loss(logits, labels)
+    smoothed = segmentation_loss(logits, labels, label_smoothing=0.1)
+    assert plain < 1e-6 < smoothed
+
+
+def test_gradients_are_clipped_to_the_norm(tmp_path, monkeypatch):
+    data = small_dataset(tmp_path, 1_000)
+    norms = []
+    real = torch.nn.utils.clip_grad_norm_
+
+    def recording(parameters, max_norm):
+        parameters = list(parameters)
+        real(parameters, max_norm)
+        norms.append(float(torch.norm(torch.stack([p.grad.norm() for p in parameters]))))
+        return norms[-1]
+
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", recording)
+    fit(config(data, tmp_path / "run", epochs=1, lr=5.0, clip_grad_norm=0.5))
+    assert norms and max(norms) <= 0.5 + 1e-4

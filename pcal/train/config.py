@@ -12,6 +12,13 @@ SUPERVISED = ("source-only", "target-only")
 ACTIVE = ("al", "asfda", "ada")
 SETTINGS = SUPERVISED + ACTIVE
 LOSSES = ("ce", "ce+lovasz")
+#: Learning-rate schedules: the official code's (a linear warm-up over the first epoch from
+#: 0.001 x lr, then cosine decay with a 0.001 floor, ``linear_warmup_with_cosdecay``), and
+#: pcal's earlier one (warm-up from lr / steps, cosine to 0 at the last step).
+SCHEDULES = ("official", "cosine-to-zero")
+#: Epochs by setting where ``epochs`` is not given (the official configs: fully supervised 10,
+#: active 50).
+DEFAULT_EPOCHS = {"source-only": 10, "target-only": 10, "al": 50, "asfda": 50, "ada": 50}
 DEVICES = ("cpu", "cuda")
 
 
@@ -25,6 +32,11 @@ class TrainConfig:
     ``rounds_every`` epochs until ``budget`` voxels per scan are spent; asfda and ada start
     from the ``init`` checkpoint; ada adds a batch of labelled ``source`` scans to every step
     (for the first ``source_epochs`` epochs; None: all).
+
+    The recipe defaults to the official code's: ``epochs`` by setting (:data:`DEFAULT_EPOCHS`),
+    batch 16 (ADA 8 target + 8 source), the peak learning rate ``lr_per_sample`` x scans per
+    step x processes unless ``lr`` sets it, the ``official`` schedule, cross-entropy with label
+    smoothing 0.1 plus Lovász-softmax, gradients clipped to norm 10 (None: not clipped).
     """
 
     setting: str
@@ -33,10 +45,14 @@ class TrainConfig:
     val: str | None = None
     model: str = "minkunet"
     width: float = 1.0
-    epochs: int = 50
-    batch_size: int = 16
-    lr: float = 0.01
-    loss: str = "ce"
+    epochs: int | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    lr_per_sample: float = 0.01
+    schedule: str = "official"
+    loss: str = "ce+lovasz"
+    label_smoothing: float = 0.1
+    clip_grad_norm: float | None = 10.0
     voxel_size: float = 0.05
     device: str = "cpu"
     amp: bool = False
@@ -52,8 +68,32 @@ class TrainConfig:
     init: str | None = None
     source: str | None = None
     source_batch_size: int | None = None
-    source_epochs: int | None = None
+    source_epochs: int | None = 30
     pause_for_annotation: bool = False
+
+    @property
+    def num_epochs(self) -> int:
+        """``epochs``, or the setting's default."""
+        return self.epochs if self.epochs is not None else DEFAULT_EPOCHS[self.setting]
+
+    @property
+    def scans_per_step(self) -> int:
+        """``batch_size``, or the default: 16, and 8 (+ 8 source scans) for ADA."""
+        if self.batch_size is not None:
+            return self.batch_size
+        return 8 if self.setting == "ada" else 16
+
+    def peak_lr(self, processes: int = 1) -> float:
+        """``lr``, or the official rule: ``lr_per_sample`` x scans per step x processes.
+
+        Examples
+        --------
+        >>> TrainConfig("al", "d", "o").peak_lr(), TrainConfig("ada", "d", "o").peak_lr()
+        (0.16, 0.08)
+        """
+        if self.lr is not None:
+            return self.lr
+        return round(self.lr_per_sample * self.scans_per_step * processes, 12)
 
     @property
     def active(self) -> bool:
@@ -78,21 +118,28 @@ class TrainConfig:
     def check(self) -> TrainConfig:
         """Raise :class:`OptionError` for a value pcal does not know; returns self."""
         choices = {"--setting": (self.setting, SETTINGS), "--model": (self.model, MODELS),
-                   "--loss": (self.loss, LOSSES), "--device": (self.device, DEVICES)}
+                   "--loss": (self.loss, LOSSES), "--device": (self.device, DEVICES),
+                   "--schedule": (self.schedule, SCHEDULES)}
         for option, (value, allowed) in choices.items():
             if value not in allowed:
                 raise OptionError(option, f"unknown value {value!r} (choose from "
                                           f"{', '.join(allowed)})")
-        for option, value in (("--epochs", self.epochs), ("--batch-size", self.batch_size),
+        for option, value in (("--epochs", self.num_epochs),
+                              ("--batch-size", self.scans_per_step),
                               ("--budget", self.budget), ("--per-round", self.per_round),
                               ("--rounds-every", self.rounds_every)):
             if value < 1:
                 raise OptionError(option, f"must be at least 1, got {value}")
         if self.active:
             self._check_active()
-        for option, value in (("--width", self.width), ("--lr", self.lr)):
+        for option, value in (("--width", self.width), ("--lr", self.peak_lr()),
+                              ("--lr-per-sample", self.lr_per_sample),
+                              ("--clip-grad-norm", self.clip_grad_norm or 1.0)):
             if not 0 < value < float("inf"):
                 raise OptionError(option, f"must be a positive number, got {value}")
+        if not 0 <= self.label_smoothing < 1:
+            raise OptionError("--label-smoothing", f"must be 0 to 1 (not 1), got "
+                                                   f"{self.label_smoothing}")
         check_voxel_size("--voxel-size", self.voxel_size)
         check_seed(self.seed)
         check_voxel_size("--select-voxel-size", self.select_voxel_size)
@@ -112,7 +159,7 @@ class TrainConfig:
         if self.setting == "ada" and self.source is None:
             raise OptionError("--source", "--setting ada needs the labelled --source ROOT")
         last_round_epoch = (self.rounds - 1) * self.rounds_every
-        if self.epochs <= last_round_epoch:
-            raise OptionError("--epochs", f"{self.epochs} epochs end before the last of "
+        if self.num_epochs <= last_round_epoch:
+            raise OptionError("--epochs", f"{self.num_epochs} epochs end before the last of "
                                           f"{self.rounds} rounds (epoch {last_round_epoch}): "
                                           "the budget would not be spent")

@@ -48,15 +48,30 @@ METRICS_NAME = "metrics.jsonl"
 CONFIG_NAME = "config.json"
 
 
-def learning_rate(step: int, steps_per_epoch: int, epochs: int, base_lr: float) -> float:
-    """Linear warm-up over the first epoch, then cosine decay to 0 at the last step.
+def learning_rate(step: int, steps_per_epoch: int, epochs: int, base_lr: float,
+                  schedule: str = "official") -> float:
+    """The learning rate of ``step`` (0, 1, ...): a linear warm-up over the first epoch, then
+    cosine decay.
+
+    ``official`` (the official code's ``linear_warmup_with_cosdecay``, floor m = 0.001): the
+    warm-up rises from m x lr, and the decay is (1 - m) x cos-half of (step - warm-up) / all
+    steps, plus m. ``cosine-to-zero`` (pcal's earlier one): the warm-up rises from lr / steps
+    and the cosine reaches 0 at the last step.
 
     Examples
     --------
     >>> [round(learning_rate(s, 2, 3, 0.01), 4) for s in range(6)]
+    [0.0, 0.005, 0.01, 0.0093, 0.0075, 0.005]
+    >>> [round(learning_rate(s, 2, 3, 0.01, "cosine-to-zero"), 4) for s in range(6)]
     [0.005, 0.01, 0.01, 0.0085, 0.005, 0.0015]
     """
     warm = steps_per_epoch
+    if schedule == "official":
+        floor = 0.001
+        if step < warm:
+            return base_lr * ((1 - floor) * step / warm + floor)
+        ratio = (step - warm) / (steps_per_epoch * epochs)
+        return base_lr * ((1 - floor) * 0.5 * (1 + math.cos(math.pi * ratio)) + floor)
     if step < warm:
         return base_lr * (step + 1) / warm
     total = max(1, steps_per_epoch * epochs - warm)
@@ -116,7 +131,7 @@ def _batches(scans: ScanDataset, cfg: TrainConfig, epoch: int, batch_size: int, 
 def _cycle(scans: ScanDataset, cfg: TrainConfig, epoch: int, ranks: Ranks):
     """Source batches without end: each pass over the source in a new seeded order."""
     for k in itertools.count():
-        yield from _batches(scans, cfg, epoch, cfg.source_batch_size or cfg.batch_size, 1 + k,
+        yield from _batches(scans, cfg, epoch, cfg.source_batch_size or cfg.scans_per_step, 1 + k,
                             ranks)
 
 
@@ -160,7 +175,8 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     net = _network(cfg, data, device)  # an unusable --init is refused before OUT is made
     out.mkdir(parents=True, exist_ok=True)
     model = torch.nn.parallel.DistributedDataParallel(net) if ranks.world > 1 else net
-    optimizer = torch.optim.SGD(net.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
+    peak_lr = cfg.peak_lr(ranks.world)  # the official rule counts every process's scans
+    optimizer = torch.optim.SGD(net.parameters(), lr=peak_lr, momentum=0.9, weight_decay=1e-4)
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
     state = _start(out, cfg, resume, net, optimizer, scaler, device, ranks)
     ranks.barrier()
@@ -170,12 +186,12 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     scans = ScanDataset(data, train_ids, cfg.voxel_size,
                         augment_seed=cfg.seed if cfg.augment else None, label_store=store)
     predictor = Predictor(net, Task.of(data.manifest), cfg.voxel_size, device)
-    steps_per_epoch = math.ceil(math.ceil(len(scans) / ranks.world) / cfg.batch_size)
+    steps_per_epoch = math.ceil(math.ceil(len(scans) / ranks.world) / cfg.scans_per_step)
     if (ranks.main and cfg.active and val is not None and state["epoch"] == 0
             and "initial_val_miou" not in state):
         state["initial_val_miou"] = evaluate_split(predictor, val, "val").miou  # round 0
     metrics: dict = {}
-    for epoch in range(state["epoch"], cfg.epochs):
+    for epoch in range(state["epoch"], cfg.num_epochs):
         round_stats = (selection_step(cfg, epoch, predictor, data, store, ranks)
                        if store is not None else None)  # between epochs
         if isinstance(round_stats, Paused):
@@ -186,7 +202,7 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
             return {**metrics, "paused": round_stats.round, "queries": str(round_stats.queries)}
         start_time = time.perf_counter()
         loss, lr = _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans,
-                                state, steps_per_epoch, ranks, device, on_step)
+                                state, (steps_per_epoch, peak_lr), ranks, device, on_step)
         metrics = {"epoch": epoch + 1, "step": state["step"], "loss": loss, "lr": lr,
                    "scans_per_s": len(scans) / (time.perf_counter() - start_time)}
         if round_stats is not None:
@@ -201,14 +217,16 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
 
 
 def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, state: dict,
-                 steps_per_epoch: int, ranks: Ranks, device, on_step) -> tuple[float, float]:
-    """One epoch of steps; returns the mean loss over every process's steps and the last lr."""
+                 steps: tuple[int, float], ranks: Ranks, device, on_step) -> tuple[float, float]:
+    """One epoch of steps (``steps``: steps per epoch, peak learning rate); returns the mean
+    loss over every process's steps and the last lr."""
+    steps_per_epoch, peak_lr = steps
     source_batches = (_cycle(source_scans, cfg, epoch, ranks) if source_scans is not None and
                       (cfg.source_epochs is None or epoch < cfg.source_epochs) else None)
     model.train()
-    losses, lr = [], cfg.lr
-    for batch in _batches(scans, cfg, epoch, cfg.batch_size, ranks=ranks):
-        lr = learning_rate(state["step"], steps_per_epoch, cfg.epochs, cfg.lr)
+    losses, lr = [], peak_lr
+    for batch in _batches(scans, cfg, epoch, cfg.scans_per_step, ranks=ranks):
+        lr = learning_rate(state["step"], steps_per_epoch, cfg.num_epochs, peak_lr, cfg.schedule)
         for group in optimizer.param_groups:
             group["lr"] = lr
         with torch.autocast(device.type, dtype=torch.bfloat16 if device.type == "cpu"
@@ -218,18 +236,22 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, stat
             if source_batches is not None:  # ADA: source loss + target loss
                 source = next(source_batches)
                 source_logits = model(source.inputs.to(device))
-        loss = segmentation_loss(logits, batch.labels.to(device), cfg.loss)
+        loss = segmentation_loss(logits, batch.labels.to(device), cfg.loss, cfg.label_smoothing)
         if source_logits is not None:
-            loss = loss + segmentation_loss(source_logits, source.labels.to(device), cfg.loss)
+            loss = loss + segmentation_loss(source_logits, source.labels.to(device), cfg.loss,
+                                            cfg.label_smoothing)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
+        if cfg.clip_grad_norm:
+            scaler.unscale_(optimizer)
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_grad_norm)
         scaler.step(optimizer)
         scaler.update()
         state["step"] += 1
         losses.append(loss.item())
         if on_step is not None:
             on_step({"epoch": epoch, "step": state["step"], "loss": losses[-1], "lr": lr,
-                     "total_steps": steps_per_epoch * cfg.epochs})
+                     "total_steps": steps_per_epoch * cfg.num_epochs})
     total, count = ranks.total([float(np.sum(losses)), float(len(losses))])
     return total / max(count, 1), lr
 

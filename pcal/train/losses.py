@@ -31,16 +31,18 @@ def lovasz_softmax(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.stack(losses).mean() if losses else logits.sum() * 0.0
 
 
-def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce"
-                      ) -> torch.Tensor:
+def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce",
+                      label_smoothing: float = 0.0) -> torch.Tensor:
     """Loss of per-point ``logits`` (P, C) against unified ``labels`` (P,) with 0 = ignored.
 
-    ``kind`` is "ce" or "ce+lovasz".
+    ``kind`` is "ce" or "ce+lovasz" (weights 1 and 1, as the official code); the
+    cross-entropy's targets are smoothed by ``label_smoothing``.
     """
     target = labels - 1  # unified 1..C -> 0..C-1; 0 (ignored) -> IGNORE
     if not (target != IGNORE).any():
         return logits.sum() * 0.0
-    loss = F.cross_entropy(logits.float(), target, ignore_index=IGNORE)
+    loss = F.cross_entropy(logits.float(), target, ignore_index=IGNORE,
+                           label_smoothing=label_smoothing)
     if kind == "ce+lovasz":
         loss = loss + lovasz_softmax(logits, target)
     return loss
