@@ -227,7 +227,8 @@ def evaluate_cmd(
     missing = [n for n, v in zip(result.class_names, result.ious) if v != v]
     if missing:
         console.print(f"n/a (in neither ground truth nor predictions, left out of the mean): "
-                      f"{', '.join(missing)}")
+                      f"{', '.join(missing)}; with them as 0, as the official code counts, "
+                      f"mIoU is {100 * result.miou_absent_as_zero:.1f}")
     if json_out is not None:
         atomic_write_text(json_out, json.dumps(result.to_dict(), indent=2))
 

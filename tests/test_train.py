@@ -225,3 +225,14 @@ def test_gradients_are_clipped_to_the_norm(tmp_path, monkeypatch):
     monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", recording)
     fit(config(data, tmp_path / "run", epochs=1, lr=5.0, clip_grad_norm=0.5))
     assert norms and max(norms) <= 0.5 + 1e-4
+
+
+def test_evaluation_reports_both_miou_conventions():
+    from pcal.train.evaluation import Evaluation
+
+    confusion = np.zeros((3, 3), np.int64)
+    confusion[0, 0], confusion[1, 1], confusion[1, 0] = 4, 2, 2  # class 3 absent everywhere
+    result = Evaluation(["a", "b", "c"], confusion, 1).to_dict()
+    assert result["iou"]["c"] is None
+    assert result["miou"] == pytest.approx((4 / 6 + 2 / 4) / 2)
+    assert result["miou_absent_as_zero"] == pytest.approx((4 / 6 + 2 / 4) / 3)

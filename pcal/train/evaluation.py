@@ -33,9 +33,15 @@ class Evaluation:
         """mIoU over the classes that are not n/a."""
         return mean_iou(self.confusion)
 
+    @property
+    def miou_absent_as_zero(self) -> float:
+        """mIoU over all classes with the n/a ones as 0 (the official code's convention)."""
+        return float(np.nan_to_num(self.ious, nan=0.0).mean())
+
     def to_dict(self) -> dict:
         """Plain data for JSON (n/a classes as null)."""
-        return {"miou": self.miou, "scans": self.scans,
+        return {"miou": self.miou, "miou_absent_as_zero": self.miou_absent_as_zero,
+                "scans": self.scans,
                 "iou": {n: (None if np.isnan(v) else float(v))
                         for n, v in zip(self.class_names, self.ious)},
                 "confusion": self.confusion.tolist()}
