@@ -149,6 +149,12 @@ CASES = [
                                                   "property float x\nend_header\n1\n") and
      ["predict", t / "cut.ply", "--checkpoint", c, "--out", t / "o"],
      ["cut.ply", "Open3D could not read it (RPly"], ["o"]),
+    ("predict a PCD of TYPE B",
+     lambda t, u, s, c: (t / "b.pcd").write_text(
+         "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE B B B\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
+         "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1 2 3\n") and
+     ["predict", t / "b.pcd", "--checkpoint", c, "--out", t / "o"],
+     ["b.pcd", "Open3D could not read it (Unsupported data type B.)"], ["o"]),
     ("select voxel size 0",
      lambda t, u, s, c: ["select", "--data", u, "--store", t / "new", "--strategy", "random",
                          "--select-voxel-size", "0"],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -37,7 +38,10 @@ def _read_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     with _native_stderr() as said:
-        cloud = o3d.t.io.read_point_cloud(str(path))
+        try:
+            cloud = o3d.t.io.read_point_cloud(str(path))
+        except RuntimeError as e:  # Open3D's own errors, e.g. a PCD of an unknown TYPE
+            said.append(re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip().rsplit(": ", 1)[-1])
     if said:  # the PLY / PCD parsers print their errors and go on with what they have
         raise BadFileError(path, f"Open3D could not read it ({said[0]})")
     if "positions" not in cloud.point:
