@@ -17,6 +17,7 @@ from pcal.fileio import atomic_write_text
 from pcal.select.store import LabelStore
 from pcal.select.strategies import REDUCTIONS, STRATEGIES
 from pcal.train.config import DEVICES
+from pcal.voxel import ROUNDINGS
 
 app = typer.Typer()
 
@@ -53,6 +54,10 @@ def select_cmd(
                                            "--per-round 1.")] = 1,
     select_voxel_size: Annotated[float, typer.Option(help="Selection voxel size in metres. "
                                                      "E.g. --select-voxel-size 0.25.")] = 0.25,
+    select_rounding: Annotated[str, typer.Option(help=f"{listed(ROUNDINGS)}: voxel index "
+                                                 "floor(x / d) (the paper), or truncated "
+                                                 "toward 0 (the official code). E.g. "
+                                                 "--select-rounding trunc.")] = "floor",
     reduce: Annotated[str, typer.Option(help="Reduction of point scores per voxel: "
                                         f"{listed(REDUCTIONS)}. E.g. --reduce mean.")] = "max",
     split: Annotated[str, typer.Option(help="Split to select in. E.g. --split train.")
@@ -78,7 +83,8 @@ def select_cmd(
     progress, advance = counting_progress("selecting", len(dataset.scan_ids(split)))
     with progress:
         entry = select_round(dataset, LabelStore(store), strategy, source, per_round,
-                             select_voxel_size, reduce, split, seed, on_scan=advance)
+                             select_voxel_size, reduce, split, seed, on_scan=advance,
+                             rounding=select_rounding)
     console.print(f"Round {entry.round} ({strategy}, reduce {reduce}): "
                   f"{entry.queried_voxels:,} voxels queried, "
                   f"{entry.queried_points:,} points, in {entry.seconds:.1f} s. "

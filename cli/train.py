@@ -17,6 +17,7 @@ from cli.common import console, counting_progress, listed, reports_errors
 from pcal.nn import MODELS
 from pcal.select.strategies import REDUCTIONS, STRATEGIES
 from pcal.train.config import ACTIVE, DEVICES, LOSSES, SCHEDULES, SUPERVISED
+from pcal.voxel import ROUNDINGS
 
 app = typer.Typer()
 
@@ -51,6 +52,9 @@ def train_cmd(
     select_voxel_size: Annotated[float, typer.Option(help="Active: selection voxel size in "
                                                      "metres. E.g. --select-voxel-size 0.25.")
                                  ] = 0.25,
+    select_rounding: Annotated[str, typer.Option(help=f"Active: {listed(ROUNDINGS)} of the "
+                                                 "selection grid (trunc: the official code). "
+                                                 "E.g. --select-rounding trunc.")] = "floor",
     reduce: Annotated[str, typer.Option(help="Active: reduction of point scores per voxel, "
                                         f"{listed(REDUCTIONS)}. E.g. --reduce max.")] = "max",
     init: Annotated[Path | None, typer.Option(help="asfda / ada: the source-pretrained "
@@ -132,6 +136,7 @@ def train_cmd(
                       device=device, amp=amp, seed=seed, workers=workers, augment=augment,
                       strategy=strategy, budget=budget, per_round=per_round,
                       rounds_every=rounds_every, select_voxel_size=select_voxel_size,
+                      select_rounding=select_rounding,
                       reduce=reduce, source_batch_size=source_batch_size,
                       source_epochs=source_epochs, pause_for_annotation=pause_for_annotation,
                       **{k: str(v) if v is not None else None for k, v in optional.items()})

@@ -20,6 +20,9 @@ _MASK = (1 << COORD_BITS) - 1
 
 #: Voxel sizes pcal takes, in metres: every key of a scan within +-1000 m fits down to 0.01 m.
 VOXEL_SIZE_RANGE = (0.01, 100.0)
+#: How a coordinate becomes a voxel index: ``floor(x / d)`` (the paper's text, pcal's default),
+#: or ``trunc`` toward 0 as the official code's ``(xyz / d).int()`` (cells at 0 are 2 d wide).
+ROUNDINGS = ("floor", "trunc")
 
 
 def check_voxel_size(option: str, size: float) -> float:
@@ -81,6 +84,7 @@ class VoxelMap:
     coords: np.ndarray
     inverse: np.ndarray
     counts: np.ndarray
+    rounding: str = "floor"
 
     @property
     def num_voxels(self) -> int:
@@ -94,7 +98,7 @@ class VoxelMap:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Each voxel's (min corner, max corner), (V, 3) float64 in metres."""
-        return self.coords * self.size, (self.coords + 1) * self.size
+        return voxel_bounds(self.coords, self.size, self.rounding)
 
     def mean(self, values: np.ndarray) -> np.ndarray:
         """Per-voxel mean of per-point ``values`` (N,) or (N, F)."""
@@ -139,12 +143,28 @@ def _unique_runs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts[run_index], np.repeat(run_inverse, np.diff(starts, append=len(keys)))
 
 
-def _voxel_columns(xyz: np.ndarray, size: float) -> list[np.ndarray]:
-    """``floor(xyz / size)`` per axis as int32 columns, checked to fit the packed keys."""
+def voxel_bounds(coords: np.ndarray, size: float, rounding: str = "floor"
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The (min corner, max corner) in metres of voxels ``coords`` (V, 3) on a grid of ``size``.
+
+    Examples
+    --------
+    >>> [b.tolist() for b in voxel_bounds(np.array([[-1, 0, 2]]), 0.5, "trunc")]
+    [[[-1.0, -0.5, 1.0]], [[-0.5, 0.5, 1.5]]]
+    """
+    coords = np.asarray(coords)
+    if rounding == "trunc":  # index k > 0 covers [k, k+1) d, k < 0 (k-1, k] d, 0 (-1, 1) d
+        return (coords - (coords <= 0)) * size, (coords + (coords >= 0)) * size
+    return coords * size, (coords + 1) * size
+
+
+def _voxel_columns(xyz: np.ndarray, size: float, rounding: str) -> list[np.ndarray]:
+    """``floor`` (or ``trunc``) of ``xyz / size`` per axis as int32 columns, checked to fit
+    the packed keys."""
     columns = []
     for axis in range(3):
         column = np.divide(xyz[:, axis], size, dtype=np.float64)
-        np.floor(column, out=column)
+        (np.trunc if rounding == "trunc" else np.floor)(column, out=column)
         if column.min() < -_OFFSET or column.max() > _MASK - _OFFSET:
             raise ValueError(f"voxel coordinates outside +-{_OFFSET} cannot be packed")
         columns.append(column.astype(np.int32))  # float64 -> int32 is vectorized, -> int64 not
@@ -162,8 +182,9 @@ def _cell_index(columns: list[np.ndarray]) -> np.ndarray:
     return cell
 
 
-def voxelize(xyz: np.ndarray, size: float) -> VoxelMap:
-    """Map each point to its voxel: floor(xyz / size), one voxel per occupied cell.
+def voxelize(xyz: np.ndarray, size: float, rounding: str = "floor") -> VoxelMap:
+    """Map each point to its voxel: floor(xyz / size) (or trunc, see :data:`ROUNDINGS`), one
+    voxel per occupied cell.
 
     Voxels are numbered in key order, i.e. lexicographically by (x, y, z) coordinate.
 
@@ -176,11 +197,12 @@ def voxelize(xyz: np.ndarray, size: float) -> VoxelMap:
     xyz = np.asarray(xyz)
     if len(xyz) == 0:
         return VoxelMap(size, np.zeros((0, 3), np.int64), np.zeros(0, np.int64),
-                        np.zeros(0, np.int64))
-    columns = _voxel_columns(xyz, size)
+                        np.zeros(0, np.int64), rounding)
+    columns = _voxel_columns(xyz, size, rounding)
     first, inverse = _unique_runs(_cell_index(columns))
     coords = np.stack([column[first] for column in columns], axis=1).astype(np.int64)
-    return VoxelMap(size, coords, inverse, np.bincount(inverse, minlength=len(coords)))
+    return VoxelMap(size, coords, inverse, np.bincount(inverse, minlength=len(coords)),
+                    rounding)
 
 
 def open3d_voxel_grid(xyz: np.ndarray, size: float):

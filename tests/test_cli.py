@@ -16,7 +16,8 @@ from pcal.nn import MODELS
 from pcal.render.scans import VIEWS
 from pcal.select.strategies import REDUCTIONS, STRATEGIES
 from pcal.sim.domains import DOMAINS
-from pcal.train.config import LOSSES, SETTINGS
+from pcal.train.config import LOSSES, SCHEDULES, SETTINGS
+from pcal.voxel import ROUNDINGS
 from tests.helpers import assert_one_line_error, make_kitti, make_nuscenes
 
 CONVERT = ("convert", "--format", "semantickitti", "--task", "syn2kitti")
@@ -120,6 +121,8 @@ def test_every_command_documents_its_options(run_cli):
     ("train", "reduce", REDUCTIONS), ("select", "reduce", REDUCTIONS),
     ("render-errors", "view", VIEWS), ("render-scan", "view", VIEWS),
     ("convert", "format", FORMATS), ("convert", "task", TASKS), ("simulate", "sensor", DOMAINS),
+    ("select", "select_rounding", ROUNDINGS), ("train", "select_rounding", ROUNDINGS),
+    ("train", "schedule", SCHEDULES),
 ])
 def test_choice_lists_in_help_come_from_the_registries(command, option, registry):
     (param,) = [p for p in COMMANDS[command].params if p.name == option]

@@ -211,7 +211,7 @@ def test_store_api_commits_marks_and_reloads(pool, tmp_path):
     assert other.reload().rounds[0].annotated is True
     assert other.totals == store.totals
     index = json.loads(store.index_path.read_text())
-    assert list(index) == ["format", "dataset", "voxel_size", "rounds", "totals"]
+    assert list(index) == ["format", "dataset", "voxel_size", "rounding", "rounds", "totals"]
     assert index["rounds"][0]["annotated"] is True
 
 
@@ -244,3 +244,19 @@ def test_store_index_with_a_missing_key_is_one_error(pool, tmp_path):
     store.index_path.write_text(json.dumps(index))
     with pytest.raises(ManifestError, match=r"invalid label store round: missing key .strategy."):
         LabelStore(tmp_path / "s").open_round()
+
+
+def test_truncated_selection_grid_is_recorded_and_kept(pool, tmp_path):
+    store = LabelStore(tmp_path / "s")
+    rounds.select_round(pool, store, "random", None, per_round=2, rounding="trunc")
+    assert LabelStore(store.root).rounding == "trunc"
+    scan = pool.load(pool.scan_ids("train")[0])
+    queries = store.query_points(scan)
+    keys = np.trunc(scan.points[:, :3].astype(np.float64) / 0.25).astype(np.int64)
+    for q, row in enumerate(queries.rows):
+        assert np.array_equal(np.flatnonzero((keys == row[1:4]).all(axis=1)), queries.points(q))
+    rounds.annotate_round(pool, store, rounds.oracle)
+    with pytest.raises(OptionError, match="made with --select-rounding trunc, not floor"):
+        rounds.select_round(pool, LabelStore(store.root), "random", None)
+    with pytest.raises(OptionError, match="unknown rounding 'round'"):
+        rounds.select_round(pool, LabelStore(store.root), "random", None, rounding="round")

@@ -116,3 +116,22 @@ def test_equals_numpy_unique_at_any_extent(spread):
 def test_points_beyond_the_packed_range_are_refused():
     with pytest.raises(ValueError, match="cannot be packed"):
         voxelize(np.array([[1e6, 0.0, 0.0]]), 0.25)
+
+
+@settings(max_examples=30, deadline=None)
+@given(points=arrays(np.float32, st.tuples(st.integers(1, 300), st.just(3)),
+                     elements=st.floats(-60, 60, width=32)),
+       size=st.sampled_from([0.05, 0.25, 1.0]))
+def test_truncated_grid_holds_each_point_in_its_voxel(points, size):
+    vm = voxelize(points, size, "trunc")
+    assert np.array_equal(vm.coords[vm.inverse],
+                          np.trunc(points.astype(np.float64) / size).astype(np.int64))
+    lo, hi = vm.bounds()
+    inside = (points >= lo[vm.inverse] - 1e-9) & (points <= hi[vm.inverse] + 1e-9)
+    assert inside.all()
+
+
+def test_truncation_and_floor_on_the_real_scan(real):
+    xyz = kitti.read_points(real / "semantickitti/sequences/00/velodyne/000000.bin")[:, :3]
+    assert voxelize(xyz, 0.25).num_voxels == 25_143
+    assert voxelize(xyz, 0.25, "trunc").num_voxels == 24_408  # the official (xyz / d).int()

@@ -152,10 +152,12 @@ def selection_panel(dataset, scan, store_root: Path, boxes: bool = False) -> Pan
     legend = [(m.class_names[k - 1], tuple(int(c) for c in table[k])) for k in present]
     panel = Panel(xyz, rgb, f"{scan.scan_id}: {len(queries)} selected voxels, "
                             f"{int(selected.sum())} points", legend)
-    if boxes and selected.any():
+    if boxes and selected.any() and store.rounding == "floor":
         grid = open3d_voxel_grid(xyz[selected], store.voxel_size)
         origin, size = np.asarray(grid.origin), store.voxel_size
         for voxel in grid.get_voxels():
             lo = origin + np.asarray(voxel.grid_index) * size
             panel.boxes.append((lo, lo + size))
+    elif boxes and selected.any():  # Open3D's grid floors: truncated cells are drawn as such
+        panel.boxes.extend(zip(*queries.bounds()))
     return panel

@@ -15,7 +15,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError, check_seed
 from pcal.select.store import LabelStore, Round, ScanLabels, Totals, voxels_of_queries
 from pcal.select.strategies import NEEDS_NO_PROBS, REDUCTIONS, STRATEGIES, select_top_k
-from pcal.voxel import VoxelMap, check_voxel_size, voxelize
+from pcal.voxel import ROUNDINGS, VoxelMap, check_voxel_size, voxelize
 
 #: scan -> (N, C) probabilities (unified classes 1..C in column order).
 ProbabilitySource = Callable[[Scan], np.ndarray]
@@ -35,7 +35,7 @@ def taken_voxels(voxels: VoxelMap, record: ScanLabels) -> np.ndarray:
 
 
 def check_selection(strategy: str, reduce: str, per_round: int, probabilities,
-                    voxel_size: float = 0.25) -> None:
+                    voxel_size: float = 0.25, rounding: str = "floor") -> None:
     """Raise :class:`OptionError` for options a selection round cannot run with."""
     if strategy not in STRATEGIES:
         raise OptionError("--strategy", f"unknown strategy {strategy!r} (choose from "
@@ -45,16 +45,19 @@ def check_selection(strategy: str, reduce: str, per_round: int, probabilities,
     if per_round < 1:
         raise OptionError("--per-round", f"must be at least 1, got {per_round}")
     check_voxel_size("--select-voxel-size", voxel_size)
+    if rounding not in ROUNDINGS:
+        raise OptionError("--select-rounding", f"unknown rounding {rounding!r} (choose "
+                                               f"{' or '.join(ROUNDINGS)})")
     if probabilities is None and strategy not in NEEDS_NO_PROBS:
         raise OptionError("--strategy", f"{strategy} needs --checkpoint or --probs")
 
 
 def open_store(dataset: UnifiedDataset, store: LabelStore, split: str,
-               voxel_size: float) -> int:
+               voxel_size: float, rounding: str = "floor") -> int:
     """Create or check the store for a new round; returns that round's number."""
     if not dataset.scan_ids(split):
         raise OptionError("--split", f"{dataset.root} has no scans in split {split!r}")
-    store.create_or_check(dataset, split, voxel_size)
+    store.create_or_check(dataset, split, voxel_size, rounding)
     if store.open_round() is not None:
         raise OptionError(store.root, f"round {store.open_round().round} has open queries: "
                                       "annotate them (pcal annotate) before the next round")
@@ -73,7 +76,7 @@ def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_i
     queried, queried_points = 0, 0
     for scan_id in scan_ids:
         scan = dataset.load(scan_id, with_labels=False)
-        voxels = voxelize(scan.points[:, :3], store.voxel_size)
+        voxels = voxelize(scan.points[:, :3], store.voxel_size, store.rounding)
         record = store.load_scan(scan_id, scan.num_points)
         probs = None if strategy in NEEDS_NO_PROBS else _checked(probabilities(scan), scan,
                                                                   dataset)
@@ -92,16 +95,17 @@ def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_i
 def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
                  probabilities: ProbabilitySource | None, per_round: int = 1,
                  voxel_size: float = 0.25, reduce: str = "max", split: str = "train",
-                 seed: int = 0, on_scan: Callable[[], None] | None = None) -> Round:
+                 seed: int = 0, on_scan: Callable[[], None] | None = None,
+                 rounding: str = "floor") -> Round:
     """Choose ``per_round`` new voxels in every scan of ``split`` and commit them as a round.
 
     Returns the round's record (also appended to the store's index). Holds the store's lock
     throughout: a second writer is refused, naming this process.
     """
-    check_selection(strategy, reduce, per_round, probabilities, voxel_size)
+    check_selection(strategy, reduce, per_round, probabilities, voxel_size, rounding)
     check_seed(seed)
     with store.locked():
-        round_ = open_store(dataset, store, split, voxel_size)
+        round_ = open_store(dataset, store, split, voxel_size, rounding)
         start = time.perf_counter()
         queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split),
                                        strategy, probabilities, per_round, reduce, seed, on_scan)

@@ -28,7 +28,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import ManifestError, OptionError
 from pcal.fileio import atomic_write_bytes, atomic_write_text, exclusive, read_text
 from pcal.schema import from_dict
-from pcal.voxel import VoxelMap, pack, voxelize
+from pcal.voxel import ROUNDINGS, VoxelMap, pack, voxel_bounds, voxelize
 
 FORMAT = 1
 INDEX_NAME = "store.json"
@@ -105,6 +105,7 @@ class StoreIndex:
 
     dataset: dict
     voxel_size: float
+    rounding: str = "floor"
     rounds: list[Round] = field(default_factory=list)
     totals: dict = field(default_factory=dict)
     format: int = FORMAT
@@ -120,9 +121,9 @@ class StoreIndex:
         if missing:
             raise ManifestError(path, f"invalid label store index: 'dataset' has no "
                                       f"{missing[0]!r}")
-        if not 0 < index.voxel_size < float("inf"):
+        if not 0 < index.voxel_size < float("inf") or index.rounding not in ROUNDINGS:
             raise ManifestError(path, f"invalid label store index: voxel_size "
-                                      f"{index.voxel_size}")
+                                      f"{index.voxel_size}, rounding {index.rounding!r}")
         return index
 
     def to_dict(self) -> dict:
@@ -149,6 +150,7 @@ class ScanQueries:
     voxels: VoxelMap | None
     voxel_index: np.ndarray
     voxel_size: float
+    rounding: str = "floor"
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -166,8 +168,7 @@ class ScanQueries:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Each queried voxel's (min corner, max corner), (Q, 3) float64 in metres."""
-        keys = self.rows[:, 1:4]
-        return keys * self.voxel_size, (keys + 1) * self.voxel_size
+        return voxel_bounds(self.rows[:, 1:4], self.voxel_size, self.rounding)
 
 
 def voxels_of_queries(voxels: VoxelMap, queries: np.ndarray) -> np.ndarray:
@@ -246,19 +247,21 @@ class LabelStore:
         values = (m.task, m.source_path, split, len(dataset.scan_ids(split)), m.class_names)
         return dict(zip(_IDENTITY_KEYS, values))
 
-    def create_or_check(self, dataset: UnifiedDataset, split: str, voxel_size: float) -> None:
-        """Create the index for this dataset split and voxel size, or check it matches."""
+    def create_or_check(self, dataset: UnifiedDataset, split: str, voxel_size: float,
+                        rounding: str = "floor") -> None:
+        """Create the index for this dataset split and selection grid, or check it matches."""
         if not self.exists():
             if self.root.is_dir() and any(self.root.iterdir()):
                 raise OptionError(self.root, "is not empty and is not a label store")
-            self.__dict__["index"] = StoreIndex(self.identity(dataset, split), voxel_size)
+            self.__dict__["index"] = StoreIndex(self.identity(dataset, split), voxel_size,
+                                                rounding)
             self._write_index()
             return
-        self.check(dataset, split, voxel_size)
+        self.check(dataset, split, voxel_size, rounding)
 
     def check(self, dataset: UnifiedDataset, split: str | None = None,
-              voxel_size: float | None = None) -> None:
-        """Refuse a store made for another dataset (or split, or voxel size)."""
+              voxel_size: float | None = None, rounding: str | None = None) -> None:
+        """Refuse a store made for another dataset (or split, or selection grid)."""
         index = self.index
         identity = self.identity(dataset, split or index.split)
         made_for = index.dataset
@@ -270,11 +273,19 @@ class LabelStore:
         if voxel_size is not None and index.voxel_size != voxel_size:
             raise OptionError(self.root, f"was made with voxel size {index.voxel_size}, not "
                                          f"{voxel_size}")
+        if rounding is not None and index.rounding != rounding:
+            raise OptionError(self.root, f"was made with --select-rounding {index.rounding}, "
+                                         f"not {rounding}")
 
     @property
     def voxel_size(self) -> float:
         """The selection voxel size."""
         return float(self.index.voxel_size)
+
+    @property
+    def rounding(self) -> str:
+        """How the selection grid rounds coordinates (see :data:`pcal.voxel.ROUNDINGS`)."""
+        return self.index.rounding
 
     @property
     def split(self) -> str:
@@ -360,10 +371,11 @@ class LabelStore:
         record = self.load_scan(scan.scan_id, scan.num_points)
         rows = record.open_queries if open_only else record.queries
         if len(rows) == 0:
-            return ScanQueries(record, rows, None, np.zeros(0, np.int64), self.voxel_size)
-        voxels = voxelize(scan.points[:, :3], self.voxel_size)
+            return ScanQueries(record, rows, None, np.zeros(0, np.int64), self.voxel_size,
+                               self.rounding)
+        voxels = voxelize(scan.points[:, :3], self.voxel_size, self.rounding)
         return ScanQueries(record, rows, voxels, voxels_of_queries(voxels, rows),
-                           self.voxel_size)
+                           self.voxel_size, self.rounding)
 
     def open_query_points(self, scan: Scan) -> ScanQueries:
         """:meth:`query_points` of the queries not annotated yet."""

@@ -63,9 +63,10 @@ def _select_and_annotate(cfg: TrainConfig, round_: int, predictor: Predictor,
     if not store.exists() or len(store.rounds) < round_:
         probabilities = None if cfg.strategy in NEEDS_NO_PROBS else predictor.probabilities
         per_round = cfg.voxels_in_round(round_)
-        check_selection(cfg.strategy, cfg.reduce, per_round, probabilities)
+        check_selection(cfg.strategy, cfg.reduce, per_round, probabilities,
+                        cfg.select_voxel_size, cfg.select_rounding)
         if ranks.main:
-            open_store(data, store, "train", cfg.select_voxel_size)
+            open_store(data, store, "train", cfg.select_voxel_size, cfg.select_rounding)
         ranks.barrier()
         store.reload()
         start = time.perf_counter()

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from pcal.errors import OptionError, check_seed
 from pcal.nn import MODELS
-from pcal.voxel import check_voxel_size
+from pcal.voxel import ROUNDINGS, check_voxel_size
 
 SUPERVISED = ("source-only", "target-only")
 ACTIVE = ("al", "asfda", "ada")
@@ -64,6 +64,7 @@ class TrainConfig:
     per_round: int = 1
     rounds_every: int = 3
     select_voxel_size: float = 0.25
+    select_rounding: str = "floor"
     reduce: str = "max"
     init: str | None = None
     source: str | None = None
@@ -119,7 +120,8 @@ class TrainConfig:
         """Raise :class:`OptionError` for a value pcal does not know; returns self."""
         choices = {"--setting": (self.setting, SETTINGS), "--model": (self.model, MODELS),
                    "--loss": (self.loss, LOSSES), "--device": (self.device, DEVICES),
-                   "--schedule": (self.schedule, SCHEDULES)}
+                   "--schedule": (self.schedule, SCHEDULES),
+                   "--select-rounding": (self.select_rounding, ROUNDINGS)}
         for option, (value, allowed) in choices.items():
             if value not in allowed:
                 raise OptionError(option, f"unknown value {value!r} (choose from "
