@@ -146,6 +146,8 @@ def info_cmd(
     """Print the manifest and per-split, per-class statistics of a converted dataset."""
     ds = UnifiedDataset(data)
     m = ds.manifest
+    if json_out is not None:  # first: a closed pipe on stdout must not lose it
+        atomic_write_text(json_out, json.dumps(asdict(m), indent=2))
     facts = Table(show_header=False, title=f"{data}")
     for key in ("dataset", "source_format", "source_path", "task", "side", "intensity_scale",
                 "seed"):
@@ -158,8 +160,6 @@ def info_cmd(
         facts.add_row(f"split {split}", f"{on_disk} scans{note}; sequences {', '.join(seqs)}")
     console.print(facts)
     console.print(class_table("Points per class", m.point_counts))
-    if json_out is not None:
-        atomic_write_text(json_out, json.dumps(asdict(m), indent=2))
 
 
 @app.command("classmap", epilog="Example: pcal classmap syn2kitti --yaml > my_map.yaml")

@@ -151,10 +151,12 @@ def store_info_cmd(
 ) -> None:
     """Show a label store: rounds, budget spent, labelled share, per-class counts."""
     index = LabelStore(store).index
+    if json_out is not None:  # first: a closed pipe on stdout must not lose it
+        atomic_write_text(json_out, json.dumps(index.to_dict(), indent=2))
     made_for = index.dataset
     console.print(f"Label store {store}: task {made_for['task']}, {made_for['source_path']} "
                   f"split {made_for['split']} ({made_for['scans']} scans), voxel size "
-                  f"{index.voxel_size} m")
+                  f"{index.voxel_size} m ({index.rounding})")
     table = Table("round", "strategy", "per scan", "voxels", "points", "annotated")
     for r in index.rounds:
         table.add_row(str(r.round), f"{r.strategy} ({r.reduce})", str(r.per_round),
@@ -163,5 +165,3 @@ def store_info_cmd(
     console.print(table)
     if index.totals:
         print_totals(index.totals, "Totals")
-    if json_out is not None:
-        atomic_write_text(json_out, json.dumps(index.to_dict(), indent=2))

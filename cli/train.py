@@ -228,14 +228,14 @@ def evaluate_cmd(
     progress, advance = counting_progress("evaluating", len(UnifiedDataset(data).scan_ids(split)))
     with progress:
         result = evaluate_checkpoint(checkpoint, data, split, device, out, on_scan=advance)
+    if json_out is not None:  # first: a closed pipe on stdout must not lose it
+        atomic_write_text(json_out, json.dumps(result.to_dict(), indent=2))
     console.print(iou_table(result, f"{data} {split} ({result.scans} scans)"))
     missing = [n for n, v in zip(result.class_names, result.ious) if v != v]
     if missing:
         console.print(f"n/a (in neither ground truth nor predictions, left out of the mean): "
                       f"{', '.join(missing)}; with them as 0, as the official code counts, "
                       f"mIoU is {100 * result.miou_absent_as_zero:.1f}")
-    if json_out is not None:
-        atomic_write_text(json_out, json.dumps(result.to_dict(), indent=2))
 
 
 @app.command("predict", epilog="Example: pcal predict --checkpoint runs/src/best.pt "
