@@ -73,6 +73,9 @@ def convert_cmd(
                     ] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an earlier conversion in OUT.")
                          ] = False,
+    raw_intensity: Annotated[bool, typer.Option(help="Keep intensities as the format stores "
+                                                "them (nuScenes 0-255, as the official code) "
+                                                "instead of scaling them to [0, 1].")] = False,
 ) -> None:
     """Convert a native dataset (SemanticKITTI, SemanticPOSS, SynLiDAR, nuScenes-lidarseg) into pcal's unified layout with a task's class map."""  # noqa: E501
     class_map = resolve_class_map(task, map_file)
@@ -89,6 +92,7 @@ def convert_cmd(
         summary = convert(
             data, out, format, class_map, side=side, sequences=split_list(sequences),
             pairs=pairs, workers=workers, seed=seed, overwrite=overwrite,
+            raw_intensity=raw_intensity,
             on_plan=on_plan, on_scan=lambda nbytes: progress.advance(bar, nbytes),
         )
     finally:

@@ -163,3 +163,17 @@ def test_counts_equal_the_lookup_of_the_raw_histogram(tmp_path_factory, raw):
     assert summary.class_counts["train"].tolist() == np.bincount(lut[raw], minlength=20).tolist()
     assert summary.points == n
     assert sum(summary.unknown_ids.values()) == raw.count(999)
+
+
+def test_raw_intensity_keeps_nuscenes_0_to_255(tmp_path, run_cli):
+    src = make_nuscenes(tmp_path / "src", {"scene-0001": 2})
+    for raw, name in ((False, "scaled"), (True, "raw")):
+        args = ["convert", "--data", src, "--out", tmp_path / name, "-f", "nuscenes",
+                "--task", "nus2kitti"] + (["--raw-intensity"] if raw else [])
+        assert run_cli(*args).exit_code == 0
+    scaled, raw = UnifiedDataset(tmp_path / "scaled"), UnifiedDataset(tmp_path / "raw")
+    scan_id = scaled.scan_ids()[0]
+    a, b = scaled.load(scan_id).points[:, 3], raw.load(scan_id).points[:, 3]
+    assert a.max() <= 1 < b.max() <= 255
+    assert np.allclose(a, b / 255, atol=1e-6)
+    assert raw.manifest.intensity_scale == 1.0 and raw.manifest.extra["raw_intensity"] is True

@@ -16,7 +16,7 @@ import zlib
 from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -228,6 +228,7 @@ class _ScanConverter:
     lut: np.ndarray
     defined: np.ndarray
     num_classes: int
+    clip_intensity: bool = True
 
     def __call__(self, p: PlannedScan) -> _ScanResult:
         read_points, read_labels, _, _ = _LAYOUTS[self.fmt.layout]
@@ -236,8 +237,11 @@ class _ScanConverter:
         points = np.empty((len(native), 4), dtype=np.float32)
         points[:, :3] = native[:, :3]
         intensity = native[:, 3] * np.float32(self.fmt.intensity_scale)
-        clipped = int(np.count_nonzero((intensity < 0) | (intensity > 1)))
-        np.clip(intensity, 0, 1, out=points[:, 3])
+        clipped = 0
+        points[:, 3] = intensity
+        if self.clip_intensity:
+            clipped = int(np.count_nonzero((intensity < 0) | (intensity > 1)))
+            np.clip(intensity, 0, 1, out=points[:, 3])
         raw = np.asarray(read_labels(p.label))
         sem = raw & kitti.SEMANTIC_MASK if raw.dtype == np.uint32 else raw
         unified = self.lut[sem]
@@ -333,8 +337,13 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
             pairs: str | Path | None = None, workers: int = 1, seed: int = 0,
             overwrite: bool = False,
             on_scan: Callable[[int], None] | None = None,
-            on_plan: Callable[[int, int], None] | None = None) -> ConversionSummary:
+            on_plan: Callable[[int, int], None] | None = None,
+            raw_intensity: bool = False) -> ConversionSummary:
     """Convert the native dataset at ``src`` into the unified layout at ``out``.
+
+    Intensities are scaled to [0, 1] (nuScenes' 0-255 divided by 255; values outside clipped
+    and counted); with ``raw_intensity`` they are kept as the format stores them (the official
+    code feeds nuScenes' 0-255 beside KITTI's 0-1 remission).
 
     ``on_plan(scans, bytes)`` is called once the plan is checked, ``on_scan(bytes)`` after each
     scan. Raises a :class:`~pcal.errors.PcalError` naming the file and the problem; ``out`` is
@@ -344,6 +353,8 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
     src, out = Path(src), Path(out)
     check_seed(seed)
     native = get_format(fmt)
+    if raw_intensity:
+        native = replace(native, intensity_scale=1.0)
     side = _resolve_side(class_map, native, side)
     if not src.is_dir():
         raise BadFileError(src, "no such folder")
@@ -362,7 +373,7 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
         staging = out.with_name(f".{out.name}.converting")
         shutil.rmtree(staging, ignore_errors=True)
         converter = _ScanConverter(staging, native, class_map.lookup_table(side), defined,
-                                   class_map.num_classes)
+                                   class_map.num_classes, clip_intensity=not raw_intensity)
         summary = ConversionSummary(out=out, class_names=list(class_map.classes), skipped=skipped)
         try:
             with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
@@ -374,7 +385,10 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
             splits = {split: sorted({p.sequence for p in planned if p.split == split})
                       for split in ("train", "val", "test") if summary.scans[split]}
             atomic_write_text(staging / SUMMARY_NAME, json.dumps(summary.to_dict(), indent=2))
-            write_manifest(staging, _manifest(src, native, class_map, side, splits, summary, seed))
+            manifest = _manifest(src, native, class_map, side, splits, summary, seed)
+            if raw_intensity:
+                manifest.extra["raw_intensity"] = True
+            write_manifest(staging, manifest)
             _put_in_place(staging, out)
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
