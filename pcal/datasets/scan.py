@@ -38,6 +38,8 @@ def check_points(path: str | Path, points: np.ndarray) -> None:
     +-:data:`MAX_COORDINATE` m."""
     if len(points) == 0:
         raise BadFileError(path, "empty scan (0 points)")
+    if _plausible(points):  # the common case, cheaply: a scan loads on every training step
+        return
     xyz = points[:, :3]
     finite = np.isfinite(xyz).all(axis=1)
     if not finite.all():
@@ -54,6 +56,12 @@ def check_points(path: str | Path, points: np.ndarray) -> None:
         bad = np.flatnonzero(~np.isfinite(points[:, 3]))
         raise BadFileError(path, f"{len(bad)} points have NaN or inf intensity (first at point "
                                  f"{bad[0]})")
+
+
+def _plausible(points: np.ndarray) -> bool:
+    """A sufficient test, one min and one max over all values: every value finite and within
+    +-MAX_COORDINATE (NaN propagates through both; intensities lie well inside the bound)."""
+    return bool(points.min() >= -MAX_COORDINATE and points.max() <= MAX_COORDINATE)
 
 
 def check_labels(path: str | Path, labels: np.ndarray, num_classes: int) -> None:
