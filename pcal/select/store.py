@@ -149,8 +149,6 @@ class ScanQueries:
     rows: np.ndarray
     voxels: VoxelMap | None
     voxel_index: np.ndarray
-    voxel_size: float
-    rounding: str = "floor"
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -168,7 +166,9 @@ class ScanQueries:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Each queried voxel's (min corner, max corner), (Q, 3) float64 in metres."""
-        return voxel_bounds(self.rows[:, 1:4], self.voxel_size, self.rounding)
+        if self.voxels is None:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        return voxel_bounds(self.rows[:, 1:4], self.voxels.size, self.voxels.rounding)
 
 
 def voxels_of_queries(voxels: VoxelMap, queries: np.ndarray) -> np.ndarray:
@@ -371,11 +371,9 @@ class LabelStore:
         record = self.load_scan(scan.scan_id, scan.num_points)
         rows = record.open_queries if open_only else record.queries
         if len(rows) == 0:
-            return ScanQueries(record, rows, None, np.zeros(0, np.int64), self.voxel_size,
-                               self.rounding)
+            return ScanQueries(record, rows, None, np.zeros(0, np.int64))
         voxels = voxelize(scan.points[:, :3], self.voxel_size, self.rounding)
-        return ScanQueries(record, rows, voxels, voxels_of_queries(voxels, rows),
-                           self.voxel_size, self.rounding)
+        return ScanQueries(record, rows, voxels, voxels_of_queries(voxels, rows))
 
     def open_query_points(self, scan: Scan) -> ScanQueries:
         """:meth:`query_points` of the queries not annotated yet."""

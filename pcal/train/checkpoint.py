@@ -89,8 +89,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
         raise BadFileError(path, "not a pcal checkpoint (missing model, config or task)")
     if checkpoint["format"] != FORMAT:
         raise BadFileError(path, f"checkpoint format {checkpoint['format']} is not {FORMAT}")
-    checkpoint["task"] = from_dict(Task, checkpoint["task"], path, "checkpoint task",
-                                   BadFileError).to_dict()
+    from_dict(Task, checkpoint["task"], path, "checkpoint task", BadFileError)  # checks it
     config = checkpoint["config"]
     if not isinstance(config, dict) or any(k not in config for k in _CONFIG_KEYS):
         raise BadFileError(path, f"invalid checkpoint: its config lacks one of "

@@ -202,7 +202,7 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
             return {**metrics, "paused": round_stats.round, "queries": str(round_stats.queries)}
         start_time = time.perf_counter()
         loss, lr = _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans,
-                                state, (steps_per_epoch, peak_lr), ranks, device, on_step)
+                                state, steps_per_epoch, ranks, device, on_step)
         metrics = {"epoch": epoch + 1, "step": state["step"], "loss": loss, "lr": lr,
                    "scans_per_s": len(scans) / (time.perf_counter() - start_time)}
         if round_stats is not None:
@@ -217,10 +217,9 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
 
 
 def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, state: dict,
-                 steps: tuple[int, float], ranks: Ranks, device, on_step) -> tuple[float, float]:
-    """One epoch of steps (``steps``: steps per epoch, peak learning rate); returns the mean
-    loss over every process's steps and the last lr."""
-    steps_per_epoch, peak_lr = steps
+                 steps_per_epoch: int, ranks: Ranks, device, on_step) -> tuple[float, float]:
+    """One epoch of steps; returns the mean loss over every process's steps and the last lr."""
+    peak_lr = cfg.peak_lr(ranks.world)
     source_batches = (_cycle(source_scans, cfg, epoch, ranks) if source_scans is not None and
                       (cfg.source_epochs is None or epoch < cfg.source_epochs) else None)
     model.train()
