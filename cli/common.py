@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import sys
 from collections.abc import Callable
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -38,6 +39,13 @@ def reports_errors(command: Callable) -> Callable:
             raise fail(f"{e.filename}: {os_reason(e)}" if e.filename else os_reason(e)) from None
 
     return wrapper
+
+
+#: ``--point-cap`` of pcal select and pcal train.
+POINT_CAP = Annotated[str, typer.Option(help="Points of a voxel scored and labelled: all, "
+                                        "auto (the official code: the 99th-percentile "
+                                        "voxel's count, at most 100), or a number, each "
+                                        "voxel's first points. E.g. --point-cap auto.")]
 
 
 def listed(names) -> str:

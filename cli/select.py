@@ -10,14 +10,14 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from cli.common import console, counting_progress, listed, reports_errors
+from cli.common import POINT_CAP, console, counting_progress, listed, reports_errors
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.fileio import atomic_write_text
 from pcal.select.store import LabelStore
 from pcal.select.strategies import REDUCTIONS, STRATEGIES
 from pcal.train.config import DEVICES
-from pcal.voxel import ROUNDINGS
+from pcal.voxel import ROUNDINGS, check_point_cap
 
 app = typer.Typer()
 
@@ -60,6 +60,7 @@ def select_cmd(
                                                  "--select-rounding trunc.")] = "floor",
     reduce: Annotated[str, typer.Option(help="Reduction of point scores per voxel: "
                                         f"{listed(REDUCTIONS)}. E.g. --reduce mean.")] = "max",
+    point_cap: POINT_CAP = "all",
     split: Annotated[str, typer.Option(help="Split to select in. E.g. --split train.")
                      ] = "train",
     seed: Annotated[int, typer.Option(help="Seed of random scores and tie breaks. E.g. "
@@ -84,7 +85,8 @@ def select_cmd(
     with progress:
         entry = select_round(dataset, LabelStore(store), strategy, source, per_round,
                              select_voxel_size, reduce, split, seed, on_scan=advance,
-                             rounding=select_rounding)
+                             rounding=select_rounding, cap=check_point_cap("--point-cap",
+                                                                           point_cap))
     console.print(f"Round {entry.round} ({strategy}, reduce {reduce}): "
                   f"{entry.queried_voxels:,} voxels queried, "
                   f"{entry.queried_points:,} points, in {entry.seconds:.1f} s. "
@@ -156,7 +158,8 @@ def store_info_cmd(
     made_for = index.dataset
     console.print(f"Label store {store}: task {made_for['task']}, {made_for['source_path']} "
                   f"split {made_for['split']} ({made_for['scans']} scans), voxel size "
-                  f"{index.voxel_size} m ({index.rounding})")
+                  f"{index.voxel_size} m ({index.rounding}), points per query: "
+                  f"{index.point_cap}")
     table = Table("round", "strategy", "per scan", "voxels", "points", "annotated")
     for r in index.rounds:
         table.add_row(str(r.round), f"{r.strategy} ({r.reduce})", str(r.per_round),

@@ -14,132 +14,167 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from cli.common import console, counting_progress, listed, reports_errors
+from pcal.errors import OptionError
 from pcal.nn import MODELS
+from pcal.select.rounds import SELECT_MODES
 from pcal.select.strategies import REDUCTIONS, STRATEGIES
-from pcal.train.config import ACTIVE, DEVICES, LOSSES, SCHEDULES, SUPERVISED
-from pcal.voxel import ROUNDINGS
+from pcal.train.config import (
+    ACTIVE,
+    DEVICES,
+    LOSS_ON,
+    LOSSES,
+    OPTIONS,
+    OUTPUTS,
+    SCHEDULES,
+    SUPERVISED,
+)
+from pcal.voxel import ROUNDINGS, check_point_cap
 
 app = typer.Typer()
 
 _DEVICE = Annotated[str, typer.Option(help=f"{listed(DEVICES)}. E.g. --device cuda.")]
 
 
+def _opt(help_text: str, *names: str):
+    return typer.Option(*names, help=help_text, show_default=False)
+
+
 @app.command("train", epilog="Examples: pcal train --setting target-only --data kitti_u "
                             "--out runs/target --width 0.5 --epochs 20 --batch-size 2 | "
                             "pcal train --setting asfda --data kitti_u --init runs/src/best.pt "
-                            "--strategy vcd --budget 5 --out runs/asfda")
+                            "--strategy vcd --budget 5 --out runs/asfda | pcal train --config "
+                            "configs/minkunet/syn2kitti/ada.yaml --source syn_u --target "
+                            "kitti_u --init runs/src/best.pt --out runs/ada")
 @reports_errors
 def train_cmd(
-    setting: Annotated[str, typer.Option(help=f"{listed(SUPERVISED)} (supervised: every "
-                                         f"label of --data), or {listed(ACTIVE)} (active: "
-                                         "--data's train split is the pool to label). E.g. "
-                                         "--setting asfda.")],
-    data: Annotated[Path, typer.Option(help="Converted dataset to train on (its train split; "
-                                       "in the active settings, the target). E.g. --data "
-                                       "kitti_u.")],
-    out: Annotated[Path, typer.Option(help="Run folder: config, checkpoints last.pt / best.pt, "
-                                      "metrics.jsonl, and the label store labels/. E.g. "
-                                      "--out runs/src.")],
-    strategy: Annotated[str, typer.Option(help=f"Active: {listed(STRATEGIES)}. E.g. "
-                                          "--strategy vcd.")] = "vcd",
-    budget: Annotated[int, typer.Option(help="Active: voxels labelled per scan in all. E.g. "
-                                        "--budget 5.")] = 5,
-    per_round: Annotated[int, typer.Option(help="Active: voxels per scan per round. E.g. "
-                                           "--per-round 1.")] = 1,
-    rounds_every: Annotated[int, typer.Option(help="Active: a selection round before epoch 0 "
-                                              "and every F epochs. E.g. --rounds-every 3.")
-                            ] = 3,
-    select_voxel_size: Annotated[float, typer.Option(help="Active: selection voxel size in "
-                                                     "metres. E.g. --select-voxel-size 0.25.")
-                                 ] = 0.25,
-    select_rounding: Annotated[str, typer.Option(help=f"Active: {listed(ROUNDINGS)} of the "
-                                                 "selection grid (trunc: the official code). "
-                                                 "E.g. --select-rounding trunc.")] = "floor",
-    reduce: Annotated[str, typer.Option(help="Active: reduction of point scores per voxel, "
-                                        f"{listed(REDUCTIONS)}. E.g. --reduce max.")] = "max",
-    init: Annotated[Path | None, typer.Option(help="asfda / ada: the source-pretrained "
-                                              "checkpoint. E.g. --init runs/src/best.pt.")
+    config: Annotated[Path | None, _opt("A run config: a YAML file (configs/ holds the "
+                                        "official recipes) or a run's config.json; the "
+                                        "options given here override it. E.g. --config "
+                                        "configs/minkunet/syn2kitti/al.yaml.")] = None,
+    setting: Annotated[str | None, _opt(f"{listed(SUPERVISED)} (supervised: every label of "
+                                        f"--data), or {listed(ACTIVE)} (active: --data's train "
+                                        "split is the pool to label). E.g. --setting asfda.")
+                       ] = None,
+    data: Annotated[Path | None, _opt("Converted dataset to train on (its train split; in "
+                                      "the active settings, the target). E.g. --data kitti_u.",
+                                      "--data", "--target")] = None,
+    out: Annotated[Path | None, _opt("Run folder: config.json, checkpoints last.pt / best.pt, "
+                                     "metrics.jsonl, and the label store labels/. E.g. --out "
+                                     "runs/src.")] = None,
+    strategy: Annotated[str | None, _opt(f"Active: {listed(STRATEGIES)} (default vcd). E.g. "
+                                         "--strategy random.")] = None,
+    budget: Annotated[int | None, _opt("Active: voxels labelled per scan in all (default 5). "
+                                       "E.g. --budget 3.")] = None,
+    per_round: Annotated[int | None, _opt("Active: voxels per scan per round (default 1). "
+                                          "E.g. --per-round 1.")] = None,
+    rounds_every: Annotated[int | None, _opt("Active: a selection round before epoch 0 and "
+                                             "every F epochs (default 3). E.g. --rounds-every "
+                                             "2.")] = None,
+    select_voxel_size: Annotated[float | None, _opt("Active: selection voxel size in metres "
+                                                    "(default 0.25). E.g. --select-voxel-size "
+                                                    "0.5.")] = None,
+    select_rounding: Annotated[str | None, _opt(f"Active: {listed(ROUNDINGS)} of the selection "
+                                                "grid (default floor; trunc: the official "
+                                                "code). E.g. --select-rounding trunc.")] = None,
+    select_mode: Annotated[str | None, _opt(f"Active: {listed(SELECT_MODES)}: score with an "
+                                            "eval-mode pass between epochs (default), or with "
+                                            "each scan's own training forward of the "
+                                            "selection epoch (the official code). E.g. "
+                                            "--select-mode online.")] = None,
+    point_cap: Annotated[str | None, _opt("Active: points of a voxel scored and labelled: all "
+                                          "(default), auto (the official code: the "
+                                          "99th-percentile voxel's count, at most 100) or a "
+                                          "number. E.g. --point-cap auto.")] = None,
+    reduce: Annotated[str | None, _opt("Active: reduction of point scores per voxel, "
+                                       f"{listed(REDUCTIONS)} (default max). E.g. --reduce "
+                                       "mean.")] = None,
+    init: Annotated[Path | None, _opt("asfda / ada: the source-pretrained checkpoint. E.g. "
+                                      "--init runs/src/best.pt.")] = None,
+    source: Annotated[Path | None, _opt("ada: the labelled source dataset. E.g. --source "
+                                        "syn_u.")] = None,
+    source_batch_size: Annotated[int | None, _opt("ada: source scans per step (default: "
+                                                  "--batch-size). E.g. --source-batch-size "
+                                                  "2.")] = None,
+    source_epochs: Annotated[int | None, _opt("ada: stop the source term after this many "
+                                              "epochs (default: the official 30). E.g. "
+                                              "--source-epochs 10.")] = None,
+    pause_for_annotation: Annotated[bool | None, _opt(
+        "Active: stop after exporting each round's queries for a person (then pcal annotate "
+        "--import, then --resume), or label them from the ground truth (--oracle, the "
+        "default).", "--pause-for-annotation/--oracle")] = None,
+    val: Annotated[Path | None, _opt("Dataset whose val split is evaluated each epoch "
+                                     "(default: --data's own val split). E.g. --val "
+                                     "kitti_u.")] = None,
+    model: Annotated[str | None, _opt(f"{listed(MODELS)} (default minkunet). E.g. --model "
+                                      "spvcnn.")] = None,
+    width: Annotated[float | None, _opt("Channel width multiplier (default 1.0; 0.5 or 0.25 "
+                                        "for CPU). E.g. --width 0.5.")] = None,
+    outputs: Annotated[str | None, _opt(f"{listed(OUTPUTS)} logits: one per class (default), "
+                                        "or with class 0 (ignored) as the official code. "
+                                        "E.g. --outputs k+1.")] = None,
+    epochs: Annotated[int | None, _opt("Epochs (default: the official 10 for source-only / "
+                                       "target-only, 50 for the active settings). E.g. "
+                                       "--epochs 20.")] = None,
+    batch_size: Annotated[int | None, _opt("Scans per step (default: 16; ada 8, plus 8 "
+                                           "source scans). E.g. --batch-size 4.")] = None,
+    lr: Annotated[float | None, _opt("Peak learning rate (SGD); default: --lr-per-sample x "
+                                     "scans per step x processes. E.g. --lr 0.05.")] = None,
+    lr_per_sample: Annotated[float | None, _opt("The official rule's learning rate per scan "
+                                                "of a step (default 0.01: 0.16 at batch 16). "
+                                                "E.g. --lr-per-sample 0.005.")] = None,
+    schedule: Annotated[str | None, _opt(f"{listed(SCHEDULES)}: one warm-up epoch, then "
+                                         "cosine (official, the default: from and down to "
+                                         "0.001 x lr). E.g. --schedule cosine-to-zero.")
+                        ] = None,
+    loss: Annotated[str | None, _opt(f"{listed(LOSSES)} (default ce+lovasz). E.g. --loss ce.")
                     ] = None,
-    source: Annotated[Path | None, typer.Option(help="ada: the labelled source dataset. E.g. "
-                                                "--source syn_u.")] = None,
-    source_batch_size: Annotated[int | None, typer.Option(help="ada: source scans per step "
-                                                          "(default: --batch-size). E.g. "
-                                                          "--source-batch-size 2.")] = None,
-    source_epochs: Annotated[int, typer.Option(help="ada: stop the source term after this "
-                                               "many epochs (the official 30). E.g. "
-                                               "--source-epochs 10.")] = 30,
-    pause_for_annotation: Annotated[bool, typer.Option(
-        "--pause-for-annotation/--oracle",
-        help="Active: stop after exporting each round's queries for a person (then pcal "
-             "annotate --import, then --resume), or label them from the ground truth "
-             "(--oracle, the default).")] = False,
-    val: Annotated[Path | None, typer.Option(help="Dataset whose val split is evaluated each "
-                                             "epoch (default: --data's own val split). E.g. "
-                                             "--val kitti_u.")] = None,
-    model: Annotated[str, typer.Option(help=f"{listed(MODELS)}. E.g. --model spvcnn.")
-                     ] = "minkunet",
-    width: Annotated[float, typer.Option(help="Channel width multiplier; 0.5 or 0.25 for CPU. "
-                                         "E.g. --width 0.5.")] = 1.0,
-    epochs: Annotated[int | None, typer.Option(help="Epochs (default: the official 10 for "
-                                               "source-only / target-only, 50 for the active "
-                                               "settings). E.g. --epochs 20.")] = None,
-    batch_size: Annotated[int | None, typer.Option(help="Scans per step (default: 16; ada 8, "
-                                                   "plus 8 source scans). E.g. --batch-size "
-                                                   "4.")] = None,
-    lr: Annotated[float | None, typer.Option(help="Peak learning rate (SGD); default: "
-                                             "--lr-per-sample x scans per step x processes. "
-                                             "E.g. --lr 0.05.")] = None,
-    lr_per_sample: Annotated[float, typer.Option(help="The official rule's learning rate per "
-                                                 "scan of a step (0.16 at batch 16). E.g. "
-                                                 "--lr-per-sample 0.01.")] = 0.01,
-    schedule: Annotated[str, typer.Option(help=f"{listed(SCHEDULES)}: one warm-up epoch, then "
-                                          "cosine (official: from and down to 0.001 x lr). "
-                                          "E.g. --schedule official.")] = "official",
-    loss: Annotated[str, typer.Option(help=f"{listed(LOSSES)}. E.g. --loss ce.")
-                    ] = "ce+lovasz",
-    label_smoothing: Annotated[float, typer.Option(help="Label smoothing of the "
-                                                   "cross-entropy. E.g. --label-smoothing "
-                                                   "0.1.")] = 0.1,
-    clip_grad_norm: Annotated[float, typer.Option(help="Clip the gradients' norm to this (0: "
-                                                  "no clipping). E.g. --clip-grad-norm 10.")
-                              ] = 10.0,
-    voxel_size: Annotated[float, typer.Option(help="Training grid in metres (the selection "
-                                              "grid is --select-voxel-size). E.g. "
-                                              "--voxel-size 0.05.")] = 0.05,
-    device: _DEVICE = "cpu",
-    amp: Annotated[bool, typer.Option(help="Mixed precision (float16 on CUDA, bfloat16 on "
-                                      "CPU).")] = False,
-    seed: Annotated[int, typer.Option(help="Seed of weights, order and augmentation. E.g. "
-                                      "--seed 0.")] = 0,
-    workers: Annotated[int, typer.Option(min=0, help="Data-loader processes. E.g. "
-                                         "--workers 2.")] = 0,
-    augment: Annotated[bool, typer.Option(help="Random rotation, scaling, flips and "
-                                          "translation of training scans.")] = True,
+    loss_on: Annotated[str | None, _opt(f"{listed(LOSS_ON)}: the loss on every point "
+                                        "(default) or on each training voxel's first point "
+                                        "(the official code). E.g. --loss-on voxels.")] = None,
+    label_smoothing: Annotated[float | None, _opt("Label smoothing of the cross-entropy "
+                                                  "(default 0.1). E.g. --label-smoothing 0.")
+                               ] = None,
+    clip_grad_norm: Annotated[float | None, _opt("Clip the gradients' norm to this (default "
+                                                 "10; 0: no clipping). E.g. --clip-grad-norm "
+                                                 "0.")] = None,
+    voxel_size: Annotated[float | None, _opt("Training grid in metres (default 0.05; the "
+                                             "selection grid is --select-voxel-size). E.g. "
+                                             "--voxel-size 0.1.")] = None,
+    device: Annotated[str | None, _opt(f"{listed(DEVICES)} (default cpu). E.g. --device "
+                                       "cuda.")] = None,
+    amp: Annotated[bool | None, _opt("Mixed precision (float16 on CUDA, bfloat16 on CPU; "
+                                     "default off).", "--amp/--no-amp")] = None,
+    seed: Annotated[int | None, _opt("Seed of weights, order and augmentation (default 0). "
+                                     "E.g. --seed 1.")] = None,
+    workers: Annotated[int | None, _opt("Data-loader processes (default 0). E.g. --workers "
+                                        "2.")] = None,
+    augment: Annotated[bool | None, _opt("Random rotation, scaling, flips and translation of "
+                                         "training scans (default on).",
+                                         "--augment/--no-augment")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from last.pt.")
                       ] = False,
     nproc: Annotated[int, typer.Option(min=1, help="Processes (DistributedDataParallel: gloo "
                                        "on CPU, nccl on CUDA); launches torchrun. E.g. "
                                        "--nproc 2.")] = 1,
 ) -> None:
-    """Train a MinkUNet / SPVCNN: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling between epochs)."""  # noqa: E501
-    from pcal.train.config import TrainConfig
+    """Train a MinkUNet / SPVCNN: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling), from options or a run config."""  # noqa: E501
+    from pcal.train.config import TrainConfig, load_config
     from pcal.train.loop import fit
 
     if nproc > 1 and "WORLD_SIZE" not in os.environ:
         raise typer.Exit(_launch_torchrun(nproc))
-    optional = {"val": val, "init": init, "source": source}
-    cfg = TrainConfig(setting=setting, data=str(data), out=str(out),
-                      model=model, width=width, epochs=epochs, batch_size=batch_size, lr=lr,
-                      lr_per_sample=lr_per_sample, schedule=schedule, loss=loss,
-                      label_smoothing=label_smoothing, clip_grad_norm=clip_grad_norm or None,
-                      voxel_size=voxel_size,
-                      device=device, amp=amp, seed=seed, workers=workers, augment=augment,
-                      strategy=strategy, budget=budget, per_round=per_round,
-                      rounds_every=rounds_every, select_voxel_size=select_voxel_size,
-                      select_rounding=select_rounding,
-                      reduce=reduce, source_batch_size=source_batch_size,
-                      source_epochs=source_epochs, pause_for_annotation=pause_for_annotation,
-                      **{k: str(v) if v is not None else None for k, v in optional.items()})
+    options = {k: v for k, v in locals().items() if k in OPTIONS and v is not None}
+    if point_cap is not None:
+        options["point_cap"] = check_point_cap("--point-cap", point_cap)
+    if config is not None:
+        cfg = load_config(config, **options)
+    else:
+        for name in ("setting", "data", "out"):
+            if name not in options:
+                raise OptionError(f"--{name}", "is required (or give --config FILE)")
+        cfg = TrainConfig.of(options.pop("setting"), options.pop("data"), options.pop("out"),
+                             **options)
+    out = Path(cfg.out)
     if os.environ.get("RANK", "0") != "0":  # another process of a torchrun: rank 0 reports
         fit(cfg, resume=resume)
         return
@@ -172,7 +207,8 @@ def train_cmd(
     if "paused" in metrics:
         store = out / "labels"
         console.print(f"Paused for round {metrics['paused']}: its queries are in "
-                      f"{metrics['queries']}. Label them, run pcal annotate --data {cfg.data} "
+                      f"{metrics['queries']}. Label them, run pcal annotate --data "
+                      f"{cfg.data.root} "
                       f"--store {store} --import DIR, then the same pcal train command with "
                       "--resume.")
         return

@@ -128,11 +128,11 @@ def cell_config(cell: str, data: TaskData, runs: Path, scale: Scale, seed: int =
                   device=device, seed=seed, **RECORDED_RECIPE)
     out = str(runs / cell.lower())
     if cell == "Source-only":
-        return TrainConfig("source-only", str(data.source), out, val=str(data.target),
-                           epochs=scale.source_epochs, lr=scale.lr, **common)
+        return TrainConfig.of("source-only", data.source, out, val=str(data.target),
+                              epochs=scale.source_epochs, lr=scale.lr, **common)
     if cell == "Target-only":
-        return TrainConfig("target-only", str(data.target), out, epochs=scale.target_epochs,
-                           lr=scale.lr, **common)
+        return TrainConfig.of("target-only", data.target, out, epochs=scale.target_epochs,
+                              lr=scale.lr, **common)
     setting, _, strategy = cell.lower().partition("-")
     if setting not in ACTIVE or strategy not in STRATEGIES:
         raise OptionError("--cells", f"unknown cell {cell!r} (Source-only, Target-only or "
@@ -140,10 +140,11 @@ def cell_config(cell: str, data: TaskData, runs: Path, scale: Scale, seed: int =
     extra = {} if setting == "al" else {"init": str(runs / "source-only" / LAST)}
     if setting == "ada":
         extra["source"] = str(data.source)
-    return TrainConfig(setting, str(data.target), out, epochs=scale.active_epochs,
-                       strategy=strategy, budget=BUDGET, per_round=1,
-                       rounds_every=scale.rounds_every,
-                       lr=scale.lr if setting == "al" else scale.finetune_lr, **common, **extra)
+    return TrainConfig.of(setting, data.target, out, epochs=scale.active_epochs,
+                          strategy=strategy, budget=BUDGET, per_round=1,
+                          rounds_every=scale.rounds_every,
+                          lr=scale.lr if setting == "al" else scale.finetune_lr, **common,
+                          **extra)
 
 
 def run_cell(cfg: TrainConfig, title: str, stage: Stage = no_progress) -> list[dict]:

@@ -219,3 +219,59 @@ def open3d_voxel_grid(xyz: np.ndarray, size: float):
     lo = np.floor(xyz.min(axis=0) / size) * size
     hi = (np.floor(xyz.max(axis=0) / size) + 1) * size
     return o3d.geometry.VoxelGrid.create_from_point_cloud_within_bounds(cloud, size, lo, hi)
+
+
+#: The official code's per-voxel point cap (``get_point_in_voxel``): the point count of the
+#: voxel at the top :data:`CAP_SHARE` of voxels by count, at most :data:`CAP_LIMIT`.
+CAP_SHARE, CAP_LIMIT = 0.01, 100
+
+
+def check_point_cap(option: str, setting: int | str) -> int | str:
+    """``setting`` if it is ``"all"``, ``"auto"`` or a whole number of points >= 1; else
+    raises :class:`~pcal.errors.OptionError` naming ``option``."""
+    if setting in ("all", "auto"):
+        return setting
+    if isinstance(setting, str) and setting.isdigit():
+        setting = int(setting)
+    if isinstance(setting, bool) or not isinstance(setting, int) or setting < 1:
+        raise OptionError(option, f"must be all, auto or a number of points >= 1, got "
+                                  f"{setting!r}")
+    return setting
+
+
+def point_cap(voxels: VoxelMap, setting: int | str) -> int | None:
+    """Points per voxel that are scored and labelled: None (all) for ``"all"``; for
+    ``"auto"`` the official M = min(count of the int(1% x V)-th fullest voxel, 100); else
+    ``setting`` itself.
+
+    Examples
+    --------
+    >>> vm = voxelize(np.repeat(np.arange(200.0), 3)[:, None] * [1, 0, 0], 1.0)
+    >>> point_cap(vm, "auto"), point_cap(vm, "all"), point_cap(vm, 2)
+    (3, None, 2)
+    """
+    if setting == "all":
+        return None
+    if setting != "auto":
+        return int(setting)
+    k = max(1, int(voxels.num_voxels * CAP_SHARE))
+    kth_fullest = np.partition(voxels.counts, voxels.num_voxels - k)[voxels.num_voxels - k]
+    return int(min(kth_fullest, CAP_LIMIT))
+
+
+def first_points(voxels: VoxelMap, cap: int | None) -> np.ndarray:
+    """(N,) bool: each voxel's first ``cap`` points in the scan's order (all for None)."""
+    if cap is None:
+        return np.ones(len(voxels.inverse), dtype=bool)
+    order = np.argsort(voxels.inverse, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(voxels.counts)[:-1]])
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order)) - starts[voxels.inverse[order]]
+    return rank < cap
+
+
+def capped(voxels: VoxelMap, kept: np.ndarray) -> VoxelMap:
+    """The same voxels over the points ``kept`` (every voxel keeps at least one)."""
+    inverse = voxels.inverse[kept]
+    return VoxelMap(voxels.size, voxels.coords, inverse,
+                    np.bincount(inverse, minlength=voxels.num_voxels), voxels.rounding)

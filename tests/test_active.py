@@ -50,7 +50,7 @@ def config(data, out, setting, **kw):
     base = dict(setting=setting, data=str(data), out=str(out), width=0.25, epochs=6,
                 batch_size=1, lr=0.02, voxel_size=0.1, augment=False, budget=40,
                 per_round=20, rounds_every=1, strategy="vcd")
-    return TrainConfig(**{**base, **kw})
+    return TrainConfig.of(**{**base, **kw})
 
 
 def check_budget(target, out, budget):

@@ -23,17 +23,17 @@ DATA = TaskData(Path("src_u"), Path("tgt_u"))
 def test_cells_become_the_runs_of_their_settings(tmp_path):
     assert len(active_cells()) == 12 and active_cells()[0] == "AL-random"
     source = cell_config("Source-only", DATA, tmp_path, SCALE)
-    assert (source.setting, source.data, source.val, source.epochs) == (
+    assert (source.setting, source.data.root, source.data.val, source.schedule.epochs) == (
         "source-only", "src_u", "tgt_u", 2)
-    assert cell_config("Target-only", DATA, tmp_path, SCALE).epochs == 5
+    assert cell_config("Target-only", DATA, tmp_path, SCALE).schedule.epochs == 5
     ada = cell_config("ADA-vcd", DATA, tmp_path, SCALE, seed=3)
-    assert (ada.setting, ada.strategy, ada.source, ada.budget, ada.seed) == (
-        "ada", "vcd", "src_u", BUDGET, 3)
-    assert ada.init == str(tmp_path / "source-only" / "last.pt")
-    assert ada.lr == SCALE.finetune_lr and cell_config("AL-margin", DATA, tmp_path, SCALE).lr \
-        == SCALE.lr
+    assert (ada.setting, ada.selection.strategy, ada.ada.source, ada.selection.budget,
+            ada.seed) == ("ada", "vcd", "src_u", BUDGET, 3)
+    assert ada.model.init == str(tmp_path / "source-only" / "last.pt")
+    assert ada.schedule.lr == SCALE.finetune_lr
+    assert cell_config("AL-margin", DATA, tmp_path, SCALE).schedule.lr == SCALE.lr
     demo = cell_config("ASFDA-VCD", DATA, tmp_path, SCALE)  # the demo's spelling
-    assert demo.out == str(tmp_path / "asfda-vcd") and demo.init is not None
+    assert demo.out == str(tmp_path / "asfda-vcd") and demo.model.init is not None
     for cfg in (source, ada, demo):
         cfg.check()
 

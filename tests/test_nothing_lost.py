@@ -101,7 +101,7 @@ def test_cli_writers_name_the_holder(data, tmp_path, run_cli):
         result = run_cli("select", "--data", data, "--store", store, "--strategy", "random")
     assert result.exit_code == 2 and f"in use by process {os.getpid()}" in result.stderr
     assert not store.exists()
-    cfg = TrainConfig("target-only", str(data), str(tmp_path / "run"), width=0.25, epochs=1,
+    cfg = TrainConfig.of("target-only", data, str(tmp_path / "run"), width=0.25, epochs=1,
                       batch_size=1, voxel_size=0.2)
     with exclusive(tmp_path / "run"), pytest.raises(BusyError, match="run: in use by"):
         loop.fit(cfg)
@@ -111,7 +111,7 @@ def test_cli_writers_name_the_holder(data, tmp_path, run_cli):
 
 
 def _active(data, out, **kw):
-    return TrainConfig("al", str(data), str(out), width=0.25, epochs=2, batch_size=1,
+    return TrainConfig.of("al", data, str(out), width=0.25, epochs=2, batch_size=1,
                        voxel_size=0.2, budget=1, per_round=1, rounds_every=1,
                        strategy="entropy", lr=0.05, augment=False, **kw)
 
@@ -178,7 +178,7 @@ def test_best_pt_and_strict_json_without_labelled_val_points(tmp_path):
     data = small_dataset(tmp_path, 1_000, sequences=("00", "08"))
     labels = data / "sequences/08/labels/000000.label"
     labels.write_bytes(np.zeros(1_000, np.uint32).tobytes())
-    cfg = TrainConfig("target-only", str(data), str(tmp_path / "run"), width=0.25, epochs=2,
+    cfg = TrainConfig.of("target-only", data, str(tmp_path / "run"), width=0.25, epochs=2,
                       batch_size=1, voxel_size=0.2)
     loop.fit(cfg)
     lines = (tmp_path / "run/metrics.jsonl").read_text().splitlines()

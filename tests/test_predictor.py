@@ -18,7 +18,7 @@ from tests.helpers import small_dataset
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("predictor")
     data = small_dataset(root, 2_000)
-    fit(TrainConfig("target-only", str(data), str(root / "run"), width=0.25, epochs=1,
+    fit(TrainConfig.of("target-only", data, str(root / "run"), width=0.25, epochs=1,
                     batch_size=1, voxel_size=0.15, augment=False))
     return data, root / "run" / LAST
 

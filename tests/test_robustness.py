@@ -28,7 +28,7 @@ def made(tmp_path_factory):
     data = small_dataset(root, 1_500, sequences=("00", "01", "08"))
     store = LabelStore(root / "store")
     rounds.select_round(UnifiedDataset(data), store, "random", None)
-    fit(TrainConfig("target-only", str(data), str(root / "run"), width=0.25, epochs=1,
+    fit(TrainConfig.of("target-only", data, str(root / "run"), width=0.25, epochs=1,
                     batch_size=1, voxel_size=0.2, augment=False))
     return data, store.root, root / "run" / LAST
 
@@ -203,7 +203,7 @@ CASES = [
      ["bad.pt", "invalid checkpoint task: missing key 'class_names'"], []),
     ("a checkpoint whose weights do not fit its config",
      lambda t, u, s, c: ["evaluate", "--checkpoint", _checkpoint(
-         t, c, lambda k: k["config"].update(width=0.5)), "--data", u],
+         t, c, lambda k: k["config"]["model"].update(width=0.5)), "--data", u],
      ["bad.pt", "its weights do not fit the network"], []),
     ("--json into a folder",
      lambda t, u, s, c: (t / "e.json").mkdir() or

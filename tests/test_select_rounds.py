@@ -211,7 +211,7 @@ def test_store_api_commits_marks_and_reloads(pool, tmp_path):
     assert other.reload().rounds[0].annotated is True
     assert other.totals == store.totals
     index = json.loads(store.index_path.read_text())
-    assert list(index) == ["format", "dataset", "voxel_size", "rounding", "rounds", "totals"]
+    assert list(index) == ["format", "dataset", "voxel_size", "rounding", "point_cap", "rounds", "totals"]
     assert index["rounds"][0]["annotated"] is True
 
 

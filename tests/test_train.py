@@ -26,7 +26,7 @@ from tests.helpers import small_dataset
 def config(data, out, **kw):
     base = dict(setting="target-only", data=str(data), out=str(out), width=0.25, epochs=4,
                 batch_size=1, lr=0.1, voxel_size=0.1, augment=False)
-    return TrainConfig(**{**base, **kw})
+    return TrainConfig.of(**{**base, **kw})
 
 
 @pytest.mark.slow
@@ -181,15 +181,15 @@ def test_mixed_precision_on_cpu_trains(tmp_path):
 
 
 def test_the_official_recipe_is_the_default():
-    cfg = TrainConfig("al", "d", "o")
+    cfg = TrainConfig.of("al", "d", "o")
     assert (cfg.num_epochs, cfg.scans_per_step, cfg.peak_lr()) == (50, 16, 0.16)
-    assert TrainConfig("source-only", "d", "o").num_epochs == 10
-    ada = TrainConfig("ada", "d", "o", init="i", source="s")
-    assert (ada.scans_per_step, ada.peak_lr(), ada.source_epochs) == (8, 0.08, 30)
-    assert TrainConfig("al", "d", "o").peak_lr(processes=2) == 0.32
-    assert TrainConfig("al", "d", "o", lr=0.05).peak_lr(processes=2) == 0.05
-    assert (cfg.loss, cfg.label_smoothing, cfg.clip_grad_norm, cfg.schedule) == (
-        "ce+lovasz", 0.1, 10.0, "official")
+    assert TrainConfig.of("source-only", "d", "o").num_epochs == 10
+    ada = TrainConfig.of("ada", "d", "o", init="i", source="s")
+    assert (ada.scans_per_step, ada.peak_lr(), ada.ada.epochs) == (8, 0.08, 30)
+    assert TrainConfig.of("al", "d", "o").peak_lr(processes=2) == 0.32
+    assert TrainConfig.of("al", "d", "o", lr=0.05).peak_lr(processes=2) == 0.05
+    assert (cfg.loss.name, cfg.loss.label_smoothing, cfg.loss.clip_grad_norm,
+            cfg.schedule.name) == ("ce+lovasz", 0.1, 10.0, "official")
 
 
 def test_official_schedule_warms_up_from_and_decays_to_the_floor():

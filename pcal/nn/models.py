@@ -105,15 +105,19 @@ def _point_mlp(cin: int, cout: int) -> nn.Sequential:
 
 
 class SPVCNN(MinkUNet):
-    """MinkUNet with a point branch: point features are read from the voxels (each point takes
-    its voxel's features), refined by an MLP, and averaged back into the voxels, after the stem,
-    after the encoder, and after the second and fourth up stages."""
+    """MinkUNet with a point branch, as the official SPVCNN: each point takes its voxel's
+    features; after the encoder and after the second and fourth up stages the point features
+    are the voxel's plus an MLP of the previous ones, and (the first two times) they *replace*
+    the voxel features by their mean per voxel, followed by dropout 0.3. The classifier reads
+    the three point features concatenated (480 channels at width 1.0)."""
 
     def __init__(self, in_channels: int, num_classes: int, width: float = 1.0) -> None:
         super().__init__(in_channels, num_classes, width)
         cs = widths(width)
         self.point = nn.ModuleList([_point_mlp(cs[0], cs[4]), _point_mlp(cs[4], cs[6]),
                                     _point_mlp(cs[6], cs[8])])
+        self.dropout = nn.Dropout(0.3)
+        self.classifier = nn.Linear(cs[4] + cs[6] + cs[8], num_classes)
 
     @staticmethod
     def _point_voxels(x: SparseTensor, inverse: torch.Tensor) -> torch.Tensor:
@@ -126,28 +130,25 @@ class SPVCNN(MinkUNet):
 
     def _to_voxels(self, x: SparseTensor, point_feats: torch.Tensor,
                    index: torch.Tensor) -> SparseTensor:
-        """Voxel features of ``x`` plus the mean of their points' features."""
+        """``x`` with its features replaced by the mean of its points' features, dropped out."""
         sums = point_feats.new_zeros(len(x.feats), point_feats.shape[1]).index_add_(
             0, index, point_feats)
         counts = torch.bincount(index, minlength=len(x.feats)).clamp_(min=1)
-        return x.with_feats(x.feats + sums / counts[:, None].to(sums.dtype))
+        return x.with_feats(self.dropout(sums / counts[:, None].to(sums.dtype)))
 
     def forward(self, batch: VoxelInput) -> torch.Tensor:
         x = self.stem(SparseTensor(batch.coords, batch.feats))
-        z = x.feats[batch.inverse]  # point features from the stem's voxels
+        z = [x.feats[batch.inverse]]  # point features from the stem's voxels
         encoded = [x]
         for stage in self.down:
             encoded.append(stage(encoded[-1]))
         y = encoded[-1]
-        index = self._point_voxels(y, batch.inverse)
-        z = y.feats[index] + self.point[0](z)
-        y = self._to_voxels(y, z, index)
-        for i, (stage, skip) in enumerate(zip(self.up, reversed(encoded[:-1]))):
-            y = stage(y, skip)
-            if i in (1, 3):
+        for i, (stage, skip) in enumerate(zip([None, *self.up], reversed(encoded))):
+            if stage is not None:
+                y = stage(y, skip)
+            if i in (0, 2, 4):  # after the encoder, the 2nd and the 4th up stage
                 index = self._point_voxels(y, batch.inverse)
-                z = y.feats[index] + self.point[1 + i // 2](z)
-                if i == 1:
-                    y = self._to_voxels(y, z, index)
-        return self.classifier(z)
-
+                z.append(y.feats[index] + self.point[i // 2](z[-1]))
+                if i < 4:
+                    y = self._to_voxels(y, z[-1], index)
+        return self.classifier(torch.cat(z[1:], dim=1))

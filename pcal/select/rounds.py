@@ -13,9 +13,25 @@ from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError, check_seed
-from pcal.select.store import LabelStore, Round, ScanLabels, Totals, voxels_of_queries
+from pcal.select.store import (
+    LabelStore,
+    Round,
+    ScanLabels,
+    ScanQueries,
+    Totals,
+    voxels_of_queries,
+)
 from pcal.select.strategies import NEEDS_NO_PROBS, REDUCTIONS, STRATEGIES, select_top_k
-from pcal.voxel import ROUNDINGS, VoxelMap, check_voxel_size, voxelize
+from pcal.voxel import (
+    ROUNDINGS,
+    VoxelMap,
+    capped,
+    check_point_cap,
+    check_voxel_size,
+    first_points,
+    point_cap,
+    voxelize,
+)
 
 #: scan -> (N, C) probabilities (unified classes 1..C in column order).
 ProbabilitySource = Callable[[Scan], np.ndarray]
@@ -34,8 +50,14 @@ def taken_voxels(voxels: VoxelMap, record: ScanLabels) -> np.ndarray:
     return taken
 
 
-def check_selection(strategy: str, reduce: str, per_round: int, probabilities,
-                    voxel_size: float = 0.25, rounding: str = "floor") -> None:
+#: Which forward pass scores the voxels in a training run: ``eval`` (pcal's default: the
+#: model in eval mode on each un-augmented scan, between epochs) or ``online`` (the official
+#: code: each scan's own training forward of the selection epoch, in train mode, augmented).
+SELECT_MODES = ("eval", "online")
+
+
+def check_selection(strategy: str, reduce: str, per_round: int, voxel_size: float = 0.25,
+                    rounding: str = "floor", cap: int | str = "all") -> None:
     """Raise :class:`OptionError` for options a selection round cannot run with."""
     if strategy not in STRATEGIES:
         raise OptionError("--strategy", f"unknown strategy {strategy!r} (choose from "
@@ -48,16 +70,21 @@ def check_selection(strategy: str, reduce: str, per_round: int, probabilities,
     if rounding not in ROUNDINGS:
         raise OptionError("--select-rounding", f"unknown rounding {rounding!r} (choose "
                                                f"{' or '.join(ROUNDINGS)})")
+    check_point_cap("--point-cap", cap)
+
+
+def check_probability_source(strategy: str, probabilities) -> None:
+    """Raise :class:`OptionError` where ``strategy`` needs probabilities and has none."""
     if probabilities is None and strategy not in NEEDS_NO_PROBS:
         raise OptionError("--strategy", f"{strategy} needs --checkpoint or --probs")
 
 
 def open_store(dataset: UnifiedDataset, store: LabelStore, split: str,
-               voxel_size: float, rounding: str = "floor") -> int:
+               voxel_size: float, rounding: str = "floor", cap: int | str = "all") -> int:
     """Create or check the store for a new round; returns that round's number."""
     if not dataset.scan_ids(split):
         raise OptionError("--split", f"{dataset.root} has no scans in split {split!r}")
-    store.create_or_check(dataset, split, voxel_size, rounding)
+    store.create_or_check(dataset, split, voxel_size, rounding, cap)
     if store.open_round() is not None:
         raise OptionError(store.root, f"round {store.open_round().round} has open queries: "
                                       "annotate them (pcal annotate) before the next round")
@@ -76,36 +103,53 @@ def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_i
     queried, queried_points = 0, 0
     for scan_id in scan_ids:
         scan = dataset.load(scan_id, with_labels=False)
-        voxels = voxelize(scan.points[:, :3], store.voxel_size, store.rounding)
-        record = store.load_scan(scan_id, scan.num_points)
-        probs = None if strategy in NEEDS_NO_PROBS else _checked(probabilities(scan), scan,
-                                                                  dataset)
-        rng = scan_rng(seed, round_, scan_id)
-        scores = STRATEGIES[strategy](voxels, probs, record.labelled, rng, reduce)
-        chosen = select_top_k(scores, ~taken_voxels(voxels, record), per_round, rng)
-        record.add_queries(round_, voxels.coords[chosen])
+        probs = None if strategy in NEEDS_NO_PROBS else probabilities(scan)
+        record, points = select_scan(store, scan, dataset, round_, strategy, probs, per_round,
+                                     reduce, seed)
         store.save_scan(record)
-        queried += len(chosen)
-        queried_points += int(voxels.counts[chosen].sum())
+        queried += int(np.sum(record.queries[:, 0] == round_))
+        queried_points += points
         if on_scan is not None:
             on_scan()
     return queried, queried_points
+
+
+def select_scan(store: LabelStore, scan: Scan, dataset: UnifiedDataset, round_: int,
+                strategy: str, probs: np.ndarray | None, per_round: int, reduce: str,
+                seed: int) -> tuple[ScanLabels, int]:
+    """One scan's record with round ``round_``'s queries added (not saved), chosen from its
+    (N, C) ``probs``, and the number of points they query.
+
+    Only the first points of each voxel (the store's point cap) are scored and queried.
+    """
+    voxels = voxelize(scan.points[:, :3], store.voxel_size, store.rounding)
+    record = store.load_scan(scan.scan_id, scan.num_points)
+    kept = first_points(voxels, point_cap(voxels, store.point_cap))
+    scored = capped(voxels, kept)
+    if probs is not None:
+        probs = _checked(probs, scan, dataset)[kept]
+    rng = scan_rng(seed, round_, scan.scan_id)
+    scores = STRATEGIES[strategy](scored, probs, record.labelled[kept], rng, reduce)
+    chosen = select_top_k(scores, ~taken_voxels(voxels, record), per_round, rng)
+    record.add_queries(round_, voxels.coords[chosen])
+    return record, int(scored.counts[chosen].sum())
 
 
 def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
                  probabilities: ProbabilitySource | None, per_round: int = 1,
                  voxel_size: float = 0.25, reduce: str = "max", split: str = "train",
                  seed: int = 0, on_scan: Callable[[], None] | None = None,
-                 rounding: str = "floor") -> Round:
+                 rounding: str = "floor", cap: int | str = "all") -> Round:
     """Choose ``per_round`` new voxels in every scan of ``split`` and commit them as a round.
 
     Returns the round's record (also appended to the store's index). Holds the store's lock
     throughout: a second writer is refused, naming this process.
     """
-    check_selection(strategy, reduce, per_round, probabilities, voxel_size, rounding)
+    check_selection(strategy, reduce, per_round, voxel_size, rounding, cap)
+    check_probability_source(strategy, probabilities)
     check_seed(seed)
     with store.locked():
-        round_ = open_store(dataset, store, split, voxel_size, rounding)
+        round_ = open_store(dataset, store, split, voxel_size, rounding, cap)
         start = time.perf_counter()
         queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split),
                                        strategy, probabilities, per_round, reduce, seed, on_scan)
@@ -237,11 +281,15 @@ def _answer(scan: Scan, store: LabelStore, source: LabelSource) -> tuple[ScanLab
     """The scan's record with its open queries labelled from ``source`` (not saved), and
     whether it changed."""
     queries = store.open_query_points(scan)
-    record = queries.record
-    labels = source(scan, record, queries.mask) if len(queries) else None
+    labels = source(scan, queries.record, queries.mask) if len(queries) else None
     if labels is None:
-        return record, False
+        return queries.record, False
+    answer_queries(queries, labels)
+    return queries.record, True
+
+
+def answer_queries(queries: ScanQueries, labels: np.ndarray) -> None:
+    """Label each of ``queries``' points with its entry of the scan's (N,) ``labels``."""
     for q, row in enumerate(queries.rows):
         points = queries.points(q)
-        record.annotate(int(row[0]), row[1:4], points, labels[points])
-    return record, True
+        queries.record.annotate(int(row[0]), row[1:4], points, labels[points])

@@ -28,7 +28,16 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import ManifestError, OptionError
 from pcal.fileio import atomic_write_bytes, atomic_write_text, exclusive, read_text
 from pcal.schema import from_dict
-from pcal.voxel import ROUNDINGS, VoxelMap, pack, voxel_bounds, voxelize
+from pcal.voxel import (
+    ROUNDINGS,
+    VoxelMap,
+    check_point_cap,
+    first_points,
+    pack,
+    point_cap,
+    voxel_bounds,
+    voxelize,
+)
 
 FORMAT = 1
 INDEX_NAME = "store.json"
@@ -85,7 +94,8 @@ class ScanLabels:
 
 @dataclass
 class Round:
-    """The index's record of one committed selection round."""
+    """The index's record of one committed selection round (``mode``: which forward pass
+    scored it, see :data:`pcal.select.rounds.SELECT_MODES`)."""
 
     round: int
     strategy: str
@@ -96,16 +106,19 @@ class Round:
     queried_points: int
     annotated: bool = False
     seconds: float = 0.0
+    mode: str = "eval"
 
 
 @dataclass
 class StoreIndex:
     """``store.json``: the dataset split it labels (``dataset``: task, source_path, split,
-    scans, classes), the selection voxel size, the committed rounds, and the totals."""
+    scans, classes), the selection grid, the points per voxel that a query covers
+    (:func:`pcal.voxel.point_cap`), the committed rounds, and the totals."""
 
     dataset: dict
     voxel_size: float
     rounding: str = "floor"
+    point_cap: int | str = "all"
     rounds: list[Round] = field(default_factory=list)
     totals: dict = field(default_factory=dict)
     format: int = FORMAT
@@ -124,6 +137,10 @@ class StoreIndex:
         if not 0 < index.voxel_size < float("inf") or index.rounding not in ROUNDINGS:
             raise ManifestError(path, f"invalid label store index: voxel_size "
                                       f"{index.voxel_size}, rounding {index.rounding!r}")
+        try:
+            check_point_cap("point_cap", index.point_cap)
+        except OptionError as e:
+            raise ManifestError(path, f"invalid label store index: {e.reason}") from None
         return index
 
     def to_dict(self) -> dict:
@@ -141,28 +158,30 @@ class StoreIndex:
 class ScanQueries:
     """Queries of one scan (rows of its record) and where they are among its points.
 
-    ``voxels`` is the scan's selection grid (None where there are no rows) and ``voxel_index``
-    the voxel (into ``voxels``) of each row.
+    ``voxels`` is the scan's selection grid (None where there are no rows), ``voxel_index``
+    the voxel (into ``voxels``) of each row, and ``kept`` (N,) the points a query covers (each
+    voxel's first points up to the store's point cap).
     """
 
     record: ScanLabels
     rows: np.ndarray
     voxels: VoxelMap | None
     voxel_index: np.ndarray
+    kept: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.rows)
 
     @property
     def mask(self) -> np.ndarray:
-        """(N,) bool: points inside any of the queried voxels."""
+        """(N,) bool: the queried points (of the queried voxels, within the point cap)."""
         if self.voxels is None:
             return np.zeros(len(self.record.labels), dtype=bool)
-        return np.isin(self.voxels.inverse, self.voxel_index)
+        return np.isin(self.voxels.inverse, self.voxel_index) & self.kept
 
     def points(self, q: int) -> np.ndarray:
-        """Point indices of query ``q``'s voxel."""
-        return np.flatnonzero(self.voxels.inverse == self.voxel_index[q])
+        """Point indices that query ``q`` covers."""
+        return np.flatnonzero((self.voxels.inverse == self.voxel_index[q]) & self.kept)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Each queried voxel's (min corner, max corner), (Q, 3) float64 in metres."""
@@ -248,19 +267,21 @@ class LabelStore:
         return dict(zip(_IDENTITY_KEYS, values))
 
     def create_or_check(self, dataset: UnifiedDataset, split: str, voxel_size: float,
-                        rounding: str = "floor") -> None:
-        """Create the index for this dataset split and selection grid, or check it matches."""
+                        rounding: str = "floor", cap: int | str = "all") -> None:
+        """Create the index for this dataset split, selection grid and point cap, or check
+        it matches."""
         if not self.exists():
             if self.root.is_dir() and any(self.root.iterdir()):
                 raise OptionError(self.root, "is not empty and is not a label store")
             self.__dict__["index"] = StoreIndex(self.identity(dataset, split), voxel_size,
-                                                rounding)
+                                                rounding, cap)
             self._write_index()
             return
-        self.check(dataset, split, voxel_size, rounding)
+        self.check(dataset, split, voxel_size, rounding, cap)
 
     def check(self, dataset: UnifiedDataset, split: str | None = None,
-              voxel_size: float | None = None, rounding: str | None = None) -> None:
+              voxel_size: float | None = None, rounding: str | None = None,
+              cap: int | str | None = None) -> None:
         """Refuse a store made for another dataset (or split, or selection grid)."""
         index = self.index
         identity = self.identity(dataset, split or index.split)
@@ -276,6 +297,9 @@ class LabelStore:
         if rounding is not None and index.rounding != rounding:
             raise OptionError(self.root, f"was made with --select-rounding {index.rounding}, "
                                          f"not {rounding}")
+        if cap is not None and index.point_cap != cap:
+            raise OptionError(self.root, f"was made with --point-cap {index.point_cap}, not "
+                                         f"{cap}")
 
     @property
     def voxel_size(self) -> float:
@@ -286,6 +310,11 @@ class LabelStore:
     def rounding(self) -> str:
         """How the selection grid rounds coordinates (see :data:`pcal.voxel.ROUNDINGS`)."""
         return self.index.rounding
+
+    @property
+    def point_cap(self) -> int | str:
+        """Points a query covers per voxel: all, auto or a number (:func:`point_cap`)."""
+        return self.index.point_cap
 
     @property
     def split(self) -> str:
@@ -310,9 +339,11 @@ class LabelStore:
 
     def commit_round(self, dataset: UnifiedDataset, entry: Round) -> Round:
         """Commit a round whose queries are saved: append it to the index, recount the
-        totals and write the index."""
+        totals (the round is annotated where no query is open) and write the index."""
         self.index.rounds.append(entry)
-        self.index.totals = self.count(dataset).to_dict()
+        totals = self.count(dataset)
+        entry.annotated = totals.open_voxels == 0
+        self.index.totals = totals.to_dict()
         self._write_index()
         return entry
 
@@ -365,15 +396,17 @@ class LabelStore:
         record.labels[stale], record.labelled_round[stale] = 0, 0
         return record
 
-    def query_points(self, scan: Scan, open_only: bool = False) -> ScanQueries:
-        """The scan's record and its queries (all, or only the open ones) located among its
-        points on the store's grid."""
-        record = self.load_scan(scan.scan_id, scan.num_points)
+    def query_points(self, scan: Scan, open_only: bool = False,
+                     record: ScanLabels | None = None) -> ScanQueries:
+        """The scan's record (the stored one, or ``record``) and its queries (all, or only
+        the open ones) located among its points on the store's grid."""
+        record = record if record is not None else self.load_scan(scan.scan_id, scan.num_points)
         rows = record.open_queries if open_only else record.queries
         if len(rows) == 0:
             return ScanQueries(record, rows, None, np.zeros(0, np.int64))
         voxels = voxelize(scan.points[:, :3], self.voxel_size, self.rounding)
-        return ScanQueries(record, rows, voxels, voxels_of_queries(voxels, rows))
+        kept = first_points(voxels, point_cap(voxels, self.point_cap))
+        return ScanQueries(record, rows, voxels, voxels_of_queries(voxels, rows), kept)
 
     def open_query_points(self, scan: Scan) -> ScanQueries:
         """:meth:`query_points` of the queries not annotated yet."""

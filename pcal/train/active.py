@@ -1,4 +1,5 @@
-"""The selection step of the active settings, run between epochs by the training loop."""
+"""The selection step of the active settings: between epochs (eval mode), or inside the
+selection epoch's training steps (online mode)."""
 
 from __future__ import annotations
 
@@ -7,21 +8,26 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+import torch
+
 from pcal.datasets.unified import UnifiedDataset
 from pcal.select.export import export_queries
 from pcal.select.rounds import (
     annotate_round,
-    check_selection,
+    answer_queries,
     open_store,
     oracle,
     round_entry,
+    select_scan,
     select_scans,
 )
-from pcal.select.store import LabelStore
+from pcal.select.store import LabelStore, Round
 from pcal.select.strategies import NEEDS_NO_PROBS
 from pcal.train.config import TrainConfig
+from pcal.train.data import Batch
 from pcal.train.distributed import ALONE, Ranks
-from pcal.train.predictor import Predictor
+from pcal.train.predictor import Predictor, class_logits
 
 STORE_NAME = "labels"
 
@@ -40,7 +46,8 @@ def label_store(cfg: TrainConfig) -> LabelStore:
 
 
 def selection_step(cfg: TrainConfig, epoch: int, predictor: Predictor, data: UnifiedDataset,
-                   store: LabelStore, ranks: Ranks = ALONE) -> dict | Paused | None:
+                   store: LabelStore, ranks: Ranks = ALONE
+                   ) -> dict | Paused | OnlineRound | None:
     """Select and annotate the round due before ``epoch`` in ``store``; None where no round
     is due.
 
@@ -49,38 +56,46 @@ def selection_step(cfg: TrainConfig, epoch: int, predictor: Predictor, data: Uni
     shared out for selection (each scan's choice depends only on seed, round and scan, so the
     queries are those of one process) and rank 0 commits and annotates; every rank then reads
     the index again. With ``pause_for_annotation`` the open queries are exported and
-    :class:`Paused` returned.
+    :class:`Paused` returned. In the ``online`` mode a round not selected yet is returned as
+    an :class:`OnlineRound` for the epoch's training steps to select.
     """
     round_ = cfg.round_at(epoch)
     if round_ is None:
         return None
+    s = cfg.selection
     with store.locked() if ranks.main else contextlib.nullcontext():
-        return _select_and_annotate(cfg, round_, predictor, data, store, ranks)
+        if not store.exists() or len(store.rounds) < round_:
+            if ranks.main:
+                open_store(data, store, "train", s.voxel_size, s.rounding, s.point_cap)
+            ranks.barrier()
+            store.reload()
+            if s.mode == "online":
+                return OnlineRound(cfg, round_, data, store, ranks)
+            _select(cfg, round_, predictor, data, store, ranks)
+        return _annotate(cfg, round_, data, store, ranks)
 
 
-def _select_and_annotate(cfg: TrainConfig, round_: int, predictor: Predictor,
-                         data: UnifiedDataset, store: LabelStore, ranks: Ranks) -> dict | Paused:
-    if not store.exists() or len(store.rounds) < round_:
-        probabilities = None if cfg.strategy in NEEDS_NO_PROBS else predictor.probabilities
-        per_round = cfg.voxels_in_round(round_)
-        check_selection(cfg.strategy, cfg.reduce, per_round, probabilities,
-                        cfg.select_voxel_size, cfg.select_rounding)
-        if ranks.main:
-            open_store(data, store, "train", cfg.select_voxel_size, cfg.select_rounding)
-        ranks.barrier()
-        store.reload()
-        start = time.perf_counter()
-        counts = select_scans(data, store, round_, ranks.shard(data.scan_ids("train")),
-                              cfg.strategy, probabilities, per_round, cfg.reduce, cfg.seed)
-        queried, points = (int(v) for v in ranks.total(list(counts)))
-        ranks.barrier()
-        if ranks.main:
-            store.commit_round(data, round_entry(round_, cfg.strategy, per_round, cfg.reduce,
-                                                 cfg.seed, queried, points, start))
-        ranks.barrier()
-        store.reload()
+def _select(cfg: TrainConfig, round_: int, predictor: Predictor, data: UnifiedDataset,
+            store: LabelStore, ranks: Ranks) -> None:
+    s = cfg.selection
+    probabilities = None if s.strategy in NEEDS_NO_PROBS else predictor.probabilities
+    per_round = cfg.voxels_in_round(round_)
+    start = time.perf_counter()
+    counts = select_scans(data, store, round_, ranks.shard(data.scan_ids("train")),
+                          s.strategy, probabilities, per_round, s.reduce, cfg.seed)
+    queried, points = (int(v) for v in ranks.total(list(counts)))
+    ranks.barrier()
+    if ranks.main:
+        store.commit_round(data, round_entry(round_, s.strategy, per_round, s.reduce,
+                                             cfg.seed, queried, points, start))
+    ranks.barrier()
+    store.reload()
+
+
+def _annotate(cfg: TrainConfig, round_: int, data: UnifiedDataset, store: LabelStore,
+              ranks: Ranks) -> dict | Paused:
     if store.open_round() is not None:
-        if cfg.pause_for_annotation:
+        if cfg.selection.pause_for_annotation:
             queries = Path(cfg.out) / "queries" / f"round_{round_}"
             if ranks.main:
                 export_queries(data, store, queries)
@@ -90,6 +105,70 @@ def _select_and_annotate(cfg: TrainConfig, round_: int, predictor: Predictor,
             annotate_round(data, store, oracle)
         ranks.barrier()
         store.reload()
+    return round_stats(store, round_)
+
+
+def round_stats(store: LabelStore, round_: int) -> dict:
+    """What the metrics line says of round ``round_``: its strategy, voxels and the totals."""
     entry = store.rounds[round_ - 1]
-    return {"round": round_, "strategy": entry.strategy,
+    return {"round": round_, "strategy": entry.strategy, "mode": entry.mode,
             "queried_voxels": entry.queried_voxels, **store.totals}
+
+
+class OnlineRound:
+    """A round selected inside its epoch's training steps, as the official code: each scan
+    is scored from its own forward pass of the step (train mode, augmented), mapped back to
+    its raw points, and labelled by the oracle at once, so that the step's loss has them.
+
+    Every scan is selected once, by the process that visits it first in the epoch's seeded
+    order (:meth:`select` skips the others). Its record is saved at once but the round counts
+    only when :meth:`commit` writes the index after the epoch, so a run killed in the epoch
+    replays it from ``last.pt`` and selects the same voxels again.
+    """
+
+    def __init__(self, cfg: TrainConfig, round_: int, data: UnifiedDataset, store: LabelStore,
+                 ranks: Ranks) -> None:
+        self.cfg, self.round, self.data, self.store, self.ranks = cfg, round_, data, store, ranks
+        self.owned: set[str] = set()
+        self.queried = [0, 0, 0.0]  # voxels, points, seconds
+
+    def select(self, batch: Batch, logits: torch.Tensor) -> None:
+        """Select and label the batch's scans (of ``self.owned``) from the step's ``logits``;
+        their rows of ``batch.labels`` become the labels with the new ones."""
+        s = self.cfg.selection
+        start = time.perf_counter()
+        num_classes = self.data.manifest.num_classes
+        for b, scan_id in enumerate(batch.scan_ids):
+            if scan_id not in self.owned:
+                continue
+            self.owned.discard(scan_id)
+            rows = slice(batch.point_offsets[b], batch.point_offsets[b + 1])
+            scan = self.data.load(scan_id)
+            probs = None
+            if s.strategy not in NEEDS_NO_PROBS:
+                probs = torch.softmax(class_logits(logits[rows], num_classes), 1).cpu().numpy()
+            record, points = select_scan(self.store, scan, self.data, self.round, s.strategy,
+                                         probs, self.cfg.voxels_in_round(self.round),
+                                         s.reduce, self.cfg.seed)
+            queries = self.store.query_points(scan, open_only=True, record=record)
+            answer_queries(queries, oracle(scan, record, queries.mask))
+            self.store.save_scan(record)
+            batch.labels[rows] = torch.from_numpy(record.labels.astype(np.int64))
+            self.queried[0] += len(queries)
+            self.queried[1] += points
+        self.queried[2] += time.perf_counter() - start
+
+    def commit(self) -> dict:
+        """After the epoch: record the round in the store's index (rank 0); its stats."""
+        voxels, points, seconds = self.ranks.total(self.queried)
+        self.ranks.barrier()
+        if self.ranks.main:
+            s = self.cfg.selection
+            with self.store.locked():
+                self.store.commit_round(self.data, Round(
+                    self.round, s.strategy, self.cfg.voxels_in_round(self.round), s.reduce,
+                    self.cfg.seed, int(voxels), int(points), seconds=round(seconds, 3),
+                    mode="online"))
+        self.ranks.barrier()
+        self.store.reload()
+        return round_stats(self.store, self.round)

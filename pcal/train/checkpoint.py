@@ -16,10 +16,10 @@ from pcal.errors import BadFileError, OptionError, WriteError
 from pcal.fileio import atomic_path
 from pcal.nn import MODELS, build_network
 from pcal.schema import from_dict
+from pcal.train.config import TrainConfig
 
 FORMAT = 1
 _KEYS = ("format", "config", "task", "model", "epoch", "step")
-_CONFIG_KEYS = ("model", "width", "voxel_size")
 #: A run folder's checkpoints: the end of the last finished epoch, and the best one so far.
 LAST = "last.pt"
 BEST = "best.pt"
@@ -90,14 +90,18 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
     if checkpoint["format"] != FORMAT:
         raise BadFileError(path, f"checkpoint format {checkpoint['format']} is not {FORMAT}")
     from_dict(Task, checkpoint["task"], path, "checkpoint task", BadFileError)  # checks it
-    config = checkpoint["config"]
-    if not isinstance(config, dict) or any(k not in config for k in _CONFIG_KEYS):
-        raise BadFileError(path, f"invalid checkpoint: its config lacks one of "
-                                 f"{', '.join(_CONFIG_KEYS)}")
-    if config["model"] not in MODELS or not isinstance(checkpoint["model"], dict):
+    config = run_config(checkpoint, path)
+    if config.model.name not in MODELS or not isinstance(checkpoint["model"], dict):
         raise BadFileError(path, f"invalid checkpoint: no weights of a known network "
-                                 f"({config['model']!r})")
+                                 f"({config.model.name!r})")
     return checkpoint
+
+
+def run_config(checkpoint: dict, path: str | Path) -> TrainConfig:
+    """The config of the run that wrote ``checkpoint`` (checked, naming ``path``)."""
+    if not isinstance(checkpoint["config"], dict):
+        raise BadFileError(path, "invalid checkpoint: its config is not a mapping")
+    return TrainConfig.from_dict(checkpoint["config"], path)
 
 
 def load_weights(model: torch.nn.Module, checkpoint: dict, path: str | Path) -> None:
@@ -110,6 +114,8 @@ def load_weights(model: torch.nn.Module, checkpoint: dict, path: str | Path) -> 
         raise BadFileError(path, f"its weights do not fit the network ({reason[:120]})") from None
 
 
-def build_model(config: dict, num_classes: int) -> torch.nn.Module:
-    """The network a config describes (4 input features: x, y, z, intensity)."""
-    return build_network(config["model"], 4, num_classes, config["width"])
+def build_model(config: TrainConfig, num_classes: int) -> torch.nn.Module:
+    """The network a config describes (4 input features: x, y, z, intensity; K or K + 1
+    outputs)."""
+    outputs = num_classes + (config.model.outputs == "k+1")
+    return build_network(config.model.name, 4, outputs, config.model.width)

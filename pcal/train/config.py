@@ -1,21 +1,39 @@
-"""The configuration of a training run (what ``pcal train`` takes), as plain data."""
+"""The configuration of a training run (what ``pcal train`` takes), as typed sections.
+
+A :class:`TrainConfig` is the setting, the run folder, the device and seed, and six sections:
+``data``, ``model``, ``schedule``, ``loss``, ``selection`` and ``ada``. It is written to every
+run's ``config.json`` and read back from it or from a YAML file (:func:`load_config`); the
+command line's options (flat names such as ``--select-rounding``, :data:`OPTIONS`) override
+single fields. :meth:`TrainConfig.check` is the one validation for the CLI and library callers.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
 
-from pcal.errors import OptionError, check_seed
+from pcal.errors import BadFileError, OptionError, check_seed
+from pcal.fileio import read_text
 from pcal.nn import MODELS
-from pcal.voxel import ROUNDINGS, check_voxel_size
+from pcal.schema import from_dict
+from pcal.voxel import check_voxel_size
 
 SUPERVISED = ("source-only", "target-only")
 ACTIVE = ("al", "asfda", "ada")
 SETTINGS = SUPERVISED + ACTIVE
 LOSSES = ("ce", "ce+lovasz")
+#: Where the loss is taken: on every point, or on the training voxels (each voxel's label
+#: and mask those of its first point, as the official code).
+LOSS_ON = ("points", "voxels")
 #: Learning-rate schedules: the official code's (a linear warm-up over the first epoch from
 #: 0.001 x lr, then cosine decay with a 0.001 floor, ``linear_warmup_with_cosdecay``), and
 #: pcal's earlier one (warm-up from lr / steps, cosine to 0 at the last step).
 SCHEDULES = ("official", "cosine-to-zero")
+#: Network outputs: one logit per class (K), or K + 1 with class 0 (ignored) as the official
+#: code (never a target; dropped from every prediction).
+OUTPUTS = ("k", "k+1")
 #: Epochs by setting where ``epochs`` is not given (the official configs: fully supervised 10,
 #: active 50).
 DEFAULT_EPOCHS = {"source-only": 10, "target-only": 10, "al": 50, "asfda": 50, "ada": 50}
@@ -23,78 +41,205 @@ DEVICES = ("cpu", "cuda")
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """A run: train on ``data``'s train split, validate on ``val`` (a dataset root; default:
-    ``data``'s own val split where it has one).
+class DataOptions:
+    """``root``: the converted dataset trained on (its train split; the target in the active
+    settings); ``val``: the dataset whose val split is evaluated each epoch (default: root's
+    own); the training grid; augmentation; data-loader processes."""
 
-    Active settings (al, asfda, ada) label ``data`` (the target) round by round: ``strategy``
-    picks ``per_round`` voxels of ``select_voxel_size`` per scan before epoch 0 and every
-    ``rounds_every`` epochs until ``budget`` voxels per scan are spent; asfda and ada start
-    from the ``init`` checkpoint; ada adds a batch of labelled ``source`` scans to every step
-    (for the first ``source_epochs`` epochs; None: all).
-
-    The recipe defaults to the official code's: ``epochs`` by setting (:data:`DEFAULT_EPOCHS`),
-    batch 16 (ADA 8 target + 8 source), the peak learning rate ``lr_per_sample`` x scans per
-    step x processes unless ``lr`` sets it, the ``official`` schedule, cross-entropy with label
-    smoothing 0.1 plus Lovász-softmax, gradients clipped to norm 10 (None: not clipped).
-    """
-
-    setting: str
-    data: str
-    out: str
+    root: str | None = None
     val: str | None = None
-    model: str = "minkunet"
+    voxel_size: float = 0.05
+    augment: bool = True
+    workers: int = 0
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """The network, its channel width, the checkpoint it starts from (ASFDA / ADA), and its
+    outputs (:data:`OUTPUTS`)."""
+
+    name: str = "minkunet"
     width: float = 1.0
+    init: str | None = None
+    outputs: str = "k"
+
+
+@dataclass(frozen=True)
+class ScheduleOptions:
+    """Epochs (None: :data:`DEFAULT_EPOCHS`), scans per step (None: 16, ADA 8), the peak
+    learning rate (None: ``lr_per_sample`` x scans per step x processes) and its schedule."""
+
     epochs: int | None = None
     batch_size: int | None = None
     lr: float | None = None
     lr_per_sample: float = 0.01
-    schedule: str = "official"
-    loss: str = "ce+lovasz"
+    name: str = "official"
+
+
+@dataclass(frozen=True)
+class LossOptions:
+    """The loss (:data:`LOSSES`), label smoothing of its cross-entropy, gradient clipping
+    (None: none), and where it is taken (:data:`LOSS_ON`)."""
+
+    name: str = "ce+lovasz"
     label_smoothing: float = 0.1
     clip_grad_norm: float | None = 10.0
-    voxel_size: float = 0.05
-    device: str = "cpu"
-    amp: bool = False
-    seed: int = 0
-    workers: int = 0
-    augment: bool = True
+    on: str = "points"
+
+
+@dataclass(frozen=True)
+class SelectionOptions:
+    """Active settings: ``strategy`` picks ``per_round`` voxels of ``voxel_size`` per scan
+    before epoch 0 and every ``rounds_every`` epochs until ``budget`` per scan are spent.
+
+    ``mode`` (see :data:`pcal.select.rounds.SELECT_MODES`) says which forward pass scores,
+    ``point_cap`` how many points of a voxel are scored and labelled (see
+    :func:`pcal.voxel.point_cap`), ``pause_for_annotation`` whether a person labels
+    (else the ground truth does).
+    """
+
     strategy: str = "vcd"
     budget: int = 5
     per_round: int = 1
     rounds_every: int = 3
-    select_voxel_size: float = 0.25
-    select_rounding: str = "floor"
+    voxel_size: float = 0.25
+    rounding: str = "floor"
     reduce: str = "max"
-    init: str | None = None
-    source: str | None = None
-    source_batch_size: int | None = None
-    source_epochs: int | None = 30
+    mode: str = "eval"
+    point_cap: int | str = "all"
     pause_for_annotation: bool = False
+
+
+@dataclass(frozen=True)
+class AdaOptions:
+    """ADA: the labelled ``source`` dataset, its scans per step (None: the target's), and the
+    epochs its loss is added for (None: all)."""
+
+    source: str | None = None
+    batch_size: int | None = None
+    epochs: int | None = 30
+
+
+SECTIONS = {"data": DataOptions, "model": ModelOptions, "schedule": ScheduleOptions,
+            "loss": LossOptions, "selection": SelectionOptions, "ada": AdaOptions}
+
+#: Each flat option (``pcal train --NAME``, with _ for -) -> (section, field); None: top level.
+OPTIONS: dict[str, tuple[str | None, str]] = {
+    "setting": (None, "setting"), "out": (None, "out"), "device": (None, "device"),
+    "amp": (None, "amp"), "seed": (None, "seed"),
+    "data": ("data", "root"), "val": ("data", "val"), "voxel_size": ("data", "voxel_size"),
+    "augment": ("data", "augment"), "workers": ("data", "workers"),
+    "model": ("model", "name"), "width": ("model", "width"), "init": ("model", "init"),
+    "outputs": ("model", "outputs"),
+    "epochs": ("schedule", "epochs"), "batch_size": ("schedule", "batch_size"),
+    "lr": ("schedule", "lr"), "lr_per_sample": ("schedule", "lr_per_sample"),
+    "schedule": ("schedule", "name"),
+    "loss": ("loss", "name"), "label_smoothing": ("loss", "label_smoothing"),
+    "clip_grad_norm": ("loss", "clip_grad_norm"), "loss_on": ("loss", "on"),
+    "strategy": ("selection", "strategy"), "budget": ("selection", "budget"),
+    "per_round": ("selection", "per_round"), "rounds_every": ("selection", "rounds_every"),
+    "select_voxel_size": ("selection", "voxel_size"),
+    "select_rounding": ("selection", "rounding"), "reduce": ("selection", "reduce"),
+    "select_mode": ("selection", "mode"), "point_cap": ("selection", "point_cap"),
+    "pause_for_annotation": ("selection", "pause_for_annotation"),
+    "source": ("ada", "source"), "source_batch_size": ("ada", "batch_size"),
+    "source_epochs": ("ada", "epochs"),
+}
+
+
+def _option(section: str | None, name: str) -> str:
+    """The command-line option of a field, e.g. ``--select-rounding``."""
+    flat = next(k for k, v in OPTIONS.items() if v == (section, name))
+    return "--" + flat.replace("_", "-")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A run of ``setting`` into the folder ``out``, on ``device``, seeded by ``seed``.
+
+    The recipe defaults to the official code's: epochs by setting, batch 16 (ADA 8 target +
+    8 source), the learning rate per sample, the ``official`` schedule, cross-entropy with
+    label smoothing 0.1 plus Lovász-softmax, gradients clipped to norm 10. Where pcal's
+    default differs from the official code (the selection grid's rounding, the scoring pass,
+    the point cap, K outputs, the loss on points), the official value is one option away;
+    ``configs/`` holds the official recipe of every task and setting.
+    """
+
+    setting: str
+    out: str
+    data: DataOptions = field(default_factory=DataOptions)
+    model: ModelOptions = field(default_factory=ModelOptions)
+    schedule: ScheduleOptions = field(default_factory=ScheduleOptions)
+    loss: LossOptions = field(default_factory=LossOptions)
+    selection: SelectionOptions = field(default_factory=SelectionOptions)
+    ada: AdaOptions = field(default_factory=AdaOptions)
+    device: str = "cpu"
+    amp: bool = False
+    seed: int = 0
+
+    @classmethod
+    def of(cls, setting: str, data: str | Path, out: str | Path, **options) -> TrainConfig:
+        """A config from flat options (the names of :data:`OPTIONS`), e.g.
+        ``TrainConfig.of("al", "kitti_u", "runs/al", width=0.5, select_mode="online")``."""
+        return cls(setting, str(out)).with_options(data=str(data), **options)
+
+    def with_options(self, **options) -> TrainConfig:
+        """A copy with flat options (the names of :data:`OPTIONS`) set; raises
+        :class:`OptionError` for a name pcal does not know."""
+        top, sections = {}, {}
+        for flat, value in options.items():
+            if flat not in OPTIONS:
+                raise OptionError(f"--{flat.replace('_', '-')}", "is not a training option")
+            section, name = OPTIONS[flat]
+            if isinstance(value, Path):
+                value = str(value)
+            if section is None:
+                top[name] = value
+            else:
+                sections.setdefault(section, {})[name] = value
+        for section, values in sections.items():
+            top[section] = dataclasses.replace(getattr(self, section), **values)
+        return dataclasses.replace(self, **top)
+
+    def to_dict(self) -> dict:
+        """Plain nested data, as ``config.json`` holds it."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, path: str | Path, error: type = BadFileError) -> TrainConfig:
+        """A config from nested data (``config.json``, a YAML file); every section, key and
+        type is checked, naming ``path``; missing keys take their defaults."""
+        top = from_dict(_Partial, data, path, "run config", error)
+        sections = {name: from_dict(kind, getattr(top, name) or {}, path,
+                                    f"run config section {name!r}", error)
+                    for name, kind in SECTIONS.items()}
+        return cls(top.setting, top.out, device=top.device, amp=top.amp, seed=top.seed,
+                   **sections)
 
     @property
     def num_epochs(self) -> int:
-        """``epochs``, or the setting's default."""
-        return self.epochs if self.epochs is not None else DEFAULT_EPOCHS[self.setting]
+        """``schedule.epochs``, or the setting's default."""
+        epochs = self.schedule.epochs
+        return epochs if epochs is not None else DEFAULT_EPOCHS[self.setting]
 
     @property
     def scans_per_step(self) -> int:
-        """``batch_size``, or the default: 16, and 8 (+ 8 source scans) for ADA."""
-        if self.batch_size is not None:
-            return self.batch_size
+        """``schedule.batch_size``, or the default: 16, and 8 (+ 8 source scans) for ADA."""
+        if self.schedule.batch_size is not None:
+            return self.schedule.batch_size
         return 8 if self.setting == "ada" else 16
 
     def peak_lr(self, processes: int = 1) -> float:
-        """``lr``, or the official rule: ``lr_per_sample`` x scans per step x processes.
+        """``schedule.lr``, or the official rule: lr per sample x scans per step x processes.
 
         Examples
         --------
-        >>> TrainConfig("al", "d", "o").peak_lr(), TrainConfig("ada", "d", "o").peak_lr()
+        >>> TrainConfig("al", "o").peak_lr(), TrainConfig("ada", "o").peak_lr()
         (0.16, 0.08)
         """
-        if self.lr is not None:
-            return self.lr
-        return round(self.lr_per_sample * self.scans_per_step * processes, 12)
+        if self.schedule.lr is not None:
+            return self.schedule.lr
+        return round(self.schedule.lr_per_sample * self.scans_per_step * processes, 12)
 
     @property
     def active(self) -> bool:
@@ -104,64 +249,125 @@ class TrainConfig:
     @property
     def rounds(self) -> int:
         """Selection rounds needed to spend the budget."""
-        return -(-self.budget // self.per_round)
+        return -(-self.selection.budget // self.selection.per_round)
 
     def round_at(self, epoch: int) -> int | None:
         """The round (1, 2, ...) that selects before ``epoch``, if any."""
-        if not self.active or epoch % self.rounds_every:
+        if not self.active or epoch % self.selection.rounds_every:
             return None
-        round_ = epoch // self.rounds_every + 1
+        round_ = epoch // self.selection.rounds_every + 1
         return round_ if round_ <= self.rounds else None
 
     def voxels_in_round(self, round_: int) -> int:
         """Voxels per scan chosen in ``round_`` (the last round takes what is left)."""
-        return min(self.per_round, self.budget - self.per_round * (round_ - 1))
+        s = self.selection
+        return min(s.per_round, s.budget - s.per_round * (round_ - 1))
+
     def check(self) -> TrainConfig:
-        """Raise :class:`OptionError` for a value pcal does not know; returns self."""
-        choices = {"--setting": (self.setting, SETTINGS), "--model": (self.model, MODELS),
-                   "--loss": (self.loss, LOSSES), "--device": (self.device, DEVICES),
-                   "--schedule": (self.schedule, SCHEDULES),
-                   "--select-rounding": (self.select_rounding, ROUNDINGS)}
-        for option, (value, allowed) in choices.items():
+        """Raise :class:`OptionError` (naming the command-line option) for a value pcal does
+        not take; returns self."""
+        if self.data.root is None:
+            raise OptionError("--data", "is required: the converted dataset to train on")
+        choices = {(None, "setting"): (self.setting, SETTINGS),
+                   (None, "device"): (self.device, DEVICES),
+                   ("model", "name"): (self.model.name, MODELS),
+                   ("model", "outputs"): (self.model.outputs, OUTPUTS),
+                   ("schedule", "name"): (self.schedule.name, SCHEDULES),
+                   ("loss", "name"): (self.loss.name, LOSSES),
+                   ("loss", "on"): (self.loss.on, LOSS_ON)}
+        for where, (value, allowed) in choices.items():
             if value not in allowed:
-                raise OptionError(option, f"unknown value {value!r} (choose from "
-                                          f"{', '.join(allowed)})")
-        for option, value in (("--epochs", self.num_epochs),
-                              ("--batch-size", self.scans_per_step),
-                              ("--budget", self.budget), ("--per-round", self.per_round),
-                              ("--rounds-every", self.rounds_every)):
+                raise OptionError(_option(*where), f"unknown value {value!r} (choose from "
+                                                   f"{', '.join(allowed)})")
+        for where, value in ((("schedule", "epochs"), self.num_epochs),
+                             (("schedule", "batch_size"), self.scans_per_step)):
             if value < 1:
-                raise OptionError(option, f"must be at least 1, got {value}")
+                raise OptionError(_option(*where), f"must be at least 1, got {value}")
+        for where, value in ((("model", "width"), self.model.width),
+                             (("schedule", "lr"), self.peak_lr()),
+                             (("schedule", "lr_per_sample"), self.schedule.lr_per_sample),
+                             (("loss", "clip_grad_norm"), self.loss.clip_grad_norm or 1.0)):
+            if not 0 < value < float("inf"):
+                raise OptionError(_option(*where), f"must be a positive number, got {value}")
+        if not 0 <= self.loss.label_smoothing < 1:
+            raise OptionError("--label-smoothing", f"must be 0 to 1 (not 1), got "
+                                                   f"{self.loss.label_smoothing}")
+        if self.data.workers < 0:
+            raise OptionError("--workers", f"must be 0 or more, got {self.data.workers}")
+        check_voxel_size("--voxel-size", self.data.voxel_size)
+        check_seed(self.seed)
         if self.active:
             self._check_active()
-        for option, value in (("--width", self.width), ("--lr", self.peak_lr()),
-                              ("--lr-per-sample", self.lr_per_sample),
-                              ("--clip-grad-norm", self.clip_grad_norm or 1.0)):
-            if not 0 < value < float("inf"):
-                raise OptionError(option, f"must be a positive number, got {value}")
-        if not 0 <= self.label_smoothing < 1:
-            raise OptionError("--label-smoothing", f"must be 0 to 1 (not 1), got "
-                                                   f"{self.label_smoothing}")
-        check_voxel_size("--voxel-size", self.voxel_size)
-        check_seed(self.seed)
-        check_voxel_size("--select-voxel-size", self.select_voxel_size)
         return self
 
     def _check_active(self) -> None:
-        from pcal.select.strategies import REDUCTIONS, STRATEGIES
+        from pcal.select.rounds import SELECT_MODES, check_selection
 
-        if self.strategy not in STRATEGIES:
-            raise OptionError("--strategy", f"unknown strategy {self.strategy!r} (choose from "
-                                            f"{', '.join(STRATEGIES)})")
-        if self.reduce not in REDUCTIONS:
-            raise OptionError("--reduce", f"unknown reduction {self.reduce!r}")
-        if self.setting in ("asfda", "ada") and self.init is None:
+        s = self.selection
+        check_selection(s.strategy, s.reduce, s.per_round, s.voxel_size, s.rounding,
+                        s.point_cap)
+        if s.mode not in SELECT_MODES:
+            raise OptionError("--select-mode", f"unknown value {s.mode!r} (choose from "
+                                               f"{', '.join(SELECT_MODES)})")
+        if s.mode == "online" and s.pause_for_annotation:
+            raise OptionError("--select-mode", "online selection labels each scan inside its "
+                                               "training step: it needs --oracle, not "
+                                               "--pause-for-annotation")
+        for option, value in (("--budget", s.budget), ("--rounds-every", s.rounds_every)):
+            if value < 1:
+                raise OptionError(option, f"must be at least 1, got {value}")
+        if self.setting in ("asfda", "ada") and self.model.init is None:
             raise OptionError("--init", f"--setting {self.setting} starts from a source "
                                         "checkpoint: give --init SOURCE_CKPT")
-        if self.setting == "ada" and self.source is None:
+        if self.setting == "ada" and self.ada.source is None:
             raise OptionError("--source", "--setting ada needs the labelled --source ROOT")
-        last_round_epoch = (self.rounds - 1) * self.rounds_every
+        last_round_epoch = (self.rounds - 1) * s.rounds_every
         if self.num_epochs <= last_round_epoch:
             raise OptionError("--epochs", f"{self.num_epochs} epochs end before the last of "
                                           f"{self.rounds} rounds (epoch {last_round_epoch}): "
                                           "the budget would not be spent")
+
+
+@dataclass(frozen=True)
+class _Partial:
+    """The top level of a config file: sections as plain mappings, everything optional (a
+    recipe in ``configs/`` leaves the data and the run folder to the command line)."""
+
+    setting: str | None = None
+    out: str | None = None
+    device: str = "cpu"
+    amp: bool = False
+    seed: int = 0
+    data: dict | None = None
+    model: dict | None = None
+    schedule: dict | None = None
+    loss: dict | None = None
+    selection: dict | None = None
+    ada: dict | None = None
+
+
+def load_config(path: str | Path, **options) -> TrainConfig:
+    """The config in the YAML or JSON file ``path`` with flat ``options`` (those not None)
+    set over it; raises :class:`BadFileError` naming the file for a bad one and
+    :class:`OptionError` where the setting or run folder is given nowhere."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise BadFileError(path, "no such run config (a YAML file or a run's config.json)")
+    text = read_text(path)
+    try:
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as e:
+        reason = str(e).splitlines()[0]
+        raise BadFileError(path, f"not a readable run config ({reason})") from None
+    partial = from_dict(_Partial, data if data is not None else {}, path, "run config",
+                        BadFileError)
+    given = {k: v for k, v in options.items() if v is not None}
+    for name in ("setting", "out"):
+        if getattr(partial, name) is None and name not in given:
+            raise OptionError(f"--{name}", f"is given neither on the command line nor in "
+                                           f"{path}")
+    base = TrainConfig.from_dict({**data, "setting": partial.setting or given["setting"],
+                                  "out": partial.out or given["out"]}, path)
+    return base.with_options(**given)

@@ -10,7 +10,7 @@ import torch
 from pcal.datasets.unified import UnifiedDataset
 from pcal.nn.models import VoxelInput
 from pcal.select.store import LabelStore
-from pcal.voxel import voxelize
+from pcal.voxel import first_points, voxelize
 
 
 def augment(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -27,7 +27,8 @@ def augment(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 @dataclass
 class Sample:
-    """One voxelized scan: voxel coords (V, 3), voxel feats (V, 4), point -> voxel, labels."""
+    """One voxelized scan: voxel coords (V, 3), voxel feats (V, 4), point -> voxel, labels,
+    and one representative point per voxel (its first)."""
 
     scan_id: str
     coords: np.ndarray
@@ -35,6 +36,7 @@ class Sample:
     inverse: np.ndarray
     point_feats: np.ndarray
     labels: np.ndarray | None
+    representatives: np.ndarray
 
 
 def voxelize_scan(scan_id: str, points: np.ndarray, labels: np.ndarray | None,
@@ -42,7 +44,8 @@ def voxelize_scan(scan_id: str, points: np.ndarray, labels: np.ndarray | None,
     """Quantize a scan to the training grid; voxel features = mean of its points' x, y, z, i."""
     vm = voxelize(points[:, :3], voxel_size)
     return Sample(scan_id, vm.coords, vm.mean(points).astype(np.float32), vm.inverse,
-                  np.ascontiguousarray(points, dtype=np.float32), labels)
+                  np.ascontiguousarray(points, dtype=np.float32), labels,
+                  np.flatnonzero(first_points(vm, 1)))
 
 
 class ScanDataset(torch.utils.data.Dataset):
@@ -80,13 +83,14 @@ class ScanDataset(torch.utils.data.Dataset):
 
 @dataclass
 class Batch:
-    """Samples joined into one network input, with point labels and where each scan's points
-    are (``point_offsets``, length B + 1)."""
+    """Samples joined into one network input, with point labels, where each scan's points
+    are (``point_offsets``, length B + 1) and each voxel's representative point."""
 
     inputs: VoxelInput
     labels: torch.Tensor | None
     scan_ids: list[str]
     point_offsets: list[int]
+    representatives: torch.Tensor
 
 
 def collate(samples: list[Sample]) -> Batch:
@@ -105,4 +109,7 @@ def collate(samples: list[Sample]) -> Batch:
     labels = None
     if all(s.labels is not None for s in samples):
         labels = torch.from_numpy(np.concatenate([s.labels for s in samples]).astype(np.int64))
-    return Batch(inputs, labels, [s.scan_id for s in samples], point_offsets.tolist())
+    representatives = np.concatenate([s.representatives + o for s, o in
+                                      zip(samples, point_offsets)])
+    return Batch(inputs, labels, [s.scan_id for s in samples], point_offsets.tolist(),
+                 torch.from_numpy(representatives))

@@ -17,7 +17,6 @@ import math
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
 from pcal.fileio import atomic_write_text, exclusive, read_text
 from pcal.select.store import LabelStore
-from pcal.train.active import Paused, label_store, selection_step
+from pcal.train.active import OnlineRound, Paused, label_store, selection_step
 from pcal.train.checkpoint import (
     BEST,
     LAST,
@@ -38,7 +37,7 @@ from pcal.train.checkpoint import (
     save_checkpoint,
 )
 from pcal.train.config import TrainConfig
-from pcal.train.data import ScanDataset, collate
+from pcal.train.data import Batch, ScanDataset, collate
 from pcal.train.distributed import ALONE, Ranks, start, stop
 from pcal.train.evaluation import evaluate_split
 from pcal.train.losses import segmentation_loss
@@ -90,13 +89,14 @@ def _set_rng_state(state: dict) -> None:
 
 
 def _datasets(cfg: TrainConfig) -> tuple[UnifiedDataset, list[str], UnifiedDataset | None]:
-    data = UnifiedDataset(cfg.data)
+    data = UnifiedDataset(cfg.data.root)
     train_ids = data.scan_ids("train") if "train" in data.splits else []
     if not train_ids:
-        raise OptionError("--data", f"{cfg.data} has no scans in split 'train'")
-    val = UnifiedDataset(cfg.val) if cfg.val else (data if "val" in data.splits else None)
+        raise OptionError("--data", f"{cfg.data.root} has no scans in split 'train'")
+    val_root = cfg.data.val
+    val = UnifiedDataset(val_root) if val_root else (data if "val" in data.splits else None)
     if val is not None and val.manifest.class_names != data.manifest.class_names:
-        raise OptionError("--val", f"{cfg.val} has other classes than {cfg.data} (task "
+        raise OptionError("--val", f"{val_root} has other classes than {cfg.data.root} (task "
                                    f"{val.manifest.task} vs {data.manifest.task})")
     if val is not None and not ("val" in val.splits and val.scan_ids("val")):
         raise OptionError("--val", f"{val.root} has no scans in split 'val'")
@@ -107,13 +107,20 @@ def _source_scans(cfg: TrainConfig, data: UnifiedDataset) -> ScanDataset | None:
     """ADA's labelled source scans (None in the other settings)."""
     if cfg.setting != "ada":
         return None
-    source = UnifiedDataset(cfg.source)
+    source = UnifiedDataset(cfg.ada.source)
     if source.manifest.class_names != data.manifest.class_names:
-        raise OptionError("--source", f"{cfg.source} has other classes than {cfg.data}")
+        raise OptionError("--source", f"{cfg.ada.source} has other classes than "
+                                      f"{cfg.data.root}")
     ids = source.scan_ids("train") if "train" in source.splits else []
     if not ids:
-        raise OptionError("--source", f"{cfg.source} has no scans in split 'train'")
-    return ScanDataset(source, ids, cfg.voxel_size, cfg.seed + 1 if cfg.augment else None)
+        raise OptionError("--source", f"{cfg.ada.source} has no scans in split 'train'")
+    return ScanDataset(source, ids, cfg.data.voxel_size,
+                       cfg.seed + 1 if cfg.data.augment else None)
+
+
+def _order(cfg: TrainConfig, epoch: int, count: int, salt: int = 0) -> list[int]:
+    """The seeded order of ``count`` scans in ``epoch``."""
+    return np.random.default_rng([cfg.seed, epoch, salt]).permutation(count).tolist()
 
 
 def _batches(scans: ScanDataset, cfg: TrainConfig, epoch: int, batch_size: int, salt: int = 0,
@@ -121,28 +128,34 @@ def _batches(scans: ScanDataset, cfg: TrainConfig, epoch: int, batch_size: int, 
     """A loader over this rank's share of ``scans``, in the seeded order of ``epoch`` (padded so
     that every rank takes the same number of steps)."""
     scans.epoch = epoch
-    order = np.random.default_rng([cfg.seed, epoch, salt]).permutation(len(scans)).tolist()
+    order = _order(cfg, epoch, len(scans), salt)
     order += order[:(-len(order)) % ranks.world]
     return torch.utils.data.DataLoader(scans, batch_size=batch_size,
                                        sampler=ranks.shard(order), collate_fn=collate,
-                                       num_workers=cfg.workers)
+                                       num_workers=cfg.data.workers)
+
+
+def _first_visits(scans: ScanDataset, cfg: TrainConfig, epoch: int, ranks: Ranks) -> set[str]:
+    """The scans this rank visits first in ``epoch`` (the padding repeats some on others)."""
+    order = _order(cfg, epoch, len(scans))
+    return {scans.scan_ids[i] for i in ranks.shard(order)}
 
 
 def _cycle(scans: ScanDataset, cfg: TrainConfig, epoch: int, ranks: Ranks):
     """Source batches without end: each pass over the source in a new seeded order."""
     for k in itertools.count():
-        yield from _batches(scans, cfg, epoch, cfg.source_batch_size or cfg.scans_per_step, 1 + k,
+        yield from _batches(scans, cfg, epoch, cfg.ada.batch_size or cfg.scans_per_step, 1 + k,
                             ranks)
 
 
 def _network(cfg: TrainConfig, data: UnifiedDataset, device: torch.device) -> torch.nn.Module:
     """The network, seeded; for ASFDA / ADA with the source-pretrained weights of ``init``."""
     torch.manual_seed(cfg.seed)
-    net = build_model(asdict(cfg), data.manifest.num_classes).to(device)
-    if cfg.init is not None:
-        init = load_checkpoint(cfg.init, device=str(device))
-        Task(**init["task"]).check_same_classes(cfg.init, data.manifest.class_names)
-        load_weights(net, init, cfg.init)
+    net = build_model(cfg, data.manifest.num_classes).to(device)
+    if cfg.model.init is not None:
+        init = load_checkpoint(cfg.model.init, device=str(device))
+        Task(**init["task"]).check_same_classes(cfg.model.init, data.manifest.class_names)
+        load_weights(net, init, cfg.model.init)
     return net
 
 
@@ -181,11 +194,11 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     state = _start(out, cfg, resume, net, optimizer, scaler, device, ranks)
     ranks.barrier()
     if ranks.main:
-        atomic_write_text(out / CONFIG_NAME, json.dumps(asdict(cfg), indent=2))
+        atomic_write_text(out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
     store = label_store(cfg) if cfg.active else None
-    scans = ScanDataset(data, train_ids, cfg.voxel_size,
-                        augment_seed=cfg.seed if cfg.augment else None, label_store=store)
-    predictor = Predictor(net, Task.of(data.manifest), cfg.voxel_size, device)
+    scans = ScanDataset(data, train_ids, cfg.data.voxel_size,
+                        augment_seed=cfg.seed if cfg.data.augment else None, label_store=store)
+    predictor = Predictor(net, Task.of(data.manifest), cfg.data.voxel_size, device)
     steps_per_epoch = math.ceil(math.ceil(len(scans) / ranks.world) / cfg.scans_per_step)
     if (ranks.main and cfg.active and val is not None and state["epoch"] == 0
             and "initial_val_miou" not in state):
@@ -200,9 +213,14 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
                                                         state, store))
             ranks.barrier()
             return {**metrics, "paused": round_stats.round, "queries": str(round_stats.queries)}
+        online = round_stats if isinstance(round_stats, OnlineRound) else None
+        if online is not None:
+            online.owned = _first_visits(scans, cfg, epoch, ranks)
         start_time = time.perf_counter()
         loss, lr = _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans,
-                                state, steps_per_epoch, ranks, device, on_step)
+                                state, steps_per_epoch, ranks, device, on_step, online)
+        if online is not None:
+            round_stats = online.commit()
         metrics = {"epoch": epoch + 1, "step": state["step"], "loss": loss, "lr": lr,
                    "scans_per_s": len(scans) / (time.perf_counter() - start_time)}
         if round_stats is not None:
@@ -217,15 +235,18 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
 
 
 def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, state: dict,
-                 steps_per_epoch: int, ranks: Ranks, device, on_step) -> tuple[float, float]:
-    """One epoch of steps; returns the mean loss over every process's steps and the last lr."""
+                 steps_per_epoch: int, ranks: Ranks, device, on_step,
+                 online: OnlineRound | None = None) -> tuple[float, float]:
+    """One epoch of steps (selecting ``online``'s round in them); returns the mean loss over
+    every process's steps and the last lr."""
     peak_lr = cfg.peak_lr(ranks.world)
     source_batches = (_cycle(source_scans, cfg, epoch, ranks) if source_scans is not None and
-                      (cfg.source_epochs is None or epoch < cfg.source_epochs) else None)
+                      (cfg.ada.epochs is None or epoch < cfg.ada.epochs) else None)
     model.train()
     losses, lr = [], peak_lr
     for batch in _batches(scans, cfg, epoch, cfg.scans_per_step, ranks=ranks):
-        lr = learning_rate(state["step"], steps_per_epoch, cfg.num_epochs, peak_lr, cfg.schedule)
+        lr = learning_rate(state["step"], steps_per_epoch, cfg.num_epochs, peak_lr,
+                           cfg.schedule.name)
         for group in optimizer.param_groups:
             group["lr"] = lr
         with torch.autocast(device.type, dtype=torch.bfloat16 if device.type == "cpu"
@@ -235,15 +256,16 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, stat
             if source_batches is not None:  # ADA: source loss + target loss
                 source = next(source_batches)
                 source_logits = model(source.inputs.to(device))
-        loss = segmentation_loss(logits, batch.labels.to(device), cfg.loss, cfg.label_smoothing)
+        if online is not None:
+            online.select(batch, logits.detach())
+        loss = _loss(cfg, logits, batch, device)
         if source_logits is not None:
-            loss = loss + segmentation_loss(source_logits, source.labels.to(device), cfg.loss,
-                                            cfg.label_smoothing)
+            loss = loss + _loss(cfg, source_logits, source, device)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
-        if cfg.clip_grad_norm:
+        if cfg.loss.clip_grad_norm:
             scaler.unscale_(optimizer)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_grad_norm)
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.loss.clip_grad_norm)
         scaler.step(optimizer)
         scaler.update()
         state["step"] += 1
@@ -253,6 +275,16 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, stat
                      "total_steps": steps_per_epoch * cfg.num_epochs})
     total, count = ranks.total([float(np.sum(losses)), float(len(losses))])
     return total / max(count, 1), lr
+
+
+def _loss(cfg: TrainConfig, logits: torch.Tensor, batch: Batch, device) -> torch.Tensor:
+    """The batch's loss on its points, or on its training voxels (their first points)."""
+    labels = batch.labels.to(device)
+    if cfg.loss.on == "voxels":
+        representatives = batch.representatives.to(device)
+        logits, labels = logits[representatives], labels[representatives]
+    return segmentation_loss(logits, labels, cfg.loss.name, cfg.loss.label_smoothing,
+                             class_zero=cfg.model.outputs == "k+1")
 
 
 def _end_epoch(cfg, val, predictor: Predictor, optimizer, scaler, metrics: dict, state: dict,
@@ -281,7 +313,7 @@ def _end_epoch(cfg, val, predictor: Predictor, optimizer, scaler, metrics: dict,
 def _checkpoint(cfg, predictor: Predictor, optimizer, scaler, metrics: dict, state: dict,
                 store: LabelStore | None) -> dict:
     rounds = len(store.rounds) if store is not None and store.exists() else 0
-    return {"config": asdict(cfg), "task": predictor.task.to_dict(),
+    return {"config": cfg.to_dict(), "task": predictor.task.to_dict(),
             "model": predictor.model.state_dict(),
             "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
             "rng": _rng_state(), "metrics": metrics, "label_rounds": rounds, **state}
@@ -323,10 +355,23 @@ def _read_config(path: Path) -> dict:
 
 
 def _check_config(path: Path, made_with: dict, cfg: TrainConfig) -> None:
-    if made_with != asdict(cfg):
-        changed = sorted(k for k, v in asdict(cfg).items() if made_with.get(k) != v)
+    now = cfg.to_dict()
+    if made_with != now:
+        changed = ", ".join(_differences(made_with, now))
         raise OptionError(path, f"was made with other options ({', '.join(changed)}); resume "
                                 "with the same command")
+
+
+def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """The keys (``section.field``) whose values differ between two nested configs."""
+    keys = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            keys += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            keys.append(prefix + key)
+    return keys
 
 
 def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device,

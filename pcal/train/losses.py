@@ -32,13 +32,15 @@ def lovasz_softmax(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce",
-                      label_smoothing: float = 0.0) -> torch.Tensor:
-    """Loss of per-point ``logits`` (P, C) against unified ``labels`` (P,) with 0 = ignored.
+                      label_smoothing: float = 0.0, class_zero: bool = False) -> torch.Tensor:
+    """Loss of ``logits`` (P, C) against unified ``labels`` (P,) with 0 = ignored.
 
     ``kind`` is "ce" or "ce+lovasz" (weights 1 and 1, as the official code); the
-    cross-entropy's targets are smoothed by ``label_smoothing``.
+    cross-entropy's targets are smoothed by ``label_smoothing``. With ``class_zero`` the
+    logits are (P, C + 1), class 0 (ignored) first: never a target, but in every softmax.
     """
-    target = labels - 1  # unified 1..C -> 0..C-1; 0 (ignored) -> IGNORE
+    # unified 1..C -> column 0..C-1 (or 1..C with class_zero); 0 (ignored) -> IGNORE
+    target = torch.where(labels > 0, labels - int(not class_zero), IGNORE)
     if not (target != IGNORE).any():
         return logits.sum() * 0.0
     loss = F.cross_entropy(logits.float(), target, ignore_index=IGNORE,

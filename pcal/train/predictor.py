@@ -9,7 +9,7 @@ import torch
 
 from pcal.datasets.scan import Scan
 from pcal.errors import OptionError
-from pcal.train.checkpoint import Task, build_model, load_checkpoint, load_weights
+from pcal.train.checkpoint import Task, build_model, load_checkpoint, load_weights, run_config
 from pcal.train.data import collate, voxelize_scan
 
 
@@ -24,6 +24,12 @@ def resolve_device(name: str) -> torch.device:
         raise OptionError("--device", "cuda was asked for but torch finds no CUDA device "
                                       "(a CPU build of torch, or no GPU)")
     return torch.device(name)
+
+
+def class_logits(outputs: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """(N, C) float32 logits of classes 1..C from a network's outputs: K of them, or K + 1
+    with class 0 (ignored) first, which is dropped."""
+    return (outputs[:, 1:] if outputs.shape[1] == num_classes + 1 else outputs).float()
 
 
 class Predictor:
@@ -50,10 +56,10 @@ class Predictor:
         task = Task(**checkpoint["task"])
         if class_names is not None:
             task.check_same_classes(path, class_names)
-        model = build_model(checkpoint["config"], task.num_classes)
+        config = run_config(checkpoint, path)
+        model = build_model(config, task.num_classes)
         load_weights(model, checkpoint, path)
-        return cls(model.to(torch_device).eval(), task, checkpoint["config"]["voxel_size"],
-                   torch_device)
+        return cls(model.to(torch_device).eval(), task, config.data.voxel_size, torch_device)
 
     @torch.no_grad()
     def logits(self, scan: Scan | np.ndarray) -> torch.Tensor:
@@ -61,7 +67,7 @@ class Predictor:
         points = scan.points if isinstance(scan, Scan) else scan
         batch = collate([voxelize_scan("scan", np.asarray(points), None, self.voxel_size)])
         self.model.eval()
-        return self.model(batch.inputs.to(self.device)).float()
+        return class_logits(self.model(batch.inputs.to(self.device)), self.task.num_classes)
 
     def probabilities(self, scan: Scan | np.ndarray) -> np.ndarray:
         """(N, C) float32 softmax probabilities of classes 1..C (numpy, on the CPU)."""
