@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
@@ -16,9 +17,15 @@ from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.select.store import LabelStore, voxels_of_queries
+from pcal.select.strategies import STRATEGIES
 from pcal.sim.simulate import simulate
+from pcal.train import loop
+from pcal.train.checkpoint import Task
 from pcal.train.config import TrainConfig
+from pcal.train.data import ScanDataset
+from pcal.train.distributed import ALONE, Ranks
 from pcal.train.loop import fit
+from pcal.train.predictor import Predictor
 from pcal.voxel import voxelize
 from tests.helpers import REPO
 
@@ -93,17 +100,20 @@ def test_active_options_are_checked(domains, tmp_path):
 
 
 @pytest.mark.slow
-def test_interrupted_active_run_resumes_to_the_same_result(domains, tmp_path):
+@pytest.mark.parametrize("mode, stop_at", [("eval", 3), ("online", 1), ("online", 3)])
+def test_interrupted_active_run_resumes_to_the_same_result(domains, tmp_path, mode, stop_at):
     target, _, _ = domains
-    full = fit(config(target, tmp_path / "full", "al", augment=True))
+    full = fit(config(target, tmp_path / "full", "al", augment=True, select_mode=mode))
 
-    def stop(s):
-        if s["step"] == 3:  # in epoch 1, after its round
+    def stop(s):  # step 3: in epoch 1, after its round; 1: inside the online round
+        if s["step"] == stop_at:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        fit(config(target, tmp_path / "part", "al", augment=True), on_step=stop)
-    resumed = fit(config(target, tmp_path / "part", "al", augment=True), resume=True)
+        fit(config(target, tmp_path / "part", "al", augment=True, select_mode=mode),
+            on_step=stop)
+    resumed = fit(config(target, tmp_path / "part", "al", augment=True, select_mode=mode),
+                  resume=True)
     assert resumed["val_miou"] == pytest.approx(full["val_miou"])
     assert resumed["loss"] == pytest.approx(full["loss"], rel=1e-5)
     a = (tmp_path / "full/labels/store.json").read_text()
@@ -229,3 +239,46 @@ def test_sigkill_during_a_selection_round(domains, tmp_path):
         n = dataset.load(scan_id).num_points
         assert np.array_equal(full.load_scan(scan_id, n).queries,
                               part.load_scan(scan_id, n).queries)
+
+
+def test_online_selection_scores_each_scan_with_its_own_training_forward(domains, tmp_path,
+                                                                        monkeypatch):
+    target, _, _ = domains
+    forwards = []  # (train mode?, outputs) of every forward pass of the run's network
+    build = loop.build_model
+
+    def hooked(cfg, num_classes):
+        net = build(cfg, num_classes)
+        net.register_forward_hook(lambda m, i, o: forwards.append((m.training, o.detach())))
+        return net
+
+    scored = []
+    vcd = STRATEGIES["vcd"]
+    monkeypatch.setattr(loop, "build_model", hooked)
+    monkeypatch.setitem(STRATEGIES, "vcd", lambda v, probs, *a: scored.append(probs) or
+                        vcd(v, probs, *a))
+    cfg = config(target, tmp_path / "run", "al", augment=True, select_mode="online", epochs=1,
+                 budget=20)
+    fit(cfg)
+    steps = [out for training, out in forwards if training]
+    assert len(steps) == len(scored) == 2  # one training forward per scan, each scores it
+    for out, probs in zip(steps, scored):
+        assert np.allclose(torch.softmax(out, 1).numpy(), probs, atol=1e-6)
+    dataset = UnifiedDataset(target)
+    first = dataset.load(dataset.scan_ids("train")[loop._order(cfg, 0, 2)[0]])
+    torch.manual_seed(cfg.seed)  # the network before its first step, in eval mode
+    initial = Predictor(build(cfg, 19), Task.of(dataset.manifest), 0.1, torch.device("cpu"))
+    assert not np.allclose(initial.probabilities(first), scored[0], atol=1e-3)
+    store = LabelStore(tmp_path / "run/labels")
+    assert [(r.mode, r.annotated, r.queried_voxels) for r in store.rounds] == [
+        ("online", True, 40)]
+    check_budget(target, tmp_path / "run", 20)
+
+
+def test_each_scan_is_selected_online_by_exactly_one_process(domains, tmp_path):
+    target, _, _ = domains
+    scans = ScanDataset(UnifiedDataset(target), [f"s{i}" for i in range(7)], 0.1)
+    cfg = config(target, tmp_path, "al")
+    shares = [loop._first_visits(scans, cfg, 3, Ranks(r, 3)) for r in range(3)]
+    assert sorted(s for share in shares for s in share) == scans.scan_ids
+    assert loop._first_visits(scans, cfg, 3, ALONE) == set(scans.scan_ids)

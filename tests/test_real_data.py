@@ -8,6 +8,7 @@ from pcal.datasets.convert import convert
 from pcal.datasets.pointfile import read_point_file
 from pcal.datasets.real import convert_real_semantickitti
 from pcal.datasets.unified import UnifiedDataset
+from pcal.voxel import first_points, point_cap, voxelize
 from tests.helpers import parse_spec_tables
 
 
@@ -64,3 +65,11 @@ def test_convert_real_semantickitti(real, tmp_path):
     assert UnifiedDataset(out).scan_ids("train") == ["00/000000"]
     assert convert_real_semantickitti(tmp_path / "absent", tmp_path / "v") is None
     assert not (tmp_path / "v").exists()
+
+
+def test_the_official_point_cap_is_40_on_the_real_scan(real):
+    xyz = kitti.read_points(real / "semantickitti/sequences/00/velodyne/000000.bin")[:, :3]
+    official = voxelize(xyz, 0.25, "trunc")  # the official (xyz / 0.25).int() grid
+    assert official.num_voxels == 24_408 and point_cap(official, "auto") == 40
+    kept = first_points(official, 40)
+    assert kept.sum() == np.minimum(official.counts, 40).sum() < len(xyz)

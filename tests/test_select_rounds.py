@@ -76,6 +76,28 @@ def test_rounds_spend_exactly_the_budget_and_label_whole_voxels(pool, tmp_path):
     assert totals["open_voxels"] == 0 and all(r.annotated for r in store.rounds)
 
 
+def test_a_point_cap_labels_only_each_voxels_first_points(pool, tmp_path):
+    store = LabelStore(tmp_path / "store")
+    rounds.select_round(pool, store, "vcd", random_probs(pool), per_round=5, cap=8)
+    rounds.annotate_round(pool, store, rounds.oracle)
+    assert store.point_cap == 8
+    capped = 0
+    for scan_id in pool.scan_ids("train"):
+        scan = pool.load(scan_id)
+        record = store.load_scan(scan_id, scan.num_points)
+        vm = voxelize(scan.points[:, :3], 0.25)
+        for v in voxels_of_queries(vm, record.queries):
+            members = np.flatnonzero(vm.inverse == v)
+            assert np.array_equal(np.flatnonzero(record.labelled & (vm.inverse == v)),
+                                  members[:8])  # exactly M = 8 of a bigger voxel: its first
+            capped += len(members) > 8
+        assert record.labelled.sum() == np.minimum(vm.counts[voxels_of_queries(
+            vm, record.queries)], 8).sum()
+    assert capped > 0 and store.totals["labelled_points"] == store.rounds[0].queried_points
+    with pytest.raises(OptionError, match="was made with --point-cap 8, not auto"):
+        rounds.select_round(pool, store, "random", None, cap="auto")
+
+
 @settings(max_examples=8, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(k=st.integers(1, 4), n_rounds=st.integers(1, 3), seed=st.integers(0, 9))
@@ -211,7 +233,8 @@ def test_store_api_commits_marks_and_reloads(pool, tmp_path):
     assert other.reload().rounds[0].annotated is True
     assert other.totals == store.totals
     index = json.loads(store.index_path.read_text())
-    assert list(index) == ["format", "dataset", "voxel_size", "rounding", "point_cap", "rounds", "totals"]
+    assert list(index) == ["format", "dataset", "voxel_size", "rounding", "point_cap", "rounds",
+                           "totals"]
     assert index["rounds"][0]["annotated"] is True
 
 

@@ -108,15 +108,14 @@ class SPVCNN(MinkUNet):
     """MinkUNet with a point branch, as the official SPVCNN: each point takes its voxel's
     features; after the encoder and after the second and fourth up stages the point features
     are the voxel's plus an MLP of the previous ones, and (the first two times) they *replace*
-    the voxel features by their mean per voxel, followed by dropout 0.3. The classifier reads
-    the three point features concatenated (480 channels at width 1.0)."""
+    the voxel features by their mean per voxel (the official configs set its dropout to 0).
+    The classifier reads the three point features concatenated (480 channels at width 1.0)."""
 
     def __init__(self, in_channels: int, num_classes: int, width: float = 1.0) -> None:
         super().__init__(in_channels, num_classes, width)
         cs = widths(width)
         self.point = nn.ModuleList([_point_mlp(cs[0], cs[4]), _point_mlp(cs[4], cs[6]),
                                     _point_mlp(cs[6], cs[8])])
-        self.dropout = nn.Dropout(0.3)
         self.classifier = nn.Linear(cs[4] + cs[6] + cs[8], num_classes)
 
     @staticmethod
@@ -130,11 +129,11 @@ class SPVCNN(MinkUNet):
 
     def _to_voxels(self, x: SparseTensor, point_feats: torch.Tensor,
                    index: torch.Tensor) -> SparseTensor:
-        """``x`` with its features replaced by the mean of its points' features, dropped out."""
+        """``x`` with its features replaced by the mean of its points' features."""
         sums = point_feats.new_zeros(len(x.feats), point_feats.shape[1]).index_add_(
             0, index, point_feats)
         counts = torch.bincount(index, minlength=len(x.feats)).clamp_(min=1)
-        return x.with_feats(self.dropout(sums / counts[:, None].to(sums.dtype)))
+        return x.with_feats(sums / counts[:, None].to(sums.dtype))
 
     def forward(self, batch: VoxelInput) -> torch.Tensor:
         x = self.stem(SparseTensor(batch.coords, batch.feats))

@@ -79,12 +79,12 @@ class ScheduleOptions:
 @dataclass(frozen=True)
 class LossOptions:
     """The loss (:data:`LOSSES`), label smoothing of its cross-entropy, gradient clipping
-    (None: none), and where it is taken (:data:`LOSS_ON`)."""
+    (None: none), and what it is taken over (:data:`LOSS_ON`)."""
 
     name: str = "ce+lovasz"
     label_smoothing: float = 0.1
     clip_grad_norm: float | None = 10.0
-    on: str = "points"
+    over: str = "points"
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,7 @@ OPTIONS: dict[str, tuple[str | None, str]] = {
     "lr": ("schedule", "lr"), "lr_per_sample": ("schedule", "lr_per_sample"),
     "schedule": ("schedule", "name"),
     "loss": ("loss", "name"), "label_smoothing": ("loss", "label_smoothing"),
-    "clip_grad_norm": ("loss", "clip_grad_norm"), "loss_on": ("loss", "on"),
+    "clip_grad_norm": ("loss", "clip_grad_norm"), "loss_on": ("loss", "over"),
     "strategy": ("selection", "strategy"), "budget": ("selection", "budget"),
     "per_round": ("selection", "per_round"), "rounds_every": ("selection", "rounds_every"),
     "select_voxel_size": ("selection", "voxel_size"),
@@ -274,7 +274,7 @@ class TrainConfig:
                    ("model", "outputs"): (self.model.outputs, OUTPUTS),
                    ("schedule", "name"): (self.schedule.name, SCHEDULES),
                    ("loss", "name"): (self.loss.name, LOSSES),
-                   ("loss", "on"): (self.loss.on, LOSS_ON)}
+                   ("loss", "over"): (self.loss.over, LOSS_ON)}
         for where, (value, allowed) in choices.items():
             if value not in allowed:
                 raise OptionError(_option(*where), f"unknown value {value!r} (choose from "
@@ -363,7 +363,8 @@ def load_config(path: str | Path, **options) -> TrainConfig:
         raise BadFileError(path, f"not a readable run config ({reason})") from None
     partial = from_dict(_Partial, data if data is not None else {}, path, "run config",
                         BadFileError)
-    given = {k: v for k, v in options.items() if v is not None}
+    given = {k: str(v) if isinstance(v, Path) else v for k, v in options.items()
+             if v is not None}
     for name in ("setting", "out"):
         if getattr(partial, name) is None and name not in given:
             raise OptionError(f"--{name}", f"is given neither on the command line nor in "

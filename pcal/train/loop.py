@@ -280,7 +280,7 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, stat
 def _loss(cfg: TrainConfig, logits: torch.Tensor, batch: Batch, device) -> torch.Tensor:
     """The batch's loss on its points, or on its training voxels (their first points)."""
     labels = batch.labels.to(device)
-    if cfg.loss.on == "voxels":
+    if cfg.loss.over == "voxels":
         representatives = batch.representatives.to(device)
         logits, labels = logits[representatives], labels[representatives]
     return segmentation_loss(logits, labels, cfg.loss.name, cfg.loss.label_smoothing,
