@@ -1,0 +1,104 @@
+"""Selection scored between epochs (``--select-mode eval``) or inside the training steps
+(``online``, the official code): how many of the same voxels they pick, and the val mIoU.
+
+For each seed: the label-efficiency benchmark's simulated synthetic -> kitti64 data and
+Source-only model at the ``mini`` scale, then AL-vcd and ASFDA-vcd once per mode from the same
+start. Reports, per setting, the overlap of the two modes' queried voxels (shared / all
+queried by either, over every scan and round) and each mode's final val mIoU. Each finished
+seed is written to ``benchmarks/results/select_modes/seedN.json`` at once; a rerun skips it.
+
+    python -m benchmarks.select_modes --seeds 0 1 2     # about 5 minutes a seed on 2 cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.label_efficiency import SCALES
+from pcal.datasets.unified import UnifiedDataset
+from pcal.experiments import cell_config, make_task_data, run_cell
+from pcal.fileio import atomic_write_text
+from pcal.select.rounds import SELECT_MODES
+from pcal.select.store import LabelStore
+
+RESULTS = Path(__file__).resolve().parent / "results" / "select_modes"
+TASK, CELLS = "synthetic->kitti64", ("AL-vcd", "ASFDA-vcd")
+
+
+def queried_voxels(store: LabelStore, dataset: UnifiedDataset) -> set[tuple]:
+    """Every (scan, round, i, j, k) the store queried."""
+    keys = set()
+    for scan_id in dataset.scan_ids("train"):
+        n = dataset.load(scan_id, with_labels=False).num_points
+        keys |= {(scan_id, *row[:4]) for row in store.load_scan(scan_id, n).queries.tolist()}
+    return keys
+
+
+def run_seed(work: Path, seed: int, device: str) -> dict:
+    """Both modes of both cells on one seed's data and source model."""
+    scale = SCALES["mini"]
+    data = make_task_data(work / "data", TASK, scale, seed)
+    run_cell(cell_config("Source-only", data, work / "runs", scale, seed, device), "Source-only")
+    target = UnifiedDataset(data.target)
+    result = {}
+    for cell in CELLS:
+        runs = {}
+        for mode in SELECT_MODES:
+            cfg = cell_config(cell, data, work / "runs", scale, seed, device).with_options(
+                select_mode=mode, out=str(work / "runs" / f"{cell.lower()}-{mode}"))
+            runs[mode] = (cfg, run_cell(cfg, f"{cell} ({mode})")[-1])
+        picked = {mode: queried_voxels(LabelStore(Path(cfg.out) / "labels"), target)
+                  for mode, (cfg, _) in runs.items()}
+        shared, either = picked["eval"] & picked["online"], picked["eval"] | picked["online"]
+        result[cell] = {"val_miou": {mode: m["val_miou"] for mode, (_, m) in runs.items()},
+                        "queried": len(picked["eval"]), "shared": len(shared),
+                        "overlap": len(shared) / max(len(either), 1)}
+    return result
+
+
+def markdown(per_seed: dict[int, dict], command: str) -> str:
+    lines = ["# Selection in eval mode or online (synthetic->kitti64, mini scale)", "",
+             f"Command: `{command}`; seeds {sorted(per_seed)}.", "",
+             "| cell | seed | voxels queried per mode | shared | overlap (shared / either) | "
+             "val mIoU % eval | val mIoU % online |", "|---|---|---|---|---|---|---|"]
+    for seed, cells in sorted(per_seed.items()):
+        for cell, r in cells.items():
+            lines.append(f"| {cell} | {seed} | {r['queried']} | {r['shared']} | "
+                         f"{100 * r['overlap']:.1f}% | {100 * r['val_miou']['eval']:.1f} | "
+                         f"{100 * r['val_miou']['online']:.1f} |")
+    for cell in CELLS:
+        overlap = np.mean([cells[cell]["overlap"] for cells in per_seed.values()])
+        lines.append(f"\nMean overlap {cell}: {100 * overlap:.1f}%.")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--work", type=Path, default=RESULTS.parent / "tmp" / "select_modes")
+    args = parser.parse_args()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    per_seed = {}
+    for seed in args.seeds:
+        done = RESULTS / f"seed{seed}.json"
+        if not done.exists():
+            start = time.perf_counter()
+            result = run_seed(args.work / f"seed{seed}", seed, args.device)
+            result["seconds"] = round(time.perf_counter() - start, 1)
+            atomic_write_text(done, json.dumps(result, indent=2))
+        per_seed[seed] = {k: v for k, v in json.loads(done.read_text()).items()
+                          if k != "seconds"}
+    command = "python -m benchmarks.select_modes " + " ".join(sys.argv[1:])
+    atomic_write_text(RESULTS / "summary.md", markdown(per_seed, command))
+    print((RESULTS / "summary.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
