@@ -4,10 +4,11 @@
 For each seed: the label-efficiency benchmark's simulated synthetic -> kitti64 data and
 Source-only model at the ``mini`` scale, then AL-vcd and ASFDA-vcd once per mode from the same
 start. Reports, per setting, the overlap of the two modes' queried voxels (shared / all
-queried by either, over every scan and round) and each mode's final val mIoU. Each finished
+queried by either, over every scan; in all rounds, and in round 1 alone) and each mode's final
+val mIoU. Each finished
 seed is written to ``benchmarks/results/select_modes/seedN.json`` at once; a rerun skips it.
 
-    python -m benchmarks.select_modes --seeds 0 1 2     # about 5 minutes a seed on 2 cores
+    python -m benchmarks.select_modes --seeds 0 1 2     # about 8 minutes a seed on 2 cores
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -31,13 +31,20 @@ RESULTS = Path(__file__).resolve().parent / "results" / "select_modes"
 TASK, CELLS = "synthetic->kitti64", ("AL-vcd", "ASFDA-vcd")
 
 
-def queried_voxels(store: LabelStore, dataset: UnifiedDataset) -> set[tuple]:
-    """Every (scan, round, i, j, k) the store queried."""
+def queried_voxels(store: LabelStore, dataset: UnifiedDataset,
+                   round_: int | None = None) -> set[tuple]:
+    """Every (scan, i, j, k) the store queried (in ``round_`` only, where given)."""
     keys = set()
     for scan_id in dataset.scan_ids("train"):
         n = dataset.load(scan_id, with_labels=False).num_points
-        keys |= {(scan_id, *row[:4]) for row in store.load_scan(scan_id, n).queries.tolist()}
+        keys |= {(scan_id, *row[1:4]) for row in store.load_scan(scan_id, n).queries.tolist()
+                 if round_ in (None, row[0])}
     return keys
+
+
+def overlap(a: set, b: set) -> float:
+    """|a & b| / |a | b|."""
+    return len(a & b) / max(len(a | b), 1)
 
 
 def run_seed(work: Path, seed: int, device: str) -> dict:
@@ -53,12 +60,14 @@ def run_seed(work: Path, seed: int, device: str) -> dict:
             cfg = cell_config(cell, data, work / "runs", scale, seed, device).with_options(
                 select_mode=mode, out=str(work / "runs" / f"{cell.lower()}-{mode}"))
             runs[mode] = (cfg, run_cell(cfg, f"{cell} ({mode})")[-1])
-        picked = {mode: queried_voxels(LabelStore(Path(cfg.out) / "labels"), target)
-                  for mode, (cfg, _) in runs.items()}
-        shared, either = picked["eval"] & picked["online"], picked["eval"] | picked["online"]
+        stores = {mode: LabelStore(Path(cfg.out) / "labels") for mode, (cfg, _) in runs.items()}
+        picked = {mode: queried_voxels(store, target) for mode, store in stores.items()}
+        first = {mode: queried_voxels(store, target, 1) for mode, store in stores.items()}
         result[cell] = {"val_miou": {mode: m["val_miou"] for mode, (_, m) in runs.items()},
-                        "queried": len(picked["eval"]), "shared": len(shared),
-                        "overlap": len(shared) / max(len(either), 1)}
+                        "queried": len(picked["eval"]),
+                        "shared": len(picked["eval"] & picked["online"]),
+                        "overlap": overlap(picked["eval"], picked["online"]),
+                        "round_1_overlap": overlap(first["eval"], first["online"])}
     return result
 
 
@@ -66,11 +75,13 @@ def markdown(per_seed: dict[int, dict], command: str) -> str:
     lines = ["# Selection in eval mode or online (synthetic->kitti64, mini scale)", "",
              f"Command: `{command}`; seeds {sorted(per_seed)}.", "",
              "| cell | seed | voxels queried per mode | shared | overlap (shared / either) | "
-             "val mIoU % eval | val mIoU % online |", "|---|---|---|---|---|---|---|"]
+             "round 1 overlap | val mIoU % eval | val mIoU % online |",
+             "|---|---|---|---|---|---|---|---|"]
     for seed, cells in sorted(per_seed.items()):
         for cell, r in cells.items():
             lines.append(f"| {cell} | {seed} | {r['queried']} | {r['shared']} | "
-                         f"{100 * r['overlap']:.1f}% | {100 * r['val_miou']['eval']:.1f} | "
+                         f"{100 * r['overlap']:.1f}% | {100 * r['round_1_overlap']:.1f}% | "
+                         f"{100 * r['val_miou']['eval']:.1f} | "
                          f"{100 * r['val_miou']['online']:.1f} |")
     for cell in CELLS:
         overlap = np.mean([cells[cell]["overlap"] for cells in per_seed.values()])
@@ -89,12 +100,9 @@ def main() -> None:
     for seed in args.seeds:
         done = RESULTS / f"seed{seed}.json"
         if not done.exists():
-            start = time.perf_counter()
             result = run_seed(args.work / f"seed{seed}", seed, args.device)
-            result["seconds"] = round(time.perf_counter() - start, 1)
             atomic_write_text(done, json.dumps(result, indent=2))
-        per_seed[seed] = {k: v for k, v in json.loads(done.read_text()).items()
-                          if k != "seconds"}
+        per_seed[seed] = json.loads(done.read_text())
     command = "python -m benchmarks.select_modes " + " ".join(sys.argv[1:])
     atomic_write_text(RESULTS / "summary.md", markdown(per_seed, command))
     print((RESULTS / "summary.md").read_text())

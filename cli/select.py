@@ -162,7 +162,7 @@ def store_info_cmd(
                   f"{index.point_cap}")
     table = Table("round", "strategy", "per scan", "voxels", "points", "annotated")
     for r in index.rounds:
-        table.add_row(str(r.round), f"{r.strategy} ({r.reduce})", str(r.per_round),
+        table.add_row(str(r.round), f"{r.strategy} ({r.reduce}, {r.mode})", str(r.per_round),
                       f"{r.queried_voxels:,}", f"{r.queried_points:,}",
                       "yes" if r.annotated else "open")
     console.print(table)

@@ -218,6 +218,11 @@ def test_select_cli_errors(pool, tmp_path, run_cli):
                           "not a pcal label store")
     assert_one_line_error(run_cli("annotate", "--data", pool.root, "--store", tmp_path / "s"),
                           "give either --oracle or --import")
+    for cap in ("0", "most", "-3"):
+        assert_one_line_error(run_cli("select", "--data", pool.root, "--store", tmp_path / "c",
+                                      "--strategy", "random", "--point-cap", cap),
+                              "--point-cap", "must be all, auto or a number")
+    assert not (tmp_path / "c").exists()
 
 
 def test_store_api_commits_marks_and_reloads(pool, tmp_path):
