@@ -31,3 +31,28 @@ def test_markdown_has_one_row_per_cell_and_the_real_column():
     text = markdown(results)
     assert "| ASFDA-vcd | 20.0 (10.0-30.0) | 62 | 3.0 (2.0-4.0) |" in text
     assert "real SemanticKITTI scan" in text
+
+
+def test_select_modes_overlap_and_table():
+    from benchmarks.select_modes import markdown as modes_markdown
+    from benchmarks.select_modes import overlap
+
+    assert overlap({1, 2, 3}, {2, 3, 4}) == 0.5 and overlap(set(), set()) == 0
+    cell = {"val_miou": {"eval": 0.1, "online": 0.12}, "queried": 20, "shared": 2,
+            "overlap": 2 / 38, "round_1_overlap": 0.25}
+    text = modes_markdown({0: {"AL-vcd": cell, "ASFDA-vcd": cell}}, "cmd")
+    assert "| AL-vcd | 0 | 20 | 2 | 5.3% | 25.0% | 10.0 | 12.0 |" in text
+    assert "Mean overlap ASFDA-vcd: 5.3%." in text
+
+
+def test_the_spconv_baseline_has_pcals_layout():
+    from benchmarks import spconv_minkunet
+    from pcal.nn import build_network
+
+    if spconv_minkunet.available() is not None:
+        pytest.skip(spconv_minkunet.available())
+    for width in (0.25, 1.0):
+        ours = build_network("minkunet", 4, 19, width)
+        theirs = spconv_minkunet.build(4, 19, width)
+        assert sum(p.numel() for p in ours.parameters()) == \
+            sum(p.numel() for p in theirs.parameters())
