@@ -1,4 +1,4 @@
-"""Sparse convolution layers: gather -> matmul -> index_add per kernel offset, autograd by torch.
+"""Sparse convolution layers: gather -> matmul per kernel offset -> one summing product.
 
 ``SubmanifoldConv3d`` keeps the voxel set (output voxel i sums its neighbours), ``DownConv3d``
 (kernel 2, stride 2) folds each 2 x 2 x 2 cell into one coarse voxel, and ``UpConv3d`` (the
@@ -12,9 +12,10 @@ import itertools
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from pcal.nn.sparse import OffsetPairs, SparseTensor
+from pcal.nn.sparse import OffsetPairs, PairPlan, SparseTensor
 
 
 def _weight(offsets: int, cin: int, cout: int) -> nn.Parameter:
@@ -24,38 +25,52 @@ def _weight(offsets: int, cin: int, cout: int) -> nn.Parameter:
 
 
 class _PairConv(torch.autograd.Function):
-    """out = centre + sum over offsets k of scatter(outputs_k, feats[inputs_k] @ weight[k]).
+    """out = base + sum over offsets k of scatter(outputs_k, feats[inputs_k] @ weight[k]).
 
-    One gather of all pairs, one matmul per offset into a shared buffer, one ``index_add``; the
-    backward is the same three steps transposed. Written as an autograd Function (in torch, no
-    compiled code) only to avoid autograd's per-offset copies; the tests hold its gradients
-    against dense ``conv3d``.
+    One gather of all pairs, one matmul per offset into a shared buffer, one sum into the
+    outputs (a product with the plan's summing matrix); the backward is the same three steps
+    transposed. Written as an autograd Function (in torch, no compiled code) only to avoid
+    autograd's per-offset copies; the tests hold its gradients against dense ``conv3d``.
     """
 
     @staticmethod
-    def forward(ctx, feats, weight, base, inputs, outputs, sizes, offsets):
-        gathered = feats.index_select(0, inputs)
+    def forward(ctx, feats, weight, base, plan: PairPlan):
+        gathered = F.embedding(plan.inputs, feats)
         w = weight.to(feats.dtype)  # under autocast, features may be of lower precision
-        products = feats.new_empty(len(inputs), weight.shape[2])
-        for k, (lo, hi) in zip(offsets, _bounds(sizes)):
+        products = feats.new_empty(len(plan.inputs), weight.shape[2])
+        for k, (lo, hi) in zip(plan.offsets, _bounds(plan.sizes)):
             torch.mm(gathered[lo:hi], w[k], out=products[lo:hi])
-        ctx.save_for_backward(gathered, w, inputs, outputs)
-        ctx.meta = (sizes, offsets, len(feats), weight.dtype)
-        return base.index_add(0, outputs, products.to(base.dtype))
+        ctx.save_for_backward(gathered, w)
+        ctx.plan, ctx.weight_dtype = plan, weight.dtype
+        return _sum_into(plan.to_outputs, products, base.dtype, base)
 
     @staticmethod
     def backward(ctx, grad_out):
-        gathered, w, inputs, outputs = ctx.saved_tensors
-        sizes, offsets, n_in, weight_dtype = ctx.meta
-        grad_products = grad_out.index_select(0, outputs).to(gathered.dtype)
+        gathered, w = ctx.saved_tensors
+        plan = ctx.plan
+        grad_products = F.embedding(plan.outputs, grad_out).to(gathered.dtype)
         grad_weight = torch.zeros_like(w)
         grad_gathered = torch.empty_like(gathered)
-        for k, (lo, hi) in zip(offsets, _bounds(sizes)):
+        for k, (lo, hi) in zip(plan.offsets, _bounds(plan.sizes)):
             torch.mm(gathered[lo:hi].T, grad_products[lo:hi], out=grad_weight[k])
             torch.mm(grad_products[lo:hi], w[k].T, out=grad_gathered[lo:hi])
-        grad_feats = gathered.new_zeros(n_in, gathered.shape[1]).index_add_(0, inputs,
-                                                                           grad_gathered)
-        return grad_feats, grad_weight.to(weight_dtype), grad_out, None, None, None, None
+        grad_feats = _sum_into(plan.to_inputs, grad_gathered, gathered.dtype)
+        return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
+
+
+def _sum_into(matrix: torch.Tensor, values: torch.Tensor, dtype: torch.dtype,
+              base: torch.Tensor | None = None) -> torch.Tensor:
+    """``base + matrix @ values`` (or ``matrix @ values``) in ``dtype``; the summing matrix
+    holds float32 ones, and the sum of half-precision values is taken in float32 (torch's CSR
+    product has no bfloat16 kernel on the CPU)."""
+    wide = dtype if dtype in (torch.float32, torch.float64) else torch.float32
+    if wide != matrix.dtype:
+        matrix = matrix.to(wide)
+    values = values.to(wide)
+    with torch.autocast(values.device.type, enabled=False):  # else addmm is cast back down
+        out = (torch.sparse.mm(matrix, values) if base is None else
+               torch.addmm(base.to(wide), matrix, values))
+    return out.to(dtype)
 
 
 def _bounds(sizes: list[int]) -> list[tuple[int, int]]:
@@ -66,13 +81,10 @@ def _bounds(sizes: list[int]) -> list[tuple[int, int]]:
 def _gather_matmul_scatter(feats: torch.Tensor, weight: torch.Tensor, pairs: OffsetPairs,
                            base: torch.Tensor, skip: int | None = None) -> torch.Tensor:
     """``base`` + sum over offsets k of out[outputs_k] += feats[inputs_k] @ weight[k]."""
-    offsets = [k for k, i in enumerate(pairs.inputs) if k != skip and len(i)]
-    if not offsets:
+    plan = pairs.plan(skip, len(feats), len(base))
+    if not plan.offsets:
         return base
-    inputs = torch.cat([pairs.inputs[k] for k in offsets])
-    outputs = torch.cat([pairs.outputs[k] for k in offsets])
-    sizes = [len(pairs.inputs[k]) for k in offsets]
-    return _PairConv.apply(feats, weight, base, inputs, outputs, sizes, offsets)
+    return _PairConv.apply(feats, weight, base, plan)
 
 
 class SubmanifoldConv3d(nn.Module):

@@ -11,6 +11,7 @@ the same stride.
 from __future__ import annotations
 
 import itertools
+import warnings
 from dataclasses import dataclass, field
 
 import torch
@@ -43,10 +44,58 @@ def kernel_offsets(kernel: int) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class OffsetPairs:
-    """Per kernel offset, the input and output voxel indices it connects."""
+    """Per kernel offset, the input and output voxel indices it connects (and the
+    :class:`PairPlan` of each use, built once)."""
 
     inputs: list[torch.Tensor]
     outputs: list[torch.Tensor]
+    plans: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def plan(self, skip: int | None, n_in: int, n_out: int) -> PairPlan:
+        """The pairs of every offset but ``skip`` (and the empty ones), joined, with the
+        matrices that sum them into ``n_out`` outputs and back into ``n_in`` inputs."""
+        key = (skip, n_in, n_out)
+        if key not in self.plans:
+            offsets = [k for k, i in enumerate(self.inputs) if k != skip and len(i)]
+            self.plans[key] = PairPlan.of(self, offsets, n_in, n_out)
+        return self.plans[key]
+
+
+def _summing_matrix(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
+    """The (num_rows, P) CSR matrix with a 1 at (rows[p], p): ``matrix @ values`` adds each
+    value (P, C) into its row, like ``index_add``, but one output row at a time (no write
+    conflicts, so it runs on every thread, and no (P, C) index as ``scatter_add`` builds)."""
+    order = torch.argsort(rows, stable=True)
+    crow = torch.zeros(num_rows + 1, dtype=torch.int64, device=rows.device)
+    torch.cumsum(torch.bincount(rows, minlength=num_rows), 0, out=crow[1:])
+    ones = torch.ones(len(rows), device=rows.device)
+    with warnings.catch_warnings():  # "CSR support is in beta": sparse.mm of CSR is tested here
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, order, ones, size=(num_rows, len(rows)),
+                                       check_invariants=False)
+
+
+@dataclass(frozen=True)
+class PairPlan:
+    """The joined pairs of some offsets: ``inputs`` / ``outputs`` (P,), each offset's
+    ``sizes``, and the summing matrices ``to_outputs`` (n_out, P) and ``to_inputs`` (n_in, P)."""
+
+    offsets: list[int]
+    sizes: list[int]
+    inputs: torch.Tensor
+    outputs: torch.Tensor
+    to_outputs: torch.Tensor
+    to_inputs: torch.Tensor
+
+    @classmethod
+    def of(cls, pairs: OffsetPairs, offsets: list[int], n_in: int, n_out: int) -> PairPlan:
+        """The plan of ``offsets`` of ``pairs``."""
+        device = pairs.inputs[0].device
+        empty = torch.zeros(0, dtype=torch.int64, device=device)
+        inputs = torch.cat([pairs.inputs[k] for k in offsets]) if offsets else empty
+        outputs = torch.cat([pairs.outputs[k] for k in offsets]) if offsets else empty
+        return cls(offsets, [len(pairs.inputs[k]) for k in offsets], inputs, outputs,
+                   _summing_matrix(outputs, n_out), _summing_matrix(inputs, n_in))
 
 
 @dataclass(frozen=True)
