@@ -8,7 +8,6 @@ transposed convolution) brings features back to the finer voxels that the matchi
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import torch
@@ -27,18 +26,20 @@ def _weight(offsets: int, cin: int, cout: int) -> nn.Parameter:
 class _PairConv(torch.autograd.Function):
     """out = base + sum over offsets k of scatter(outputs_k, feats[inputs_k] @ weight[k]).
 
-    One gather of all pairs, one matmul per offset into a shared buffer, one sum into the
-    outputs (a product with the plan's summing matrix); the backward is the same three steps
-    transposed. Written as an autograd Function (in torch, no compiled code) only to avoid
-    autograd's per-offset copies; the tests hold its gradients against dense ``conv3d``.
+    Per offset, a gather of its pairs' features and at once (while they are in cache) their
+    matmul into a shared products buffer; then one sum into the outputs (a product with the
+    plan's summing matrix). The backward is the same steps transposed, offset by offset.
+    Written as an autograd Function (in torch, no compiled code) to avoid autograd's
+    per-offset copies; the tests hold its gradients against dense ``conv3d``.
     """
 
     @staticmethod
     def forward(ctx, feats, weight, base, plan: PairPlan):
-        gathered = F.embedding(plan.inputs, feats)
         w = weight.to(feats.dtype)  # under autocast, features may be of lower precision
+        gathered = feats.new_empty(len(plan.inputs), feats.shape[1])
         products = feats.new_empty(len(plan.inputs), weight.shape[2])
-        for k, (lo, hi) in zip(plan.offsets, _bounds(plan.sizes)):
+        for k, (lo, hi) in zip(plan.offsets, plan.bounds):
+            torch.index_select(feats, 0, plan.inputs[lo:hi], out=gathered[lo:hi])
             torch.mm(gathered[lo:hi], w[k], out=products[lo:hi])
         ctx.save_for_backward(gathered, w)
         ctx.plan, ctx.weight_dtype = plan, weight.dtype
@@ -48,12 +49,13 @@ class _PairConv(torch.autograd.Function):
     def backward(ctx, grad_out):
         gathered, w = ctx.saved_tensors
         plan = ctx.plan
-        grad_products = F.embedding(plan.outputs, grad_out).to(gathered.dtype)
+        grad_out = grad_out.contiguous()
         grad_weight = torch.zeros_like(w)
         grad_gathered = torch.empty_like(gathered)
-        for k, (lo, hi) in zip(plan.offsets, _bounds(plan.sizes)):
-            torch.mm(gathered[lo:hi].T, grad_products[lo:hi], out=grad_weight[k])
-            torch.mm(grad_products[lo:hi], w[k].T, out=grad_gathered[lo:hi])
+        for k, (lo, hi) in zip(plan.offsets, plan.bounds):
+            grad_products = F.embedding(plan.outputs[lo:hi], grad_out).to(gathered.dtype)
+            torch.mm(gathered[lo:hi].T, grad_products, out=grad_weight[k])
+            torch.mm(grad_products, w[k].T, out=grad_gathered[lo:hi])
         grad_feats = _sum_into(plan.to_inputs, grad_gathered, gathered.dtype)
         return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
 
@@ -71,11 +73,6 @@ def _sum_into(matrix: torch.Tensor, values: torch.Tensor, dtype: torch.dtype,
         out = (torch.sparse.mm(matrix, values) if base is None else
                torch.addmm(base.to(wide), matrix, values))
     return out.to(dtype)
-
-
-def _bounds(sizes: list[int]) -> list[tuple[int, int]]:
-    ends = list(itertools.accumulate(sizes))
-    return list(zip([0, *ends[:-1]], ends))
 
 
 def _gather_matmul_scatter(feats: torch.Tensor, weight: torch.Tensor, pairs: OffsetPairs,

@@ -78,10 +78,12 @@ def _summing_matrix(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
 @dataclass(frozen=True)
 class PairPlan:
     """The joined pairs of some offsets: ``inputs`` / ``outputs`` (P,), each offset's
-    ``sizes``, and the summing matrices ``to_outputs`` (n_out, P) and ``to_inputs`` (n_in, P)."""
+    ``sizes`` and (start, end) ``bounds`` in them, and the summing matrices ``to_outputs``
+    (n_out, P) and ``to_inputs`` (n_in, P)."""
 
     offsets: list[int]
     sizes: list[int]
+    bounds: list[tuple[int, int]]
     inputs: torch.Tensor
     outputs: torch.Tensor
     to_outputs: torch.Tensor
@@ -94,7 +96,9 @@ class PairPlan:
         empty = torch.zeros(0, dtype=torch.int64, device=device)
         inputs = torch.cat([pairs.inputs[k] for k in offsets]) if offsets else empty
         outputs = torch.cat([pairs.outputs[k] for k in offsets]) if offsets else empty
-        return cls(offsets, [len(pairs.inputs[k]) for k in offsets], inputs, outputs,
+        sizes = [len(pairs.inputs[k]) for k in offsets]
+        ends = list(itertools.accumulate(sizes))
+        return cls(offsets, sizes, list(zip([0, *ends[:-1]], ends)), inputs, outputs,
                    _summing_matrix(outputs, n_out), _summing_matrix(inputs, n_in))
 
 
