@@ -9,6 +9,7 @@ warm-up, measured ``--pairs`` times interleaved (pcal, spconv, pcal, spconv); th
 median over the pairs. Each finished cell goes to ``benchmarks/results/minkunet_step.json``.
 
     python -m benchmarks.minkunet_step [--widths 0.25 0.5] [--threads 1 2] [--runs 3]
+    python -m benchmarks.minkunet_step --device cuda --widths 0.25 0.5 1.0   # a GPU machine
 """
 
 from __future__ import annotations
@@ -44,36 +45,48 @@ def load_batch(sequence: Path, voxel_size: float) -> Batch:
     return collate([voxelize_scan("00/000000", points, labels, voxel_size)])
 
 
-def pcal_step(batch: Batch, width: float) -> Callable[[], None]:
+def pcal_step(batch: Batch, width: float, device: str = "cpu") -> Callable[[], None]:
     torch.manual_seed(0)
-    model = build_network("minkunet", 4, 19, width).train()
+    model = build_network("minkunet", 4, 19, width).to(device).train()
     optimizer = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
-    target = batch.labels - 1
+    inputs, target = batch.inputs.to(device), (batch.labels - 1).to(device)
 
     def step() -> None:
-        loss = torch.nn.functional.cross_entropy(model(batch.inputs), target, ignore_index=-1)
+        loss = torch.nn.functional.cross_entropy(model(inputs), target, ignore_index=-1)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+        _synchronize(device)
 
     return step
 
 
-def spconv_step(batch: Batch, width: float) -> Callable[[], None]:
+def spconv_step(batch: Batch, width: float, device: str = "cpu") -> Callable[[], None]:
     torch.manual_seed(0)
-    model = spconv_minkunet.build(4, 19, width).train()
+    model = spconv_minkunet.build(4, 19, width).to(device).train()
     optimizer = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
-    target = batch.labels - 1
+    inputs, target = batch.inputs.to(device), (batch.labels - 1).to(device)
 
     def step() -> None:
-        x = spconv_minkunet.sparse_input(batch.inputs.coords, batch.inputs.feats)
-        logits = model(x, batch.inputs.inverse)
+        x = spconv_minkunet.sparse_input(inputs.coords, inputs.feats)
+        logits = model(x, inputs.inverse)
         loss = torch.nn.functional.cross_entropy(logits, target, ignore_index=-1)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+        _synchronize(device)
 
     return step
+
+
+def _synchronize(device: str) -> None:
+    """Wait for the GPU's queued work (so that the step's time is its own)."""
+    if device != "cpu":
+        torch.cuda.synchronize()
+
+
+def _name(library: str, device: str, threads: int) -> str:
+    return f"{library} {threads} thr" if device == "cpu" else f"{library} cuda"
 
 
 def timed(step: Callable[[], None], threads: int, runs: int) -> float:
@@ -87,33 +100,43 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--pairs", type=int, default=2)
+    parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
+                        help="cuda: one figure per width (no thread counts)")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="the JSON results file")
     args = parser.parse_args()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("minkunet_step: --device cuda, but torch finds no CUDA device")
     missing = spconv_minkunet.available()
-    if missing is None:
+    if missing is None and args.device == "cpu":
         spconv_minkunet.patch_cpu_backward()
     else:
         print(f"no spconv baseline: {missing}")
     results = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
                "cores": os.cpu_count(), "torch": torch.__version__, "runs": args.runs,
-               "pairs": args.pairs, "cells": []}
+               "pairs": args.pairs, "device": args.device, "cells": []}
+    if args.device == "cuda":
+        results["gpu"] = torch.cuda.get_device_name()
+    threads = args.threads if args.device == "cpu" else [torch.get_num_threads()]
     for scan, (sequence, voxel_size) in SCANS.items():
         batch = load_batch(sequence, voxel_size)
         for width in args.widths:
             cell = {"scan": scan, "voxels": len(batch.inputs.coords), "width": width}
-            steps = {f"pcal {t} thr": (pcal_step(batch, width), t) for t in args.threads}
+            steps = {_name("pcal", args.device, t): (pcal_step(batch, width, args.device), t)
+                     for t in threads}
+            baseline = _name("spconv", args.device, 1 if args.device == "cpu" else threads[0])
             if missing is None:
-                steps["spconv 1 thr"] = (spconv_step(batch, width), 1)
+                steps[baseline] = (spconv_step(batch, width, args.device), threads[0])
             times: dict[str, list[float]] = {name: [] for name in steps}
             for _ in range(args.pairs):
                 for name, (step, threads) in steps.items():
                     times[name].append(timed(step, threads, args.runs))
             cell["seconds"] = {name: statistics.median(t) for name, t in times.items()}
             if missing is None:
-                base = cell["seconds"]["spconv 1 thr"]
+                base = cell["seconds"][baseline]
                 cell["ratio_to_spconv"] = {name: s / base for name, s in cell["seconds"].items()
                                            if name.startswith("pcal")}
             results["cells"].append(cell)
-            atomic_write_text(RESULTS, json.dumps(results, indent=2))
+            atomic_write_text(args.out, json.dumps(results, indent=2))
             print(json.dumps(cell), flush=True)
 
 

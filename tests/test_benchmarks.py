@@ -56,3 +56,18 @@ def test_the_spconv_baseline_has_pcals_layout():
         theirs = spconv_minkunet.build(4, 19, width)
         assert sum(p.numel() for p in ours.parameters()) == \
             sum(p.numel() for p in theirs.parameters())
+
+
+def test_the_gpu_check_stops_at_once_without_a_gpu(tmp_path):
+    import shutil
+    import subprocess
+
+    from tests.helpers import REPO
+
+    if shutil.which("nvidia-smi"):
+        pytest.skip("an NVIDIA GPU is here: the check would run")
+    result = subprocess.run(["bash", "benchmarks/gpu_check.sh"], cwd=REPO, timeout=60,
+                            capture_output=True, text=True, env={"PATH": "/usr/bin:/bin",
+                                                                "OUT": str(tmp_path)})
+    assert result.returncode == 3 and "no NVIDIA GPU here" in result.stderr
+    assert not any(tmp_path.iterdir())  # nothing half-written
