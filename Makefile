@@ -8,7 +8,7 @@ TORCH ?= torch==2.13.0
 # Real sample scans beside the repository, where present: the demo also evaluates on them.
 REAL_DATA ?= $(wildcard ../shared/data/real)
 
-.PHONY: install test demo bench lint clean
+.PHONY: install test demo bench bench-step lint clean
 
 install: $(STAMP)
 
@@ -38,6 +38,11 @@ bench: install
 	$(BIN)/python -m benchmarks.sparse_conv
 	$(BIN)/python -m benchmarks.select --pool 20
 	$(BIN)/python -m benchmarks.active_round --scans 8 --rounds 3
+
+# The training step against spconv (its CPU build, the optional `bench` extra), a few minutes.
+bench-step: install
+	$(BIN)/pip install -q -e '.[dev,bench]'
+	$(BIN)/python -m benchmarks.minkunet_step
 
 lint: install
 	$(BIN)/ruff check .
