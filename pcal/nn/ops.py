@@ -28,35 +28,36 @@ class _PairConv(torch.autograd.Function):
 
     Per offset, a gather of its pairs' features and at once (while they are in cache) their
     matmul into a shared products buffer; then one sum into the outputs (a product with the
-    plan's summing matrix). The backward is the same steps transposed, offset by offset.
-    Written as an autograd Function (in torch, no compiled code) to avoid autograd's
-    per-offset copies; the tests hold its gradients against dense ``conv3d``.
+    plan's summing matrix). The backward is the same steps transposed, offset by offset,
+    gathering the features again rather than keeping them (faster, and no (P, C) copy held per
+    layer: see benchmarks/README.md). Written as an autograd Function (in torch, no compiled
+    code) to avoid autograd's per-offset copies; the tests hold its gradients against dense
+    ``conv3d``.
     """
 
     @staticmethod
     def forward(ctx, feats, weight, base, plan: PairPlan):
         w = weight.to(feats.dtype)  # under autocast, features may be of lower precision
-        gathered = feats.new_empty(len(plan.inputs), feats.shape[1])
         products = feats.new_empty(len(plan.inputs), weight.shape[2])
         for k, (lo, hi) in zip(plan.offsets, plan.bounds):
-            torch.index_select(feats, 0, plan.inputs[lo:hi], out=gathered[lo:hi])
-            torch.mm(gathered[lo:hi], w[k], out=products[lo:hi])
-        ctx.save_for_backward(gathered, w)
+            torch.mm(F.embedding(plan.inputs[lo:hi], feats), w[k], out=products[lo:hi])
+        ctx.save_for_backward(feats, w)
         ctx.plan, ctx.weight_dtype = plan, weight.dtype
         return _sum_into(plan.to_outputs, products, base.dtype, base)
 
     @staticmethod
     def backward(ctx, grad_out):
-        gathered, w = ctx.saved_tensors
+        feats, w = ctx.saved_tensors
         plan = ctx.plan
         grad_out = grad_out.contiguous()
         grad_weight = torch.zeros_like(w)
-        grad_gathered = torch.empty_like(gathered)
+        grad_gathered = feats.new_empty(len(plan.inputs), feats.shape[1])
         for k, (lo, hi) in zip(plan.offsets, plan.bounds):
-            grad_products = F.embedding(plan.outputs[lo:hi], grad_out).to(gathered.dtype)
-            torch.mm(gathered[lo:hi].T, grad_products, out=grad_weight[k])
+            grad_products = F.embedding(plan.outputs[lo:hi], grad_out).to(feats.dtype)
+            torch.mm(F.embedding(plan.inputs[lo:hi], feats).T, grad_products,
+                     out=grad_weight[k])
             torch.mm(grad_products, w[k].T, out=grad_gathered[lo:hi])
-        grad_feats = _sum_into(plan.to_inputs, grad_gathered, gathered.dtype)
+        grad_feats = _sum_into(plan.to_inputs, grad_gathered, feats.dtype)
         return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
 
 
