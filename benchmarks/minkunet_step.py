@@ -128,8 +128,8 @@ def main() -> None:
                 steps[baseline] = (spconv_step(batch, width, args.device), threads[0])
             times: dict[str, list[float]] = {name: [] for name in steps}
             for _ in range(args.pairs):
-                for name, (step, threads) in steps.items():
-                    times[name].append(timed(step, threads, args.runs))
+                for name, (step, count) in steps.items():
+                    times[name].append(timed(step, count, args.runs))
             cell["seconds"] = {name: statistics.median(t) for name, t in times.items()}
             if missing is None:
                 base = cell["seconds"][baseline]
