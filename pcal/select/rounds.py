@@ -22,16 +22,7 @@ from pcal.select.store import (
     voxels_of_queries,
 )
 from pcal.select.strategies import NEEDS_NO_PROBS, REDUCTIONS, STRATEGIES, select_top_k
-from pcal.voxel import (
-    ROUNDINGS,
-    VoxelMap,
-    capped,
-    check_point_cap,
-    check_voxel_size,
-    first_points,
-    point_cap,
-    voxelize,
-)
+from pcal.voxel import ROUNDINGS, VoxelMap, capped, check_point_cap, check_voxel_size
 
 #: scan -> (N, C) probabilities (unified classes 1..C in column order).
 ProbabilitySource = Callable[[Scan], np.ndarray]
@@ -104,10 +95,10 @@ def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_i
     for scan_id in scan_ids:
         scan = dataset.load(scan_id, with_labels=False)
         probs = None if strategy in NEEDS_NO_PROBS else probabilities(scan)
-        record, points = select_scan(store, scan, dataset, round_, strategy, probs, per_round,
-                                     reduce, seed)
-        store.save_scan(record)
-        queried += int(np.sum(record.queries[:, 0] == round_))
+        queries, points = select_scan(store, scan, dataset, round_, strategy, probs, per_round,
+                                      reduce, seed)
+        store.save_scan(queries.record)
+        queried += len(queries)
         queried_points += points
         if on_scan is not None:
             on_scan()
@@ -116,15 +107,14 @@ def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_i
 
 def select_scan(store: LabelStore, scan: Scan, dataset: UnifiedDataset, round_: int,
                 strategy: str, probs: np.ndarray | None, per_round: int, reduce: str,
-                seed: int) -> tuple[ScanLabels, int]:
-    """One scan's record with round ``round_``'s queries added (not saved), chosen from its
-    (N, C) ``probs``, and the number of points they query.
+                seed: int) -> tuple[ScanQueries, int]:
+    """Round ``round_``'s new queries of one scan, chosen from its (N, C) ``probs`` and added
+    to its record (not saved), located among its points; and the number of points they query.
 
     Only the first points of each voxel (the store's point cap) are scored and queried.
     """
-    voxels = voxelize(scan.points[:, :3], store.voxel_size, store.rounding)
+    voxels, kept = store.grid(scan)
     record = store.load_scan(scan.scan_id, scan.num_points)
-    kept = first_points(voxels, point_cap(voxels, store.point_cap))
     scored = capped(voxels, kept)
     if probs is not None:
         probs = _checked(probs, scan, dataset)[kept]
@@ -132,7 +122,9 @@ def select_scan(store: LabelStore, scan: Scan, dataset: UnifiedDataset, round_: 
     scores = STRATEGIES[strategy](scored, probs, record.labelled[kept], rng, reduce)
     chosen = select_top_k(scores, ~taken_voxels(voxels, record), per_round, rng)
     record.add_queries(round_, voxels.coords[chosen])
-    return record, int(scored.counts[chosen].sum())
+    queries = ScanQueries(record, record.queries[len(record.queries) - len(chosen):], voxels,
+                          chosen, kept)
+    return queries, int(scored.counts[chosen].sum())
 
 
 def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,

@@ -396,17 +396,21 @@ class LabelStore:
         record.labels[stale], record.labelled_round[stale] = 0, 0
         return record
 
-    def query_points(self, scan: Scan, open_only: bool = False,
-                     record: ScanLabels | None = None) -> ScanQueries:
-        """The scan's record (the stored one, or ``record``) and its queries (all, or only
-        the open ones) located among its points on the store's grid."""
-        record = record if record is not None else self.load_scan(scan.scan_id, scan.num_points)
+    def query_points(self, scan: Scan, open_only: bool = False) -> ScanQueries:
+        """The scan's record and its queries (all, or only the open ones) located among its
+        points on the store's grid."""
+        record = self.load_scan(scan.scan_id, scan.num_points)
         rows = record.open_queries if open_only else record.queries
         if len(rows) == 0:
             return ScanQueries(record, rows, None, np.zeros(0, np.int64))
-        voxels = voxelize(scan.points[:, :3], self.voxel_size, self.rounding)
-        kept = first_points(voxels, point_cap(voxels, self.point_cap))
+        voxels, kept = self.grid(scan)
         return ScanQueries(record, rows, voxels, voxels_of_queries(voxels, rows), kept)
+
+    def grid(self, scan: Scan) -> tuple[VoxelMap, np.ndarray]:
+        """The scan's voxels on the store's selection grid, and (N,) the points a query of
+        them covers (each voxel's first points up to the store's point cap)."""
+        voxels = voxelize(scan.points[:, :3], self.voxel_size, self.rounding)
+        return voxels, first_points(voxels, point_cap(voxels, self.point_cap))
 
     def open_query_points(self, scan: Scan) -> ScanQueries:
         """:meth:`query_points` of the queries not annotated yet."""

@@ -147,13 +147,13 @@ class OnlineRound:
             probs = None
             if s.strategy not in NEEDS_NO_PROBS:
                 probs = torch.softmax(class_logits(logits[rows], num_classes), 1).cpu().numpy()
-            record, points = select_scan(self.store, scan, self.data, self.round, s.strategy,
-                                         probs, self.cfg.voxels_in_round(self.round),
-                                         s.reduce, self.cfg.seed)
-            queries = self.store.query_points(scan, open_only=True, record=record)
-            answer_queries(queries, oracle(scan, record, queries.mask))
-            self.store.save_scan(record)
-            batch.labels[rows] = torch.from_numpy(record.labels.astype(np.int64))
+            queries, points = select_scan(self.store, scan, self.data, self.round,
+                                          s.strategy, probs,
+                                          self.cfg.voxels_in_round(self.round), s.reduce,
+                                          self.cfg.seed)
+            answer_queries(queries, oracle(scan, queries.record, queries.mask))
+            self.store.save_scan(queries.record)
+            batch.labels[rows] = torch.from_numpy(queries.record.labels.astype(np.int64))
             self.queried[0] += len(queries)
             self.queried[1] += points
         self.queried[2] += time.perf_counter() - start
