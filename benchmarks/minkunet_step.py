@@ -46,31 +46,29 @@ def load_batch(sequence: Path, voxel_size: float) -> Batch:
 
 
 def pcal_step(batch: Batch, width: float, device: str = "cpu") -> Callable[[], None]:
+    """One training step of pcal's MinkUNet on ``batch``."""
     torch.manual_seed(0)
-    model = build_network("minkunet", 4, 19, width).to(device).train()
-    optimizer = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
-    inputs, target = batch.inputs.to(device), (batch.labels - 1).to(device)
-
-    def step() -> None:
-        loss = torch.nn.functional.cross_entropy(model(inputs), target, ignore_index=-1)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        _synchronize(device)
-
-    return step
+    model = build_network("minkunet", 4, 19, width)
+    return _training_step(model, lambda inputs: model(inputs), batch, device)
 
 
 def spconv_step(batch: Batch, width: float, device: str = "cpu") -> Callable[[], None]:
+    """One training step of the same layout in spconv on ``batch``."""
     torch.manual_seed(0)
-    model = spconv_minkunet.build(4, 19, width).to(device).train()
+    model = spconv_minkunet.build(4, 19, width)
+    return _training_step(model, lambda inputs: model(spconv_minkunet.sparse_input(
+        inputs.coords, inputs.feats), inputs.inverse), batch, device)
+
+
+def _training_step(model: torch.nn.Module, logits_of: Callable, batch: Batch,
+                   device: str) -> Callable[[], None]:
+    """Forward (``logits_of(inputs)``) + cross-entropy on all points + backward + SGD."""
+    model.to(device).train()
     optimizer = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
     inputs, target = batch.inputs.to(device), (batch.labels - 1).to(device)
 
     def step() -> None:
-        x = spconv_minkunet.sparse_input(inputs.coords, inputs.feats)
-        logits = model(x, inputs.inverse)
-        loss = torch.nn.functional.cross_entropy(logits, target, ignore_index=-1)
+        loss = torch.nn.functional.cross_entropy(logits_of(inputs), target, ignore_index=-1)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
