@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
 from cli import data, demo, render, select, sim, train
-from cli.common import OneLineErrors
+from cli.common import OneLineErrors, fail
+from pcal import threads
+from pcal.errors import PcalError
 
 app = typer.Typer(
     name="pcal",
@@ -16,6 +20,22 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     rich_markup_mode="rich",
 )
+
+
+@app.callback()
+def _every_command(
+    threads_: Annotated[str, typer.Option(
+        "--threads", envvar="PCAL_THREADS",
+        help="Compute threads: auto (the cores that no other process keeps busy, counted "
+             "at the start) or a number; the same number reproduces a run bit for bit. "
+             "E.g. pcal --threads 1 train ...")] = "auto",
+) -> None:
+    try:
+        threads.use(threads_)
+    except PcalError as e:
+        raise fail(str(e)) from None
+
+
 app.add_typer(data.app)
 app.add_typer(sim.app)
 app.add_typer(train.app)

@@ -222,7 +222,8 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
         if online is not None:
             round_stats = online.commit()
         metrics = {"epoch": epoch + 1, "step": state["step"], "loss": loss, "lr": lr,
-                   "scans_per_s": len(scans) / (time.perf_counter() - start_time)}
+                   "scans_per_s": len(scans) / (time.perf_counter() - start_time),
+                   "threads": torch.get_num_threads()}
         if round_stats is not None:
             metrics["round"] = round_stats
         if ranks.main:

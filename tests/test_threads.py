@@ -1,0 +1,86 @@
+"""Thread counts: other processes' runnable threads, counted in a /proc tree, and --threads."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli.main import app
+from pcal import threads
+from pcal.errors import OptionError
+
+
+def fake_proc(root, states: dict[int, list[str]]):
+    """A /proc tree: process id -> the states of its threads."""
+    for pid, thread_states in states.items():
+        for tid, state in enumerate(thread_states):
+            task = root / str(pid) / "task" / str(pid + tid)
+            task.mkdir(parents=True)
+            (task / "stat").write_text(f"{pid + tid} (a name (with) spaces) {state} 1 2 3\n")
+    (root / "self").mkdir()  # not a process id: ignored
+    return root
+
+
+def test_counts_runnable_threads_of_other_processes_only(tmp_path):
+    proc = fake_proc(tmp_path, {100: ["R", "S", "R"], 200: ["S"], 300: ["D", "R"],
+                                os.getpid(): ["R", "R"]})
+    assert threads.busy_elsewhere(proc, samples=1) == 3
+
+
+def test_no_proc_means_nothing_busy(tmp_path):
+    assert threads.busy_elsewhere(tmp_path / "missing", samples=2, interval_s=0) == 0
+
+
+def test_free_threads_leaves_busy_cores_and_keeps_one():
+    assert threads.free_threads(limit=2, busy=0) == 2
+    assert threads.free_threads(limit=2, busy=1) == 1
+    assert threads.free_threads(limit=2, busy=5) == 1
+    assert threads.free_threads(limit=8, busy=3) == 5
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "two", "1.5", ""])
+def test_bad_thread_counts_are_refused(value):
+    with pytest.raises(OptionError, match="--threads"):
+        threads.parse(value)
+
+
+def test_use_sets_torch_threads():
+    before = torch.get_num_threads()
+    try:
+        assert threads.use("1") == 1 and torch.get_num_threads() == 1
+        assert threads.parse("auto") is None
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux's /proc")
+def test_a_busy_process_is_seen():
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        assert threads.busy_elsewhere() >= 1
+    finally:
+        hog.kill()
+        hog.wait()
+
+
+def test_cli_refuses_a_bad_thread_count_in_one_line():
+    result = CliRunner().invoke(app, ["--threads", "0", "info", "--help"])
+    assert result.exit_code == 2
+    assert "--threads: expected auto or a positive number, got '0'" in result.output
+
+
+def test_cli_threads_from_the_environment(monkeypatch):
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.setenv("PCAL_THREADS", "1")
+        result = CliRunner().invoke(app, ["info", "--help"])
+        assert result.exit_code == 0 and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
