@@ -1,184 +1,304 @@
-"""Label efficiency on pcal's simulator: the paper's Table 1, and mIoU against the budget.
+"""Label efficiency on pcal's simulator: the paper's Table 1 with paired seeds, a budget curve
+from separate runs and the recipe's ablations, one result file per finished cell.
 
-For each task (synthetic -> kitti64, 19 classes; kitti64 -> nuscenes32, 7 classes):
-Source-only, Target-only, and Random / Entropy / Margin / VCD in AL / ASFDA / ADA at 5 voxels
-per scan, each as target val mIoU and % of Target-only, over ``--seeds`` seeds; plus mIoU
-after 1..5 voxels per scan (the val mIoU at the end of each round's epochs) as a PNG. Results,
-with the command, seeds and scan counts, go to ``benchmarks/results/label_efficiency_SCALE.*``.
+Four tasks (synthetic -> kitti64 and -> poss40, kitti64 <-> nuscenes32). Every run follows the
+official recipe (``configs/minkunet/TASK/SETTING.yaml``: learning rate per sample x scans per
+step, cross-entropy + Lovasz with label smoothing, clipping, the official schedule, K + 1
+outputs, the loss on voxels, online selection, the point cap) with the preset's scale on top.
+A seed fixes the simulated data, the Source-only model and the order, so cells of one seed
+are compared pairwise. Each finished (task, cell, seed) is written to
+``results/label_efficiency_PRESET/TASK/CELL/seedN.json`` and skipped by a rerun; a run that
+reaches ``--minutes`` stops after its current epoch and the next invocation resumes it from
+its checkpoint in ``--work``. ``--report`` only rebuilds the tables and plots
+(``benchmarks/label_report.py``) from the result files.
 
-    python -m benchmarks.label_efficiency --scale mini      # this 2-core machine, <= 90 min
-    python -m benchmarks.label_efficiency --scale full      # meant for a GPU (--device cuda)
-    python -m benchmarks.label_efficiency --scale tiny      # a few minutes: does it all run
+    python -m benchmarks.label_efficiency --preset cpu              # this 2-core machine
+    python -m benchmarks.label_efficiency --preset cpu --tasks synthetic-kitti64 --cells Target-only
+    python -m benchmarks.label_efficiency --preset full --device cuda   # the paper's scale
+    python -m benchmarks.label_efficiency --preset tiny             # minutes: does it all run
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
-import shutil
 import sys
 import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
+import yaml
 
 from benchmarks.common import REAL_DATA
+from pcal import threads
 from pcal.experiments import (
     BUDGET,
     SIMULATED_TASKS,
     Scale,
-    active_cells,
+    TaskData,
     cell_config,
     convert_real_target,
     final_miou,
+    get_task,
     make_task_data,
     run_cell,
 )
+from pcal.fileio import atomic_write_text
+from pcal.train.checkpoint import LAST
+from pcal.train.config import TrainConfig
 
-RESULTS = Path(__file__).resolve().parent / "results"
-SCALES = {
-    "tiny": Scale(2, 4, 0.25, 0.3, source_epochs=2, target_epochs=5, active_epochs=BUDGET,
-                  rounds_every=1, batch_size=1),
-    "mini": Scale(6, 8, 0.25, 0.2, source_epochs=16, target_epochs=30,
-                  active_epochs=2 * BUDGET, rounds_every=2, batch_size=2),
-    "full": Scale(200, 200, 1.0, 0.05, source_epochs=50, target_epochs=50,
-                  active_epochs=3 * BUDGET, rounds_every=3, batch_size=16, lr=0.01,
-                  finetune_lr=0.01),
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+CONFIGS = ROOT / "configs" / "minkunet"
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A scale and how many seeds: ``seeds`` for every cell, ``paired_seeds`` for the
+    Random / Entropy / Margin / VCD cells of synthetic -> kitti64."""
+
+    scale: Scale
+    seeds: int = 3
+    paired_seeds: int = 5
+
+
+def _scaled(epochs: int) -> dict:
+    """The official active schedule (50 epochs, rounds at 0, 3, 6, 9, 12, the source term
+    for 30) in units of ``epochs`` / 50."""
+    return dict(active_epochs=epochs, rounds_every=max(1, round(3 * epochs / 50)),
+                ada_source_epochs=round(30 * epochs / 50))
+
+
+PRESETS = {
+    # 48 train + 16 val target scans (4 sequences of 16), out to 15 m: a 0.1 m grid keeps
+    # the 0.25 m selection voxel 2.5 training voxels wide at about 24k voxels a scan.
+    "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=40, target_epochs=40, batch_size=2,
+                        lr=None, finetune_lr=None, sequences=4, range_max=15.0,
+                        **_scaled(17))),
+    "tiny": Preset(Scale(4, 6, 0.25, 0.3, source_epochs=2, target_epochs=3, batch_size=1,
+                         lr=None, finetune_lr=None, sequences=2, range_max=15.0,
+                         **_scaled(5)), seeds=2, paired_seeds=2),
+    "full": Preset(Scale(200, 200, 1.0, 0.05, source_epochs=50, target_epochs=50,
+                         batch_size=16, lr=None, finetune_lr=None, sequences=2,
+                         **_scaled(50))),
 }
-CELLS = ("Source-only", "Target-only", *active_cells())
+STRATEGIES_OF = {"synthetic->kitti64": ("random", "entropy", "margin", "vcd"),
+                 "kitti64->nuscenes32": ("random", "entropy", "margin", "vcd"),
+                 "synthetic->poss40": ("random", "vcd"),
+                 "nuscenes32->kitti64": ("random", "vcd")}
+PAIRED_TASK = "synthetic->kitti64"
+#: Ablations: name -> the options they change (``recipe``: pcal's own defaults for every
+#: switch instead of the official values).
+VARIANTS = {"eval-mode": {"select_mode": "eval"}, "no-cap": {"point_cap": "all"},
+            "pcal-recipe": "recipe"}
+CURVE_BUDGETS = (1, 2, 3)
+CURVE_CELLS = ("ASFDA-vcd", "ASFDA-random")
+ABLATION_CELLS = ("AL-vcd", "ASFDA-vcd")
+#: Options a scale sets (the rest of a config file is the recipe).
+SCALE_OPTIONS = {"setting", "out", "data", "val", "init", "source", "device", "seed", "width",
+                 "voxel_size", "epochs", "batch_size", "lr", "strategy", "budget", "per_round",
+                 "rounds_every", "source_batch_size", "source_epochs", "workers"}
 
 
-def budget_curve(lines: list[dict], rounds_every: int) -> list[float]:
-    """val mIoU after b = 1..BUDGET voxels per scan (the end of each round's epochs)."""
-    return [lines[min(b * rounds_every, len(lines)) - 1]["val_miou"] for b in range(1, BUDGET + 1)]
+@dataclass(frozen=True)
+class Cell:
+    """One cell: ``base`` (``Target-only``, ``ASFDA-vcd``, ...), at ``budget`` voxels per scan,
+    with an ablation ``variant`` (a key of :data:`VARIANTS`) or none."""
+
+    base: str
+    budget: int = BUDGET
+    variant: str | None = None
+
+    @property
+    def name(self) -> str:
+        return " ".join([self.base, *([f"b{self.budget}"] if self.budget != BUDGET else []),
+                         *([self.variant] if self.variant else [])])
+
+    @property
+    def slug(self) -> str:
+        return self.name.lower().replace(" ", "_")
 
 
-def run_task(work: Path, task: str, scale: Scale, seed: int, device: str,
-             real_data: Path | None) -> dict:
-    """Every cell of one task and seed: target val mIoU, budget curves and, where the target is
-    kitti64 and the real SemanticKITTI scan is there, mIoU on that real scan."""
-    data = make_task_data(work / "data", task, scale, seed)
-    configs = {cell: cell_config(cell, data, work / "runs", scale, seed, device)
-               for cell in CELLS}
-    result = {"cells": {}, "curves": {}}
-    for name, cfg in configs.items():
-        lines = run_cell(cfg, name)
-        result["cells"][name] = lines[-1]["val_miou"]
-        if cfg.active:
-            result["curves"][name] = budget_curve(lines, scale.rounds_every)
-    real = convert_real_target(real_data, task, work / "real_u")
-    if real is not None:
-        result["real_cells"] = {name: final_miou(cfg, real, "train")
-                                for name, cfg in configs.items()}
+def task_slug(task: str) -> str:
+    return task.replace("->", "-")
+
+
+def main_cells(task: str) -> list[Cell]:
+    """Source-only, Target-only and each setting x strategy of ``task``."""
+    return [Cell("Source-only"), Cell("Target-only"),
+            *(Cell(f"{setting}-{strategy}") for setting in ("AL", "ASFDA", "ADA")
+              for strategy in STRATEGIES_OF[task])]
+
+
+def plan(preset: Preset, tasks: list[str]) -> list[tuple[str, Cell, int]]:
+    """Every (task, cell, seed) in the order run: the main cells of every task for the first
+    ``seeds`` seeds, then synthetic -> kitti64's further paired seeds, its budget curve and its
+    ablations."""
+    first = range(preset.seeds)
+    runs = [(task, cell, seed) for task in tasks for seed in first for cell in main_cells(task)]
+    if PAIRED_TASK in tasks:
+        runs += [(PAIRED_TASK, cell, seed) for seed in range(preset.seeds, preset.paired_seeds)
+                 for cell in main_cells(PAIRED_TASK)]
+        runs += [(PAIRED_TASK, Cell(base, budget=b), seed) for seed in first
+                 for b in CURVE_BUDGETS for base in CURVE_CELLS]
+        runs += [(PAIRED_TASK, cell, seed) for seed in first for v in VARIANTS
+                 for cell in ablation_cells(v)]
+    return runs
+
+
+def ablation_cells(variant: str) -> list[Cell]:
+    """The cells of one ablation: AL-vcd and ASFDA-vcd, after the Source-only model they start
+    from where the variant changes the network's outputs (pcal's recipe)."""
+    cells = [Cell(base, variant=variant) for base in ABLATION_CELLS]
+    return [source_cell(cells[-1]), *cells] if source_cell(cells[-1]).variant else cells
+
+
+def source_cell(cell: Cell) -> Cell:
+    """The Source-only cell whose model ``cell`` starts from (ASFDA, ADA)."""
+    return Cell("Source-only", variant=cell.variant if cell.variant == "pcal-recipe" else None)
+
+
+@functools.cache
+def official_recipe(task: str, setting: str) -> dict:
+    """The options of ``configs/minkunet/TASK/SETTING.yaml`` that a scale does not set."""
+    path = CONFIGS / get_task(task).class_map / f"{setting}.yaml"
+    data = yaml.safe_load(path.read_text())
+    cfg = TrainConfig.from_dict({**data, "out": "-"}, path)
+    return {k: v for k, v in cfg.options().items() if k not in SCALE_OPTIONS}
+
+
+def pcal_recipe(task: str, setting: str) -> dict:
+    """pcal's own defaults for the switches where they differ from the official code, the
+    official values for the rest (learning-rate rule, loss, schedule)."""
+    defaults = TrainConfig(setting, "-").options()
+    switches = ("outputs", "loss_on", "select_mode", "point_cap", "select_rounding")
+    return {**official_recipe(task, setting), **{k: defaults[k] for k in switches}}
+
+
+def cell_run(cell: Cell, task: str, data: TaskData, runs: Path, scale: Scale, seed: int,
+             device: str) -> TrainConfig:
+    """The training run of ``cell``: the official recipe (or pcal's) under the scale."""
+    recipe = pcal_recipe if cell.variant == "pcal-recipe" else official_recipe
+    cfg = cell_config(cell.base, data, runs, scale, seed, device,
+                      recipe=functools.partial(recipe, task))
+    change = VARIANTS.get(cell.variant, {}) if cell.variant != "pcal-recipe" else {}
+    if cfg.active:
+        change = {**change, "budget": cell.budget}
+    if cfg.model.init:
+        change["init"] = str(runs / source_cell(cell).slug / LAST)
+    return cfg.with_options(out=str(runs / cell.slug), **change)
+
+
+class OutOfTimeError(Exception):
+    """The invocation reached its time limit; the run in progress resumes next time."""
+
+
+def result_path(results: Path, task: str, cell: Cell, seed: int) -> Path:
+    return results / task_slug(task) / cell.slug / f"seed{seed}.json"
+
+
+def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, results: Path,
+            device: str, real_data: Path | None, deadline: float) -> dict:
+    """Train (or finish) one cell of one seed, evaluate it, write its result file."""
+    start = time.perf_counter()
+    scale = preset.scale
+    seed_work = work / task_slug(task) / f"seed{seed}"
+    data = make_task_data(seed_work / "data", task, scale, seed)
+    runs = seed_work / "runs"
+    cfg = cell_run(cell, task, data, runs, scale, seed, device)
+    if cfg.model.init and not Path(cfg.model.init).is_file():
+        # the Source-only model of this seed (its result file may be there from an earlier
+        # machine; the run is seeded, so training it again gives the same model)
+        train(cell_run(source_cell(cell), task, data, runs, scale, seed, device), deadline)
+    lines = train(cfg, deadline)
+    real = convert_real_target(real_data, task, seed_work / "real_u")
+    result = {
+        "task": task, "cell": cell.name, "base": cell.base, "budget": cell.budget,
+        "variant": cell.variant, "seed": seed, "val_miou": lines[-1]["val_miou"],
+        "curve": [line.get("val_miou") for line in lines],
+        "real_scan_miou": None if real is None else final_miou(cfg, real, "train"),
+        "labelled": next((line["round"] for line in reversed(lines) if "round" in line), None),
+        "epochs": len(lines), "threads": sorted({line.get("threads") for line in lines} - {None}),
+        "seconds_this_invocation": time.perf_counter() - start,
+        "scans": scan_counts(data), "config": cfg.to_dict(), "machine": platform.machine(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    path = result_path(results, task, cell, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(result, indent=1))
     return result
 
 
-def summarize(per_seed: list[dict]) -> dict:
-    """Mean and spread (min, max) over seeds of every cell, and % of Target-only."""
-    names = list(per_seed[0]["cells"])
-    table = {}
-    for name in names:
-        values = np.array([s["cells"][name] for s in per_seed])
-        target = np.array([s["cells"]["Target-only"] for s in per_seed])
-        share = np.where(target > 0, values / np.maximum(target, 1e-12), np.nan)
-        table[name] = {"miou": float(values.mean()), "min": float(values.min()),
-                       "max": float(values.max()), "of_target_only": float(np.nanmean(share))}
-    if "real_cells" in per_seed[0]:
-        for name in names:
-            values = np.array([s["real_cells"][name] for s in per_seed])
-            table[name]["real_scan"] = {"miou": float(values.mean()), "min": float(values.min()),
-                                        "max": float(values.max())}
-    curves = {name: np.mean([s["curves"][name] for s in per_seed], axis=0).tolist()
-              for name in per_seed[0]["curves"]}
-    return {"table": table, "curves": curves}
+def train(cfg: TrainConfig, deadline: float) -> list[dict]:
+    """Run (or resume) ``cfg``; raise :class:`OutOfTimeError` at the first epoch end past
+    ``deadline`` (a ``time.perf_counter()`` value)."""
+    def check(_metrics: dict) -> None:
+        if time.perf_counter() > deadline:
+            raise OutOfTimeError(cfg.out)
+
+    return run_cell(cfg, Path(cfg.out).name, on_epoch=check)
 
 
-def spread(cell: dict) -> str:
-    """'mean (min-max)' in per cent."""
-    return f"{100 * cell['miou']:.1f} ({100 * cell['min']:.1f}-{100 * cell['max']:.1f})"
+def scan_counts(data: TaskData) -> dict:
+    from pcal.datasets.unified import UnifiedDataset
+
+    source, target = UnifiedDataset(data.source), UnifiedDataset(data.target)
+    return {"source_train": len(source.scan_ids("train")),
+            "target_train": len(target.scan_ids("train")),
+            "target_val": len(target.scan_ids("val"))}
 
 
-def markdown(results: dict) -> str:
-    lines = [f"# Label efficiency ({results['scale']}), {results['date']}", "",
-             f"Command: `{results['command']}`; seeds {results['seeds']}; "
-             f"{results['machine']}; {results['seconds']:.0f} s.", ""]
-    for task, summary in results["tasks"].items():
-        real = "real_scan" in next(iter(summary["table"].values()))
-        lines += [f"## {task} (scans: {results['scans'][task]})", "",
-                  "| | target val mIoU % (min-max over seeds) | % of Target-only |"
-                  + (" real SemanticKITTI scan mIoU % |" if real else ""),
-                  "|---|---|---|" + ("---|" if real else "")]
-        for name, cell in summary["table"].items():
-            lines.append(f"| {name} | {spread(cell)} | {100 * cell['of_target_only']:.0f} |"
-                         + (f" {spread(cell['real_scan'])} |" if real else ""))
-        lines.append("")
-    return "\n".join(lines)
-
-
-def plot_curves(results: dict, path: Path) -> None:
-    """mIoU vs voxels per scan, one chart per task, one line per setting-strategy."""
-    from pcal.render.scans import quiet_pyvista
-
-    pv = quiet_pyvista()
-    plotter = pv.Plotter(off_screen=True, window_size=[700 * len(results["tasks"]), 500],
-                         shape=(1, len(results["tasks"])))
-    colors = {"random": "gray", "entropy": "tab:blue", "margin": "tab:orange", "vcd": "tab:red"}
-    styles = {"al": ":", "asfda": "-", "ada": "--"}
-    for i, (task, summary) in enumerate(results["tasks"].items()):
-        plotter.subplot(0, i)
-        chart = pv.Chart2D()
-        for name, curve in summary["curves"].items():
-            setting, strategy = name.split("-")
-            chart.line(np.arange(1, BUDGET + 1), 100 * np.asarray(curve),
-                       color=colors[strategy], width=2.5, style=styles[setting.lower()],
-                       label=name)
-        chart.title = task
-        chart.x_axis.label = "voxels per scan"
-        chart.x_axis.tick_locations = list(range(1, BUDGET + 1))
-        chart.x_axis.tick_labels = [str(b) for b in range(1, BUDGET + 1)]
-        chart.y_axis.label = "target val mIoU %"
-        plotter.add_chart(chart)
-    plotter.screenshot(str(path))
-    plotter.close()
+def pending(runs: list[tuple[str, Cell, int]], results: Path) -> Iterator[tuple[str, Cell, int]]:
+    """The runs whose result file is not there yet."""
+    return ((t, c, s) for t, c, s in runs if not result_path(results, t, c, s).is_file())
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scale", choices=sorted(SCALES), default="mini")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--tasks", nargs="+", choices=sorted(SIMULATED_TASKS),
-                        default=list(SIMULATED_TASKS))
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    parser.add_argument("--tasks", nargs="+", choices=[task_slug(t) for t in SIMULATED_TASKS],
+                        help="default: all four")
+    parser.add_argument("--cells", nargs="+", help="cell names to run (e.g. Target-only "
+                        "'ASFDA-vcd b1' 'AL-vcd eval-mode'); default: all")
+    parser.add_argument("--seeds", type=int, nargs="+", help="default: the preset's")
+    parser.add_argument("--minutes", type=float, default=150.0,
+                        help="stop after the epoch that passes this much time")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--work", type=Path, help="keep (and resume) the runs here")
-    parser.add_argument("--real-data", type=Path, default=REAL_DATA,
-                        help="real scans (semantickitti/) to evaluate the kitti64 models on")
+    parser.add_argument("--threads", default="auto")
+    parser.add_argument("--work", type=Path, help="runs and checkpoints (default: "
+                        "results/tmp/PRESET)")
+    parser.add_argument("--real-data", type=Path, default=REAL_DATA)
+    parser.add_argument("--results", type=Path, help="the result files (default: "
+                        "results/label_efficiency_PRESET)")
+    parser.add_argument("--report", action="store_true", help="only rebuild the report")
     args = parser.parse_args()
-    scale = SCALES[args.scale]
-    work = args.work or RESULTS / "tmp" / args.scale
-    start = time.perf_counter()
-    tasks = {}
-    for task in args.tasks:
-        per_seed = [run_task(work / task.replace(">", "") / f"seed{seed}", task, scale, seed,
-                             args.device, args.real_data) for seed in args.seeds]
-        tasks[task] = summarize(per_seed)
-        print(f"{task}: " + ", ".join(f"{k} {100 * v['miou']:.1f}"
-                                      for k, v in tasks[task]["table"].items()), flush=True)
-    results = {
-        "scale": args.scale, "seeds": args.seeds, "device": args.device,
-        "command": "python -m benchmarks.label_efficiency " + " ".join(sys.argv[1:]),
-        "machine": f"{platform.machine()}", "date": time.strftime("%Y-%m-%d"),
-        "scans": {t: f"{scale.source_scans} source, {scale.target_scans} target" for t in tasks},
-        "preset": scale.__dict__, "tasks": tasks, "seconds": time.perf_counter() - start,
-    }
-    RESULTS.mkdir(exist_ok=True)
-    stem = RESULTS / f"label_efficiency_{args.scale}"
-    stem.with_suffix(".json").write_text(json.dumps(results, indent=2))
-    stem.with_suffix(".md").write_text(markdown(results))
-    plot_curves(results, stem.with_suffix(".png"))
-    if args.work is None:
-        shutil.rmtree(work, ignore_errors=True)
-    print(f"Wrote {stem}.json, .md and .png ({results['seconds']:.0f} s)")
+    from benchmarks.label_report import write_report
+
+    preset = PRESETS[args.preset]
+    results = args.results or RESULTS / f"label_efficiency_{args.preset}"
+    tasks = [t for t in SIMULATED_TASKS if args.tasks is None or task_slug(t) in args.tasks]
+    runs = [(t, c, s) for t, c, s in plan(preset, tasks)
+            if (args.cells is None or c.name in args.cells)
+            and (args.seeds is None or s in args.seeds)]
+    if not args.report:
+        print(f"{len(runs)} runs planned, threads {threads.use(args.threads)}", flush=True)
+        deadline = time.perf_counter() + 60 * args.minutes
+        work = args.work or RESULTS / "tmp" / args.preset
+        for task, cell, seed in pending(runs, results):
+            print(f"{task} {cell.name} seed {seed} ...", flush=True)
+            try:
+                r = run_one(task, cell, seed, preset, work, results, args.device,
+                            args.real_data, deadline)
+            except OutOfTimeError as stop:
+                print(f"out of time ({args.minutes:.0f} min) in {stop}: run again to resume")
+                break
+            print(f"  val mIoU {100 * r['val_miou']:.1f}% "
+                  f"({r['seconds_this_invocation']:.0f} s)", flush=True)
+    command = "python -m benchmarks.label_efficiency " + " ".join(sys.argv[1:])
+    write_report(results, args.preset, asdict(preset), command)
 
 
 if __name__ == "__main__":

@@ -20,12 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.label_efficiency import SCALES
 from pcal.datasets.unified import UnifiedDataset
-from pcal.experiments import cell_config, make_task_data, run_cell
+from pcal.experiments import BUDGET, Scale, cell_config, make_task_data, run_cell
 from pcal.fileio import atomic_write_text
 from pcal.select.rounds import SELECT_MODES
 from pcal.select.store import LabelStore
+
+#: The scale of the recorded label-efficiency `mini` run (its Source-only and schedule).
+MINI = Scale(6, 8, 0.25, 0.2, source_epochs=16, target_epochs=30, active_epochs=2 * BUDGET,
+             rounds_every=2, batch_size=2)
 
 RESULTS = Path(__file__).resolve().parent / "results" / "select_modes"
 TASK, CELLS = "synthetic->kitti64", ("AL-vcd", "ASFDA-vcd")
@@ -49,7 +52,7 @@ def overlap(a: set, b: set) -> float:
 
 def run_seed(work: Path, seed: int, device: str) -> dict:
     """Both modes of both cells on one seed's data and source model."""
-    scale = SCALES["mini"]
+    scale = MINI
     data = make_task_data(work / "data", TASK, scale, seed)
     run_cell(cell_config("Source-only", data, work / "runs", scale, seed, device), "Source-only")
     target = UnifiedDataset(data.target)

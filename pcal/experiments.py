@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,11 +29,14 @@ from pcal.train.loop import METRICS_NAME, fit
 
 #: Voxels per scan that an active cell labels in all (the paper's 5), one per round.
 BUDGET = 5
-#: The recipe the recorded demo and label-efficiency figures were made with (pcal's earlier
-#: defaults: plain cross-entropy, no clipping, cosine to zero, the source term in every ADA
-#: epoch); the learning rates are each Scale's.
+#: The recipe the recorded demo and `mini` label-efficiency figures were made with (pcal's
+#: earlier defaults: plain cross-entropy, no clipping, cosine to zero); the learning rates are
+#: each Scale's.
 RECORDED_RECIPE = dict(loss="ce", label_smoothing=0.0, clip_grad_norm=None,
-                       schedule="cosine-to-zero", source_epochs=None)
+                       schedule="cosine-to-zero")
+#: A recipe: setting -> the flat training options (names of ``TrainConfig.options()``) that
+#: the Scale does not set.
+Recipe = Callable[[str], Mapping[str, object]]
 
 
 @dataclass(frozen=True)
@@ -47,7 +50,9 @@ class SimulatedTask:
 
 SIMULATED_TASKS = {
     "synthetic->kitti64": SimulatedTask("synthetic", "kitti64", "syn2kitti"),
+    "synthetic->poss40": SimulatedTask("synthetic", "poss40", "syn2poss"),
     "kitti64->nuscenes32": SimulatedTask("kitti64", "nuscenes32", "kitti2nus"),
+    "nuscenes32->kitti64": SimulatedTask("nuscenes32", "kitti64", "nus2kitti"),
 }
 
 
@@ -58,7 +63,10 @@ class Scale:
     Source-only trains ``source_epochs`` at ``lr``, Target-only ``target_epochs`` at ``lr``;
     active cells train ``active_epochs`` with a round before epoch 0 and every
     ``rounds_every`` epochs, AL at ``lr`` and ASFDA / ADA (which start from the Source-only
-    model) at ``finetune_lr``.
+    model) at ``finetune_lr`` (None: the recipe's rule, learning rate per sample x scans per
+    step); ADA adds the source's loss for its first ``ada_source_epochs`` (None: all).
+    Each side is simulated as ``sequences`` sequences (on the target the last is val), out
+    to ``range_max`` metres (None: the sensor's range).
     """
 
     source_scans: int
@@ -70,8 +78,11 @@ class Scale:
     active_epochs: int
     rounds_every: int
     batch_size: int
-    lr: float = 0.05
-    finetune_lr: float = 0.002
+    lr: float | None = 0.05
+    finetune_lr: float | None = 0.002
+    ada_source_epochs: int | None = None
+    sequences: int = 2
+    range_max: float | None = None
 
 
 @dataclass(frozen=True)
@@ -101,7 +112,8 @@ def make_task_data(work: Path, task: str, scale: Scale, seed: int = 0,
                                 ("target", sim_task.target, scale.target_scans)):
         native, unified = work / "native" / f"{side}_{sensor}", work / f"{side}_{sensor}_u"
         with stage(f"simulating {sensor}", scans) as advance:
-            simulate(native, sensor, scans, sequences=2, seed=seed, on_scan=advance)
+            simulate(native, sensor, scans, sequences=scale.sequences, seed=seed,
+                     range_max=scale.range_max, on_scan=advance)
         convert(native, unified, DOMAINS[sensor].dataset, TASKS[sim_task.class_map],
                 side=side, overwrite=True)
         made[side] = unified
@@ -119,40 +131,61 @@ def active_cells(settings: tuple[str, ...] = ACTIVE,
     return [f"{setting.upper()}-{strategy}" for setting in settings for strategy in strategies]
 
 
+def recorded_recipe(setting: str) -> Mapping[str, object]:
+    """:data:`RECORDED_RECIPE` for every setting."""
+    return RECORDED_RECIPE
+
+
 def cell_config(cell: str, data: TaskData, runs: Path, scale: Scale, seed: int = 0,
-                device: str = "cpu") -> TrainConfig:
+                device: str = "cpu", recipe: Recipe = recorded_recipe) -> TrainConfig:
     """The run of one cell in ``runs/<cell, lower case>``: ``Source-only`` (validated on the
     target), ``Target-only``, or ``SETTING-strategy`` (ASFDA / ADA from Source-only's last.pt,
-    ADA with the source's labels)."""
-    common = dict(width=scale.width, voxel_size=scale.voxel_size, batch_size=scale.batch_size,
-                  device=device, seed=seed, **RECORDED_RECIPE)
+    ADA with the source's labels), with ``recipe(setting)``'s options under the scale's."""
+    setting, strategy = _setting_of(cell)
+    lr = scale.finetune_lr if setting in ("asfda", "ada") else scale.lr
+    options = dict(recipe(setting), width=scale.width, voxel_size=scale.voxel_size,
+                   batch_size=scale.batch_size, device=device, seed=seed,
+                   **({} if lr is None else {"lr": lr}))
     out = str(runs / cell.lower())
-    if cell == "Source-only":
-        return TrainConfig.of("source-only", data.source, out, val=str(data.target),
-                              epochs=scale.source_epochs, lr=scale.lr, **common)
-    if cell == "Target-only":
-        return TrainConfig.of("target-only", data.target, out, epochs=scale.target_epochs,
-                              lr=scale.lr, **common)
+    if setting == "source-only":
+        return TrainConfig.of(setting, data.source, out, val=str(data.target),
+                              epochs=scale.source_epochs, **options)
+    if setting == "target-only":
+        return TrainConfig.of(setting, data.target, out, epochs=scale.target_epochs, **options)
+    if setting != "al":
+        options["init"] = str(runs / "source-only" / LAST)
+    if setting == "ada":
+        options.update(source=str(data.source), source_batch_size=scale.batch_size,
+                       source_epochs=scale.ada_source_epochs)
+    return TrainConfig.of(setting, data.target, out, epochs=scale.active_epochs,
+                          strategy=strategy, budget=BUDGET, per_round=1,
+                          rounds_every=scale.rounds_every, **options)
+
+
+def _setting_of(cell: str) -> tuple[str, str | None]:
+    """(setting, strategy) of a cell name; raises :class:`OptionError` for an unknown one."""
+    if cell in ("Source-only", "Target-only"):
+        return cell.lower(), None
     setting, _, strategy = cell.lower().partition("-")
     if setting not in ACTIVE or strategy not in STRATEGIES:
         raise OptionError("--cells", f"unknown cell {cell!r} (Source-only, Target-only or "
                                      f"SETTING-strategy such as ASFDA-vcd)")
-    extra = {} if setting == "al" else {"init": str(runs / "source-only" / LAST)}
-    if setting == "ada":
-        extra["source"] = str(data.source)
-    return TrainConfig.of(setting, data.target, out, epochs=scale.active_epochs,
-                          strategy=strategy, budget=BUDGET, per_round=1,
-                          rounds_every=scale.rounds_every,
-                          lr=scale.lr if setting == "al" else scale.finetune_lr, **common,
-                          **extra)
+    return setting, strategy
 
 
-def run_cell(cfg: TrainConfig, title: str, stage: Stage = no_progress) -> list[dict]:
-    """Train one run (or finish it, where an earlier run in its folder stopped); returns its
-    metrics lines."""
+def run_cell(cfg: TrainConfig, title: str, stage: Stage = no_progress,
+             on_epoch: Callable[[dict], None] | None = None) -> list[dict]:
+    """Train one run (or finish it, where an earlier run in its folder stopped), calling
+    ``on_epoch(metrics)`` after each epoch; returns its metrics lines."""
     out = Path(cfg.out)
+
+    def epoch_done(metrics: dict) -> None:
+        advance()
+        if on_epoch is not None:
+            on_epoch(metrics)
+
     with stage(f"training {title}", cfg.num_epochs) as advance:
-        fit(cfg, resume=True, on_epoch=lambda _: advance())
+        fit(cfg, resume=True, on_epoch=epoch_done)
     return [json.loads(line) for line in (out / METRICS_NAME).read_text().splitlines()]
 
 

@@ -1,36 +1,112 @@
-"""The label-efficiency benchmark's bookkeeping: budget curves, seed summaries, the table."""
+"""The benchmarks' bookkeeping: the label-efficiency plan, recipes, statistics and report on
+made-up results, the select-modes table, the spconv baseline, the GPU check."""
+
 
 import pytest
 
-from benchmarks.label_efficiency import budget_curve, markdown, summarize
+from benchmarks.label_efficiency import (
+    PRESETS,
+    Cell,
+    official_recipe,
+    pcal_recipe,
+    plan,
+)
+from benchmarks.label_report import (
+    budget_curve,
+    differences,
+    last_fifth_change,
+    markdown,
+    summarize,
+)
+
+TASKS = ["synthetic->kitti64", "synthetic->poss40", "kitti64->nuscenes32",
+         "nuscenes32->kitti64"]
 
 
-def test_budget_curve_reads_the_end_of_each_round():
-    lines = [{"val_miou": epoch / 10} for epoch in range(1, 11)]  # 5 rounds, 2 epochs each
-    assert budget_curve(lines, 2) == [0.2, 0.4, 0.6, 0.8, 1.0]
+def test_the_plan_pairs_seeds_and_trains_source_models_first():
+    runs = plan(PRESETS["cpu"], TASKS)
+    assert len(runs) == len(set(runs))
+    count = {t: sum(1 for task, c, _ in runs if task == t and " " not in c.name) for t in TASKS}
+    # 2 supervised + 3 settings x 4 strategies, 5 seeds / x 2 strategies, 3 seeds
+    assert count == {"synthetic->kitti64": 14 * 5, "kitti64->nuscenes32": 14 * 3,
+                     "synthetic->poss40": 8 * 3, "nuscenes32->kitti64": 8 * 3}
+    position = {(t, c.name, s): i for i, (t, c, s) in enumerate(runs)}
+    for task, cell, seed in runs:
+        if cell.base.startswith(("ASFDA", "ADA")):
+            source = "Source-only pcal-recipe" if cell.variant == "pcal-recipe" else "Source-only"
+            assert position[(task, source, seed)] < position[(task, cell.name, seed)]
+    extra = {c.name for t, c, s in runs if " " in c.name}
+    assert extra == {"ASFDA-vcd b1", "ASFDA-vcd b2", "ASFDA-vcd b3", "ASFDA-random b1",
+                     "ASFDA-random b2", "ASFDA-random b3", "AL-vcd eval-mode",
+                     "ASFDA-vcd eval-mode", "AL-vcd no-cap", "ASFDA-vcd no-cap",
+                     "AL-vcd pcal-recipe", "ASFDA-vcd pcal-recipe", "Source-only pcal-recipe"}
+    assert Cell("ASFDA-vcd", budget=2).slug == "asfda-vcd_b2"
 
 
-def seed(target_only: float, vcd: float, real: float) -> dict:
-    return {"cells": {"Target-only": target_only, "ASFDA-vcd": vcd},
-            "curves": {"ASFDA-vcd": [vcd] * 5},
-            "real_cells": {"Target-only": real, "ASFDA-vcd": real / 2}}
+def test_the_recipe_is_the_official_configs_less_the_scale():
+    recipe = official_recipe("synthetic->kitti64", "asfda")
+    assert recipe["outputs"] == "k+1" and recipe["loss_on"] == "voxels"
+    assert recipe["select_mode"] == "online" and recipe["point_cap"] == "auto"
+    assert recipe["lr_per_sample"] == 0.01 and recipe["schedule"] == "official"
+    assert not {"epochs", "batch_size", "width", "voxel_size", "lr", "budget"} & set(recipe)
+    own = pcal_recipe("synthetic->kitti64", "asfda")
+    assert (own["outputs"], own["loss_on"], own["select_mode"], own["point_cap"]) == (
+        "k", "points", "eval", "all")
+    assert own["loss"] == recipe["loss"] == "ce+lovasz"
 
 
-def test_summary_gives_mean_spread_and_share_of_target_only():
-    table = summarize([seed(0.2, 0.1, 0.08), seed(0.4, 0.3, 0.04)])["table"]
-    vcd = table["ASFDA-vcd"]
-    assert (vcd["miou"], vcd["min"], vcd["max"]) == pytest.approx((0.2, 0.1, 0.3))
-    assert vcd["of_target_only"] == pytest.approx((0.5 + 0.75) / 2)  # per seed, then mean
-    assert table["Target-only"]["real_scan"]["max"] == pytest.approx(0.08)
+def result(task, cell, seed, miou, curve=None, real=None):
+    return {"task": task, "cell": cell, "seed": seed, "val_miou": miou,
+            "curve": curve or [miou], "real_scan_miou": real}
 
 
-def test_markdown_has_one_row_per_cell_and_the_real_column():
-    results = {"scale": "mini", "date": "d", "command": "c", "seeds": [0, 1], "machine": "m",
-               "seconds": 1.0, "scans": {"t": "2 source, 2 target"},
-               "tasks": {"t": summarize([seed(0.2, 0.1, 0.08), seed(0.4, 0.3, 0.04)])}}
-    text = markdown(results)
-    assert "| ASFDA-vcd | 20.0 (10.0-30.0) | 62 | 3.0 (2.0-4.0) |" in text
-    assert "real SemanticKITTI scan" in text
+def test_paired_differences_and_shares_seed_by_seed():
+    t = "synthetic->kitti64"
+    rows = [result(t, "Target-only", s, v, curve=[0.1] * 5 + [0.3] * 5)
+            for s, v in enumerate([0.30, 0.40, 0.50])]
+    rows += [result(t, "ASFDA-vcd", s, v, real=0.05) for s, v in enumerate([0.27, 0.37, 0.46])]
+    rows += [result(t, "ASFDA-random", s, v) for s, v in enumerate([0.24, 0.35, 0.43])]
+    rows += [result(t, "Source-only", 0, 0.1, curve=[0.1, 0.2, 0.3, 0.4, 0.5])]
+    summary = summarize(rows, ())[t]
+    vcd = summary["table"]["ASFDA-vcd"]
+    assert vcd["miou"]["mean"] == pytest.approx(36.667, abs=1e-3) and vcd["miou"]["n"] == 3
+    assert vcd["of_target_only"]["mean"] == pytest.approx((90 + 92.5 + 92) / 3)
+    assert vcd["real_scan"]["mean"] == pytest.approx(5.0)
+    diff = summary["differences"]["ASFDA"]["VCD - Random"]
+    assert diff["mean"] == pytest.approx(2.667, abs=1e-3) and diff["excludes_zero"]
+    assert "VCD - Entropy" not in summary["differences"]["ASFDA"]  # never ran
+    assert summary["table"]["Target-only"]["flat"]
+    assert not summary["table"]["Source-only"]["flat"]  # still climbing at the end
+    text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
+    assert "| ASFDA-vcd | 36.7 ± 23.6 (n=3) [92 ± 3%] |" in text
+    assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
+    assert "Source-only: last fifth" in text and "NOT flat" in text
+
+
+def test_the_budget_curve_comes_from_separate_runs():
+    t = "synthetic->kitti64"
+    rows = [result(t, "ASFDA-vcd b1", s, 0.10 + s / 100) for s in range(3)]
+    rows += [result(t, "ASFDA-vcd b3", s, 0.20) for s in range(2)]
+    rows += [result(t, "ASFDA-vcd", s, 0.30) for s in range(3)]
+    cells = {}
+    for r in rows:
+        cells.setdefault(r["cell"], {})[r["seed"]] = r
+    curve = budget_curve(cells, "ASFDA-vcd")
+    assert sorted(curve) == [1, 3, 5]  # budget 2 never ran
+    assert curve[1].mean == pytest.approx(11.0) and curve[1].n == 3
+    assert curve[3].low == curve[3].high == pytest.approx(20.0)  # two equal seeds
+    assert curve[5].mean == pytest.approx(30.0)
+    assert differences(cells) == {}
+    summary = summarize(rows, ())[t]
+    assert list(summary["budget_curves"]) == ["ASFDA-vcd"]
+    assert "ASFDA-vcd b1" not in summary["table"]
+
+
+def test_last_fifth_change():
+    assert last_fifth_change([0.1] * 8 + [0.2, 0.2]) == pytest.approx(10.0)
+    assert last_fifth_change([0.5] * 10) == 0.0
+    assert last_fifth_change([0.5]) is None
+    assert last_fifth_change([None, 0.2, 0.2]) == 0.0
 
 
 def test_select_modes_overlap_and_table():

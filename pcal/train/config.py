@@ -201,6 +201,12 @@ class TrainConfig:
             top[section] = dataclasses.replace(getattr(self, section), **values)
         return dataclasses.replace(self, **top)
 
+    def options(self) -> dict:
+        """Every flat option (the names of :data:`OPTIONS`) and its value: what
+        :meth:`with_options` takes back."""
+        return {flat: getattr(self if section is None else getattr(self, section), name)
+                for flat, (section, name) in OPTIONS.items()}
+
     def to_dict(self) -> dict:
         """Plain nested data, as ``config.json`` holds it."""
         return dataclasses.asdict(self)

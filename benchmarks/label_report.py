@@ -1,0 +1,307 @@
+"""The label-efficiency report from its result files: the paper's table (val mIoU with 95%
+intervals over seeds and % of Target-only), paired differences VCD - Random / Entropy / Margin
+per setting, the budget curve from separate runs, the ablations, and whether the supervised
+baselines' curves are flat at the end; as JSON, Markdown and PNG plots.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from pcal.experiments import BUDGET
+from pcal.fileio import atomic_write_text
+from pcal.stats import Interval, mean_interval, paired_difference
+
+SETTINGS = ("AL", "ASFDA", "ADA")
+BASELINES = ("random", "entropy", "margin")
+#: A supervised curve is flat where its mean val mIoU over the last fifth of the epochs is
+#: within this many mIoU points of the fifth before.
+FLAT_POINTS = 1.0
+
+
+def load(results: Path) -> list[dict]:
+    """Every cell result under ``results`` (``TASK/CELL/seedN.json``)."""
+    return [json.loads(p.read_text()) for p in sorted(results.glob("*/*/seed*.json"))]
+
+
+def by_cell(rows: list[dict]) -> dict[str, dict[str, dict[int, dict]]]:
+    """task -> cell name -> seed -> result."""
+    table: dict = defaultdict(lambda: defaultdict(dict))
+    for row in rows:
+        table[row["task"]][row["cell"]][row["seed"]] = row
+    return table
+
+
+def miou_of(cells: dict[int, dict], key: str = "val_miou") -> dict[int, float]:
+    """seed -> ``key`` (the runs that have it)."""
+    return {s: r[key] for s, r in cells.items() if r.get(key) is not None}
+
+
+def share_of_target(cell: dict[int, float], target: dict[int, float]) -> Interval | None:
+    """% of Target-only, seed by seed (both cells of the same seed), as an interval."""
+    seeds = [s for s in cell if target.get(s)]
+    return mean_interval([100 * cell[s] / target[s] for s in seeds]) if seeds else None
+
+
+def last_fifth_change(curve: list[float | None]) -> float | None:
+    """Mean val mIoU (points) over the last fifth of the epochs minus over the fifth before."""
+    values = [v for v in curve if v is not None]
+    fifth = max(1, len(values) // 5)
+    if len(values) < 2 * fifth:
+        return None
+    return 100 * (statistics.fmean(values[-fifth:]) - statistics.fmean(values[-2 * fifth:-fifth]))
+
+
+def differences(cells: dict[str, dict[int, dict]]) -> dict[str, dict[str, Interval]]:
+    """setting -> ``VCD - Strategy`` -> the paired interval (points), where both cells ran."""
+    out: dict = {}
+    for setting in SETTINGS:
+        vcd = miou_of(cells.get(f"{setting}-vcd", {}))
+        for other in BASELINES:
+            base = miou_of(cells.get(f"{setting}-{other}", {}))
+            if set(vcd) & set(base):
+                out.setdefault(setting, {})[f"VCD - {other.capitalize()}"] = paired_difference(
+                    {s: 100 * v for s, v in vcd.items()}, {s: 100 * v for s, v in base.items()})
+    return out
+
+
+def budget_curve(cells: dict[str, dict[int, dict]], base: str,
+                 budgets: tuple[int, ...] = (1, 2, 3, BUDGET)) -> dict[int, Interval]:
+    """budget -> val mIoU % interval over seeds, from the separate runs ``BASE bN`` (and the
+    main cell ``BASE`` at the full budget)."""
+    out = {}
+    for b in budgets:
+        runs = miou_of(cells.get(base if b == BUDGET else f"{base} b{b}", {}))
+        if runs:
+            out[b] = mean_interval([100 * v for v in runs.values()])
+    return out
+
+
+def ablations(cells: dict[str, dict[int, dict]], bases: tuple[str, ...],
+              variants: tuple[str, ...]) -> dict[str, dict[str, Interval]]:
+    """base cell -> ``variant - official`` paired interval (points), where both ran."""
+    out: dict = {}
+    for base in bases:
+        official = {s: 100 * v for s, v in miou_of(cells.get(base, {})).items()}
+        for variant in variants:
+            runs = {s: 100 * v for s, v in miou_of(cells.get(f"{base} {variant}", {})).items()}
+            if set(runs) & set(official):
+                out.setdefault(base, {})[variant] = paired_difference(runs, official)
+    return out
+
+
+def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
+    """Everything the report shows, per task, from the result rows."""
+    summary = {}
+    for task, cells in by_cell(rows).items():
+        target = miou_of(cells.get("Target-only", {}))
+        table = {}
+        for name, runs in cells.items():
+            if " " in name:  # budget runs and ablations have their own sections
+                continue
+            values = miou_of(runs)
+            real = miou_of(runs, "real_scan_miou")
+            table[name] = {
+                "seeds": sorted(values), "miou": _pct(mean_interval(list(values.values()))),
+                "of_target_only": _iv(share_of_target(values, target)),
+                "real_scan": _pct(mean_interval(list(real.values()))) if real else None,
+            }
+            if name in ("Source-only", "Target-only"):
+                changes = [last_fifth_change(r["curve"]) for r in runs.values()]
+                table[name]["last_fifth_change"] = changes
+                table[name]["flat"] = all(c is not None and abs(c) <= FLAT_POINTS
+                                          for c in changes)
+        summary[task] = {
+            "table": table,
+            "differences": {k: {n: iv.to_dict() for n, iv in d.items()}
+                            for k, d in differences(cells).items()},
+            "budget_curves": {base: {b: iv.to_dict() for b, iv in budget_curve(cells, base).items()}
+                              for base in ("ASFDA-vcd", "ASFDA-random")
+                              if any(f"{base} b" in n for n in cells)},
+            "ablations": {k: {n: iv.to_dict() for n, iv in d.items()}
+                          for k, d in ablations(cells, ("AL-vcd", "ASFDA-vcd"),
+                                                variants).items()},
+            "curves": {name: {s: r["curve"] for s, r in cells[name].items()}
+                       for name in ("Source-only", "Target-only") if name in cells},
+        }
+    return summary
+
+
+def _pct(iv: Interval) -> dict:
+    """An interval of fractions in per cent."""
+    return Interval(100 * iv.mean, 100 * iv.low, 100 * iv.high, iv.n, iv.level).to_dict()
+
+
+def _iv(iv: Interval | None) -> dict | None:
+    return None if iv is None else iv.to_dict()
+
+
+def fmt(iv: dict | None, digits: int = 1) -> str:
+    """'mean ± half-width' ('mean' alone for one seed)."""
+    if iv is None:
+        return "-"
+    if math.isnan(iv["low"]):
+        return f"{iv['mean']:.{digits}f}"
+    return f"{iv['mean']:.{digits}f} ± {(iv['high'] - iv['low']) / 2:.{digits}f}"
+
+
+def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str:
+    """The report as Markdown: the paper's layout (rows: methods, columns: tasks)."""
+    tasks = list(summary)
+    lines = [f"# Label efficiency (`{preset_name}`)", "",
+             f"Command: `{command}`. Preset: {json.dumps(preset['scale'])}; "
+             f"{preset['seeds']} seeds per cell ({preset['paired_seeds']} for the strategy cells "
+             "of synthetic->kitti64). Target val mIoU %, mean ± half-width of the 95% "
+             "Student-t interval over seeds (n seeds), and in brackets % of Target-only "
+             "(seed by seed). Cells not run yet are '-'.", "",
+             "| | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
+    names = sorted({n for t in tasks for n in summary[t]["table"]}, key=_row_order)
+    for name in names:
+        cells = []
+        for task in tasks:
+            cell = summary[task]["table"].get(name)
+            share = cell and cell["of_target_only"]
+            cells.append("-" if cell is None else
+                         f"{fmt(cell['miou'])} (n={cell['miou']['n']})"
+                         + (f" [{fmt(share, 0)}%]" if share and name != "Target-only" else ""))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    for task in tasks:
+        s = summary[task]
+        lines += ["", f"## {task}", ""]
+        for name in ("Source-only", "Target-only"):
+            cell = s["table"].get(name)
+            if cell:
+                changes = ", ".join("-" if c is None else f"{c:+.1f}"
+                                    for c in cell["last_fifth_change"])
+                lines.append(f"- {name}: last fifth of the epochs vs the fifth before: "
+                             f"{changes} points per seed ({'flat' if cell['flat'] else 'NOT flat'}"
+                             f", threshold {FLAT_POINTS} point)")
+        reals = [(n, c["real_scan"]) for n, c in s["table"].items() if c.get("real_scan")]
+        if reals:
+            lines.append("- real SemanticKITTI scan mIoU %: " + "; ".join(
+                f"{n} {fmt(r)}" for n, r in sorted(reals, key=lambda x: _row_order(x[0]))))
+        if s["differences"]:
+            lines += ["", "| paired difference (points) | " + " | ".join(SETTINGS) + " |",
+                      "|---|---|---|---|"]
+            for other in BASELINES:
+                key = f"VCD - {other.capitalize()}"
+                row = [s["differences"].get(st, {}).get(key) for st in SETTINGS]
+                lines.append(f"| {key} | " + " | ".join(
+                    "-" if d is None else f"{_interval(d)}{' *' if d['excludes_zero'] else ''}"
+                    for d in row) + " |")
+            lines.append("\n`*`: the 95% interval excludes 0.")
+        for base, curve in s["budget_curves"].items():
+            points = sorted(curve.items(), key=lambda x: int(x[0]))
+            lines.append(f"- budget curve {base}: " + ", ".join(
+                f"{b} voxel{'s' * (int(b) > 1)} {fmt(iv)}" for b, iv in points))
+        for base, variants in s["ablations"].items():
+            lines.append(f"- ablations of {base} (variant - official, points): " + ", ".join(
+                f"{v} {_interval(d)}{' *' if d['excludes_zero'] else ''}"
+                for v, d in variants.items()))
+    return "\n".join(lines) + "\n"
+
+
+def _interval(d: dict) -> str:
+    if math.isnan(d["low"]):
+        return f"{d['mean']:+.1f} (n=1)"
+    return f"{d['mean']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}] (n={d['n']})"
+
+
+def _row_order(name: str) -> tuple:
+    if name == "Source-only":
+        return (0, "")
+    if name == "Target-only":
+        return (9, "")
+    setting, _, strategy = name.partition("-")
+    order = ("random", "entropy", "margin", "vcd")
+    return (1 + SETTINGS.index(setting), order.index(strategy) if strategy in order else 9)
+
+
+def plot(summary: dict, path: Path) -> None:
+    """Per task: the supervised val curves (top), the budget curve with intervals and the
+    paired differences with intervals (bottom)."""
+    from pcal.render.scans import quiet_pyvista
+
+    pv = quiet_pyvista()
+    tasks = list(summary)
+    plotter = pv.Plotter(off_screen=True, window_size=[560 * len(tasks), 900],
+                         shape=(2, len(tasks)))
+    for i, task in enumerate(tasks):
+        s = summary[task]
+        plotter.subplot(0, i)
+        chart = pv.Chart2D()
+        for name, color in (("Source-only", "tab:blue"), ("Target-only", "black")):
+            for curve in s["curves"].get(name, {}).values():
+                y = [100 * (v or 0.0) for v in curve]
+                chart.line(np.arange(1, len(y) + 1), y, color=color, width=1.5)
+        chart.title = f"{task}: Source-only (blue), Target-only (black)"
+        chart.x_axis.label, chart.y_axis.label = "epoch", "target val mIoU %"
+        plotter.add_chart(chart)
+        plotter.subplot(1, i)
+        chart = pv.Chart2D()
+        rows = [(f"{st} {k}", d) for st, ds in s["differences"].items() for k, d in ds.items()]
+        for y, (_label, d) in enumerate(rows):
+            low, high = (d["low"], d["high"]) if not math.isnan(d["low"]) else (d["mean"],) * 2
+            chart.line([low, high], [y, y], color="tab:red" if d["excludes_zero"] else "gray",
+                       width=3)
+            chart.scatter([d["mean"]], [y], color="black", size=8)
+        if rows:
+            chart.line([0, 0], [-0.5, len(rows) - 0.5], color="black", width=1, style="--")
+            chart.y_axis.tick_locations = list(range(len(rows)))
+            chart.y_axis.tick_labels = [label for label, _ in rows]
+        chart.title = "paired differences, points (red: 95% interval excludes 0)"
+        chart.y_axis.label = ""
+        chart.x_axis.label = "VCD - other, val mIoU points"
+        plotter.add_chart(chart)
+    plotter.screenshot(str(path))
+    plotter.close()
+
+
+def plot_budget(curves: dict[str, dict], title: str, path: Path) -> None:
+    """val mIoU % against voxels per scan, each budget a separate run: mean and 95% interval."""
+    from pcal.render.scans import quiet_pyvista
+
+    pv = quiet_pyvista()
+    plotter = pv.Plotter(off_screen=True, window_size=[800, 560])
+    chart = pv.Chart2D()
+    for (base, curve), color in zip(curves.items(), ("tab:red", "gray")):
+        budgets = sorted(curve, key=int)
+        x = np.array([int(b) for b in budgets], dtype=float)
+        chart.line(x, [curve[b]["mean"] for b in budgets], color=color, width=2.5, label=base)
+        for xb, b in zip(x, budgets):
+            if not math.isnan(curve[b]["low"]):
+                chart.line([xb, xb], [curve[b]["low"], curve[b]["high"]], color=color, width=1.5)
+    chart.title = f"{title}: budget curve, separate runs (bars: 95% interval over seeds)"
+    chart.x_axis.label, chart.y_axis.label = "voxels per scan", "target val mIoU %"
+    chart.x_axis.tick_locations = [1, 2, 3, 4, 5]
+    chart.x_axis.tick_labels = ["1", "2", "3", "4", "5"]
+    plotter.add_chart(chart)
+    plotter.screenshot(str(path))
+    plotter.close()
+
+
+def write_report(results: Path, preset_name: str, preset: dict, command: str,
+                 variants: tuple[str, ...] = ("eval-mode", "no-cap", "pcal-recipe")) -> dict:
+    """Summarize the result files under ``results`` into ``results.json``, ``.md`` and
+    ``.png`` beside them; returns the summary."""
+    rows = load(results)
+    summary = summarize(rows, variants)
+    stem = results.parent / results.name
+    atomic_write_text(stem.with_suffix(".json"), json.dumps(
+        {"preset": preset_name, "settings": preset, "command": command,
+         "runs": len(rows), "tasks": summary}, indent=1))
+    atomic_write_text(stem.with_suffix(".md"), markdown(summary, preset_name, preset, command))
+    if summary:
+        plot(summary, stem.with_suffix(".png"))
+    for task, s in summary.items():
+        if s["budget_curves"]:
+            plot_budget(s["budget_curves"], task,
+                        results.parent / f"{results.name}_budget_{task.replace('->', '-')}.png")
+    print(f"{len(rows)} results -> {stem}.json, .md" + (", .png" if summary else ""))
+    return summary
