@@ -283,6 +283,7 @@ def main() -> None:
     runs = [(t, c, s) for t, c, s in plan(preset, tasks)
             if (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
+    command = "python -m benchmarks.label_efficiency " + " ".join(sys.argv[1:])
     if not args.report:
         print(f"{len(runs)} runs planned, threads {threads.use(args.threads)}", flush=True)
         deadline = time.perf_counter() + 60 * args.minutes
@@ -297,7 +298,7 @@ def main() -> None:
                 break
             print(f"  val mIoU {100 * r['val_miou']:.1f}% "
                   f"({r['seconds_this_invocation']:.0f} s)", flush=True)
-    command = "python -m benchmarks.label_efficiency " + " ".join(sys.argv[1:])
+            write_report(results, args.preset, asdict(preset), command)
     write_report(results, args.preset, asdict(preset), command)
 
 
