@@ -65,6 +65,7 @@ class OneLineErrors(TyperGroup):
 
     def main(self, *args, standalone_mode: bool = True, **kwargs):
         """Run the command line; one line on stderr for a usage error."""
+        _untyped_flags(self)
         if not standalone_mode:
             return super().main(*args, standalone_mode=False, **kwargs)
         try:
@@ -81,6 +82,31 @@ class OneLineErrors(TyperGroup):
             print("pcal: aborted", file=sys.stderr)
             sys.exit(1)
         sys.exit(code if isinstance(code, int) else 0)
+
+
+def _untyped_flags(command) -> None:
+    """No ``<bool>`` beside a flag in ``command``'s help and its subcommands' (a flag takes no
+    value), ``--help`` included."""
+    for param in command.params:
+        if getattr(param, "is_flag", False):
+            param.metavar = ""
+    if not getattr(command, "_untyped_help", False):
+        help_option = command.get_help_option
+
+        def untyped_help(ctx, make=help_option):
+            option = make(ctx)
+            if option is not None:
+                option.metavar = ""
+            return option
+
+        command.get_help_option, command._untyped_help = untyped_help, True
+    for sub in getattr(command, "commands", {}).values():
+        _untyped_flags(sub)
+
+
+def counted(count: int, noun: str) -> str:
+    """``"1 scan"``, ``"12,000 scans"``: the count and the noun, plural where it is not 1."""
+    return f"{count:,} {noun}{'' if count == 1 else 's'}"
 
 
 def split_list(value: str | None) -> list[str] | None:

@@ -19,7 +19,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from cli.common import console, listed, reports_errors, split_list
+from cli.common import console, counted, listed, reports_errors, split_list
 from pcal.datasets.classmaps import RAW_CLASSES, TASKS, ClassMap, get_task, load_class_map
 from pcal.datasets.convert import ConversionSummary, convert
 from pcal.datasets.formats import FORMATS
@@ -104,7 +104,7 @@ def convert_cmd(
 def print_summary(summary: ConversionSummary) -> None:
     """Print a conversion summary as rich tables."""
     mb_per_s = summary.bytes_read / 1e6 / max(summary.seconds, 1e-9)
-    console.print(f"[bold]Converted[/] {sum(summary.scans.values())} scans, "
+    console.print(f"[bold]Converted[/] {counted(sum(summary.scans.values()), 'scan')}, "
                   f"{summary.points:,} points into {summary.out} "
                   f"({summary.bytes_read / 1e6:.1f} MB in {summary.seconds:.2f} s, "
                   f"{mb_per_s:.0f} MB/s)")
@@ -161,7 +161,8 @@ def info_cmd(
         on_disk = len(ds.scan_ids(split))
         note = "" if on_disk == m.scan_counts.get(split) else \
             f" [red](manifest says {m.scan_counts.get(split)})[/]"
-        facts.add_row(f"split {split}", f"{on_disk} scans{note}; sequences {', '.join(seqs)}")
+        facts.add_row(f"split {split}",
+                      f"{counted(on_disk, 'scan')}{note}; sequences {', '.join(seqs)}")
     console.print(facts)
     console.print(class_table("Points per class", m.point_counts))
 

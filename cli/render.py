@@ -69,7 +69,7 @@ def render_errors_cmd(
     title: Annotated[list[str] | None, typer.Option(help="Panel titles, in order. E.g. --title "
                                                     "ASFDA.")] = None,
     view: _VIEW = "bev", size: _SIZE = "1600x900", point_size: _POINT_SIZE = 2.0,
-    extent: _EXTENT = 40.0, device: _DEVICE = "cpu",
+    extent: _EXTENT = 40.0, device: _DEVICE = "auto",
 ) -> None:
     """Draw error maps of a scan: correct points blue, wrong red, ignored grey; several predictions side by side."""  # noqa: E501
     from pcal.render.scans import error_panel
@@ -109,7 +109,7 @@ def render_scan_cmd(
     boxes: Annotated[bool, typer.Option(help="Draw the selected voxels' boxes (from Open3D's "
                                         "VoxelGrid).")] = False,
     view: _VIEW = "bev", size: _SIZE = "1600x900", point_size: _POINT_SIZE = 2.0,
-    extent: _EXTENT = 40.0, device: _DEVICE = "cpu",
+    extent: _EXTENT = 40.0, device: _DEVICE = "auto",
 ) -> None:
     """Draw a scan coloured by ground truth, by prediction, or by selection (the selected voxels' points in their class colours, the rest grey)."""  # noqa: E501
     from pcal.render.scans import class_panel, selection_panel

@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from cli.common import POINT_CAP, console, counting_progress, listed, reports_errors
+from cli.common import POINT_CAP, console, counted, counting_progress, listed, reports_errors
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.fileio import atomic_write_text
@@ -66,7 +66,7 @@ def select_cmd(
     seed: Annotated[int, typer.Option(help="Seed of random scores and tie breaks. E.g. "
                                       "--seed 0.")] = 0,
     device: Annotated[str, typer.Option(help=f"{listed(DEVICES)}, for --checkpoint. E.g. "
-                                        "--device cuda.")] = "cpu",
+                                        "--device cuda.")] = "auto",
 ) -> None:
     """Score every scan's voxels and record a new round of queries (one voxel per scan by default) in the label store."""  # noqa: E501
     from pcal.select.rounds import probabilities_from_dir, select_round
@@ -139,8 +139,9 @@ def export_cmd(
     progress, advance = counting_progress("exporting", len(dataset.scan_ids(label_store.split)))
     with progress:
         written = export_queries(dataset, label_store, out, on_scan=advance)
-    console.print(f"Exported the open queries of {written} scans to {out}; label the queried "
-                  f"points, then: pcal annotate --data {data} --store {store} --import DIR")
+    console.print(f"Exported the open queries of {counted(written, 'scan')} to {out}; label "
+                  f"the queried points, then: pcal annotate --data {data} --store {store} "
+                  "--import DIR")
 
 
 @app.command("store-info", epilog="Example: pcal store-info --store labels --json store.json")
@@ -157,7 +158,7 @@ def store_info_cmd(
         atomic_write_text(json_out, json.dumps(index.to_dict(), indent=2))
     made_for = index.dataset
     console.print(f"Label store {store}: task {made_for['task']}, {made_for['source_path']} "
-                  f"split {made_for['split']} ({made_for['scans']} scans), voxel size "
+                  f"split {made_for['split']} ({counted(made_for['scans'], 'scan')}), voxel size "
                   f"{index.voxel_size} m ({index.rounding}), points per query: "
                   f"{index.point_cap}")
     table = Table("round", "strategy", "per scan", "voxels", "points", "annotated")

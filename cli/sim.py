@@ -9,7 +9,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from cli.common import console, listed, reports_errors
+from cli.common import console, counted, listed, reports_errors
 from pcal.sim.domains import DOMAINS
 
 app = typer.Typer()
@@ -47,8 +47,9 @@ def simulate_cmd(
                            range_max=range_max, workers=workers,
                            on_scan=lambda: progress.advance(bar))
     resumed = f" ({summary.resumed} kept from an earlier run)" if summary.resumed else ""
-    console.print(f"[bold]Simulated[/] {sum(summary.scans.values())} {sensor} scans{resumed}, "
-                  f"{summary.points:,} points, {summary.dataset} format, into {out}")
+    scans = counted(sum(summary.scans.values()), f"{sensor} scan")
+    console.print(f"[bold]Simulated[/] {scans}{resumed}, {summary.points:,} points, "
+                  f"{summary.dataset} format, into {out}")
     console.print("Scans per sequence: "
                   + ", ".join(f"{k} {v}" for k, v in summary.scans.items()))
     table = Table("raw class", "points", "%", title="Points per raw class")

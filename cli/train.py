@@ -13,7 +13,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cli.common import console, counting_progress, listed, reports_errors
+from cli.common import console, counted, counting_progress, listed, reports_errors
 from pcal.errors import OptionError
 from pcal.nn import MODELS
 from pcal.select.rounds import SELECT_MODES
@@ -140,8 +140,8 @@ def train_cmd(
     voxel_size: Annotated[float | None, _opt("Training grid in metres (default 0.05; the "
                                              "selection grid is --select-voxel-size). E.g. "
                                              "--voxel-size 0.1.")] = None,
-    device: Annotated[str | None, _opt(f"{listed(DEVICES)} (default cpu). E.g. --device "
-                                       "cuda.")] = None,
+    device: Annotated[str | None, _opt(f"{listed(DEVICES)} (default auto: cuda where there "
+                                       "is one). E.g. --device cuda.")] = None,
     amp: Annotated[bool | None, _opt("Mixed precision (float16 on CUDA, bfloat16 on CPU; "
                                      "default off).", "--amp/--no-amp")] = None,
     seed: Annotated[int | None, _opt("Seed of weights, order and augmentation (default 0). "
@@ -252,7 +252,7 @@ def evaluate_cmd(
     out: Annotated[Path | None, typer.Option(help="Also write native predictions (raw ids) "
                                              "as OUT/sequences/SS/predictions/NNNNNN.label. "
                                              "E.g. --out preds.")] = None,
-    device: _DEVICE = "cpu",
+    device: _DEVICE = "auto",
     json_out: Annotated[Path | None, typer.Option("--json", help="Also write the result as "
                                                   "JSON here. E.g. --json eval.json.")] = None,
 ) -> None:
@@ -266,7 +266,7 @@ def evaluate_cmd(
         result = evaluate_checkpoint(checkpoint, data, split, device, out, on_scan=advance)
     if json_out is not None:  # first: a closed pipe on stdout must not lose it
         atomic_write_text(json_out, json.dumps(result.to_dict(), indent=2))
-    console.print(iou_table(result, f"{data} {split} ({result.scans} scans)"))
+    console.print(iou_table(result, f"{data} {split} ({counted(result.scans, 'scan')})"))
     missing = [n for n, v in zip(result.class_names, result.ious) if v != v]
     if missing:
         console.print(f"n/a (in neither ground truth nor predictions, left out of the mean): "
@@ -288,7 +288,7 @@ def predict_cmd(
                                          "of unified train ids.")] = False,
     save_probs: Annotated[bool, typer.Option(help="Also write NAME.probs.npy, (N, C) "
                                              "float32 class probabilities.")] = False,
-    device: _DEVICE = "cpu",
+    device: _DEVICE = "auto",
 ) -> None:
     """Predict per-point classes of unlabelled scans (no labels needed)."""
     from pcal.train.predict import predict_files
@@ -297,4 +297,4 @@ def predict_cmd(
     with progress:
         written = predict_files(checkpoint, inputs, out, native=native, save_probs=save_probs,
                                 device=device, on_file=lambda _: advance())
-    console.print(f"Wrote {len(written)} files to {out}")
+    console.print(f"Wrote {counted(len(written), 'file')} to {out}")

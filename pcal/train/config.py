@@ -37,7 +37,8 @@ OUTPUTS = ("k", "k+1")
 #: Epochs by setting where ``epochs`` is not given (the official configs: fully supervised 10,
 #: active 50).
 DEFAULT_EPOCHS = {"source-only": 10, "target-only": 10, "al": 50, "asfda": 50, "ada": 50}
-DEVICES = ("cpu", "cuda")
+#: ``auto``: CUDA where torch finds it, else the CPU.
+DEVICES = ("auto", "cpu", "cuda")
 
 
 @dataclass(frozen=True)
@@ -173,7 +174,7 @@ class TrainConfig:
     loss: LossOptions = field(default_factory=LossOptions)
     selection: SelectionOptions = field(default_factory=SelectionOptions)
     ada: AdaOptions = field(default_factory=AdaOptions)
-    device: str = "cpu"
+    device: str = "auto"
     amp: bool = False
     seed: int = 0
 
@@ -341,7 +342,7 @@ class _Partial:
 
     setting: str | None = None
     out: str | None = None
-    device: str = "cpu"
+    device: str = "auto"
     amp: bool = False
     seed: int = 0
     data: dict | None = None

@@ -75,7 +75,7 @@ def evaluate_split(predictor: Predictor, dataset: UnifiedDataset, split: str,
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data: str | Path, split: str = "val",
-                        device: str = "cpu", out: Path | None = None,
+                        device: str = "auto", out: Path | None = None,
                         on_scan: Callable[[], None] | None = None) -> Evaluation:
     """:func:`evaluate_split` of a saved model on the converted dataset at ``data``, on the
     model's own training grid; refuses a model trained for other classes."""

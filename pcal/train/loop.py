@@ -41,7 +41,7 @@ from pcal.train.data import Batch, ScanDataset, collate
 from pcal.train.distributed import ALONE, Ranks, start, stop
 from pcal.train.evaluation import evaluate_split
 from pcal.train.losses import segmentation_loss
-from pcal.train.predictor import Predictor, resolve_device
+from pcal.train.predictor import Predictor, device_name, resolve_device
 
 METRICS_NAME = "metrics.jsonl"
 CONFIG_NAME = "config.json"
@@ -171,10 +171,10 @@ def fit(cfg: TrainConfig, resume: bool = False,
     finished epoch (rank 0 only).
     """
     cfg.check()
-    ranks, device_name = start(cfg.device)
+    ranks, process_device = start(device_name(cfg.device))
     try:
         with exclusive(cfg.out) if ranks.main else contextlib.nullcontext():  # one run per folder
-            return _fit(cfg, resume, ranks, resolve_device(device_name),
+            return _fit(cfg, resume, ranks, resolve_device(process_device),
                         on_step if ranks.main else None, on_epoch if ranks.main else None)
     finally:
         stop(ranks)

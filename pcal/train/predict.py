@@ -23,7 +23,7 @@ def _output_stem(path: Path) -> str:
 
 
 def predict_files(checkpoint_path: str | Path, inputs: list[Path], out: Path,
-                  native: bool = False, save_probs: bool = False, device: str = "cpu",
+                  native: bool = False, save_probs: bool = False, device: str = "auto",
                   on_file: Callable[[Path], None] | None = None) -> list[Path]:
     """Predict every scan in ``inputs``; write ``out/<name>.label`` (uint32 unified ids, or with
     ``native`` the training dataset's raw ids) and, with ``save_probs``, ``<name>.probs.npy``

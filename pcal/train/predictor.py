@@ -13,13 +13,22 @@ from pcal.train.checkpoint import Task, build_model, load_checkpoint, load_weigh
 from pcal.train.data import collate, voxelize_scan
 
 
+def device_name(name: str) -> str:
+    """``auto`` -> ``cuda`` where torch finds a CUDA device, else ``cpu``; other names as
+    they are."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
 def resolve_device(name: str) -> torch.device:
     """``torch.device(name)``; raises :class:`OptionError` where CUDA is asked for and absent.
 
-    ``name`` is cpu, cuda or cuda:N (one process of several).
+    ``name`` is auto (:func:`device_name`), cpu, cuda or cuda:N (one process of several).
     """
+    name = device_name(name)
     if name != "cpu" and name.split(":")[0] != "cuda":
-        raise OptionError("--device", f"unknown device {name!r} (choose cpu or cuda)")
+        raise OptionError("--device", f"unknown device {name!r} (choose auto, cpu or cuda)")
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise OptionError("--device", "cuda was asked for but torch finds no CUDA device "
                                       "(a CPU build of torch, or no GPU)")
@@ -47,7 +56,7 @@ class Predictor:
         self.device = device
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "cpu",
+    def load(cls, path: str | Path, device: str = "auto",
              class_names: list[str] | None = None) -> Predictor:
         """The model of the checkpoint at ``path`` on ``device``; with ``class_names``, raises
         :class:`OptionError` where it was trained for other classes."""
