@@ -117,7 +117,10 @@ def split_list(value: str | None) -> list[str] | None:
 
 
 def counting_progress(what: str, total: int) -> tuple[Progress, Callable[[], None]]:
-    """A transient ``what [bar] n/total`` progress bar and the function that advances it."""
+    """A transient ``what [bar] n/total`` progress bar and the function that advances it; off a
+    terminal (a log file), where the bar shows nothing, one line ``what (total) ...`` instead."""
+    if not console.is_terminal:
+        console.print(f"{what} ({total:,}) ...")
     progress = Progress(TextColumn(what), BarColumn(), MofNCompleteColumn(), console=console,
                         transient=True)
     bar = progress.add_task(what, total=total)

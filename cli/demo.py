@@ -113,7 +113,8 @@ def print_results(results: dict) -> None:
     console.print(table)
     console.print(f"ASFDA-VCD labelled {results['voxels_per_scan']:.0f} voxels per scan, "
                   f"{100 * results['labelled_share']:.3f}% of the target's training points. "
-                  f"Images: {', '.join(results['images'])}. {results['seconds']:.0f} s in all.")
+                  + (f"Images: {', '.join(results['images'])}. " if results["images"] else "")
+                  + f"{results['seconds']:.0f} s in all.")
 
 
 @app.command("demo", epilog="Example: pcal demo --out demo_out")
@@ -146,6 +147,6 @@ def demo_cmd(
         return
     with tempfile.TemporaryDirectory(prefix="pcal-demo-") as tmp:
         results = run_demo(Path(tmp), preset, real_data)
-        results["images"] = [p.replace(tmp, "<temporary folder>") for p in results["images"]]
+        results["images"] = []  # in the temporary folder, removed now
         print_results(results)
         console.print("Pass --out DIR to keep the images and the runs.")

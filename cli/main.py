@@ -6,6 +6,7 @@ from typing import Annotated
 
 import typer
 
+import pcal
 from cli import data, demo, render, select, sim, train
 from cli.common import OneLineErrors, fail
 from pcal import threads
@@ -22,8 +23,17 @@ app = typer.Typer(
 )
 
 
+def _print_version(asked: bool) -> None:
+    if asked:
+        print(f"pcal {pcal.__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
 def _every_command(
+    version: Annotated[bool, typer.Option(
+        "--version", callback=_print_version, is_eager=True,
+        help="Print pcal's version and exit.")] = False,
     threads_: Annotated[str, typer.Option(
         "--threads", envvar="PCAL_THREADS",
         help="Compute threads: auto (the cores that no other process keeps busy, counted "

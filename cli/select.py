@@ -15,7 +15,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.fileio import atomic_write_text
 from pcal.select.store import LabelStore
-from pcal.select.strategies import REDUCTIONS, STRATEGIES
+from pcal.select.strategies import REDUCTIONS, STRATEGIES, strategy_label
 from pcal.train.config import DEVICES
 from pcal.voxel import ROUNDINGS, check_point_cap
 
@@ -87,7 +87,7 @@ def select_cmd(
                              select_voxel_size, reduce, split, seed, on_scan=advance,
                              rounding=select_rounding, cap=check_point_cap("--point-cap",
                                                                            point_cap))
-    console.print(f"Round {entry.round} ({strategy}, reduce {reduce}): "
+    console.print(f"Round {entry.round} ({strategy_label(strategy, reduce)}): "
                   f"{entry.queried_voxels:,} voxels queried, "
                   f"{entry.queried_points:,} points, in {entry.seconds:.1f} s. "
                   f"Next: pcal annotate --data {data} --store {store} --oracle")
@@ -163,7 +163,8 @@ def store_info_cmd(
                   f"{index.point_cap}")
     table = Table("round", "strategy", "per scan", "voxels", "points", "annotated")
     for r in index.rounds:
-        table.add_row(str(r.round), f"{r.strategy} ({r.reduce}, {r.mode})", str(r.per_round),
+        table.add_row(str(r.round), f"{strategy_label(r.strategy, r.reduce)}, {r.mode}",
+                      str(r.per_round),
                       f"{r.queried_voxels:,}", f"{r.queried_points:,}",
                       "yes" if r.annotated else "open")
     console.print(table)

@@ -17,7 +17,7 @@ from cli.common import console, counted, counting_progress, listed, reports_erro
 from pcal.errors import OptionError
 from pcal.nn import MODELS
 from pcal.select.rounds import SELECT_MODES
-from pcal.select.strategies import REDUCTIONS, STRATEGIES
+from pcal.select.strategies import REDUCTIONS, STRATEGIES, strategy_label
 from pcal.train.config import (
     ACTIVE,
     DEVICES,
@@ -212,7 +212,25 @@ def train_cmd(
                       f"--store {store} --import DIR, then the same pcal train command with "
                       "--resume.")
         return
-    console.print(f"Run in {out}: last.pt, best.pt, metrics.jsonl ({json.dumps(metrics)})")
+    console.print(run_summary(out, metrics))
+
+
+def run_summary(out: Path, metrics: dict) -> Table:
+    """The last epoch of a run as a short table (mIoU in per cent, as the epoch lines)."""
+    table = Table("", "", title=f"Run in {out}: last.pt, best.pt, metrics.jsonl",
+                  show_header=False)
+    table.add_row("epochs", str(metrics.get("epoch", 0)))
+    if "loss" in metrics:
+        table.add_row("last loss", f"{metrics['loss']:.4f}")
+    if metrics.get("val_miou") is not None:
+        table.add_row("val mIoU", f"{100 * metrics['val_miou']:.1f}%")
+    if "round" in metrics:
+        r = metrics["round"]
+        label = strategy_label(r["strategy"], r["reduce"])
+        table.add_row("rounds", f"{r['round']} ({label}, {r['mode']})")
+        table.add_row("labelled", f"{r['annotated_voxels']:,} voxels, "
+                      f"{100 * r['labelled_share']:.3f}% of the points")
+    return table
 
 
 def _launch_torchrun(nproc: int) -> int:

@@ -9,7 +9,12 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
+from pcal import threads
 from tests.helpers import REPO
+
+# Tests that train in this process take the free cores, as every pcal command does (beside a
+# busy process, torch's own thread count makes a step 20x slower).
+threads.use(os.environ.get("PCAL_THREADS", "auto"))
 
 #: The real sample scans: ``PCAL_REAL_DATA``, or ``../shared/data/real`` beside the repository.
 REAL = Path(os.environ.get("PCAL_REAL_DATA", REPO.parent / "shared" / "data" / "real"))

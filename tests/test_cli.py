@@ -134,3 +134,53 @@ def test_console_script_runs():
     result = subprocess.run([sys.executable, "-m", "cli.main", "--help"], capture_output=True,
                             text=True, check=True)
     assert "convert" in result.stdout and "info" in result.stdout
+
+
+def test_version_and_help_without_bool_types(run_cli):
+    import pcal
+
+    result = run_cli("--version")
+    assert result.exit_code == 0 and result.stdout.strip() == f"pcal {pcal.__version__}"
+    for command in ([], ["train"], ["demo"], ["render-scan"]):
+        text = run_cli(*command, "--help").stdout
+        assert "--help" in text and "<bool>" not in text
+
+
+def test_counts_take_singular_nouns():
+    from cli.common import counted
+
+    assert counted(1, "scan") == "1 scan" and counted(0, "file") == "0 files"
+    assert counted(12000, "scan") == "12,000 scans"
+
+
+def test_stage_lines_off_a_terminal(capsys):
+    from cli.common import counting_progress
+
+    progress, advance = counting_progress("simulating kitti64", 8)
+    with progress:
+        advance()
+    assert "simulating kitti64 (8) ..." in capsys.readouterr().out
+
+
+def test_the_run_summary_is_a_short_table():
+    from rich.console import Console
+
+    from cli.train import run_summary
+
+    metrics = {"epoch": 5, "loss": 0.51234, "val_miou": 0.1234,
+               "round": {"round": 5, "strategy": "vcd", "reduce": "max", "mode": "online",
+                         "annotated_voxels": 1234, "labelled_share": 0.00031}}
+    console = Console(width=100, record=True)
+    console.print(run_summary("runs/asfda", metrics))
+    text = console.export_text()
+    assert "12.3%" in text and "5 (vcd, online)" in text and "1,234 voxels, 0.031%" in text
+    assert "{" not in text and "(max" not in text
+
+
+def test_device_auto_is_the_cpu_without_cuda():
+    import torch
+
+    from pcal.train.predictor import device_name, resolve_device
+
+    assert device_name("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert device_name("cpu") == "cpu" and resolve_device("auto").type in ("cpu", "cuda")

@@ -199,10 +199,10 @@ def test_select_cli_with_probs_dir_and_store_info(pool, tmp_path, run_cli):
     result = run_cli("select", "--data", pool.root, "--store", store, "--strategy", "margin",
                      "--probs", tmp_path / "probs", "--reduce", "mean")
     assert result.exit_code == 0, result.output
-    assert "Round 1 (margin, reduce mean): 3 voxels" in " ".join(result.stdout.split())
+    assert "Round 1 (margin (mean)): 3 voxels" in " ".join(result.stdout.split())
     assert run_cli("annotate", "--data", pool.root, "--store", store, "--oracle").exit_code == 0
     info = run_cli("store-info", "--store", store, "--json", tmp_path / "index.json")
-    assert info.exit_code == 0 and "margin (mean, eval)" in info.stdout and "yes" in info.stdout
+    assert info.exit_code == 0 and "margin (mean), eval" in info.stdout and "yes" in info.stdout
     assert json.loads((tmp_path / "index.json").read_text())["totals"]["scans"] == 3
 
 

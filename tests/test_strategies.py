@@ -110,3 +110,10 @@ def test_ties_break_by_the_seed():
     b = select_top_k(scores, candidates, 3, np.random.default_rng(1))
     c = select_top_k(scores, candidates, 3, np.random.default_rng(2))
     assert a.tolist() == b.tolist() != c.tolist()
+
+
+def test_only_strategies_that_reduce_name_the_reduction():
+    from pcal.select.strategies import strategy_label
+
+    assert strategy_label("entropy", "mean") == "entropy (mean)"
+    assert strategy_label("vcd", "max") == "vcd" and strategy_label("random", "max") == "random"

@@ -145,6 +145,13 @@ STRATEGIES: dict[str, Strategy] = {
 
 #: Strategies that need no model output.
 NEEDS_NO_PROBS = frozenset({"random"})
+#: Strategies that reduce point scores per voxel (``--reduce``); the others ignore it.
+REDUCES = frozenset({"entropy", "margin"})
+
+
+def strategy_label(strategy: str, reduce: str) -> str:
+    """``entropy (max)``, or ``vcd`` for a strategy that ignores the reduction."""
+    return f"{strategy} ({reduce})" if strategy in REDUCES else strategy
 
 
 def select_top_k(scores: np.ndarray, candidates: np.ndarray, k: int,

@@ -111,7 +111,8 @@ def _annotate(cfg: TrainConfig, round_: int, data: UnifiedDataset, store: LabelS
 def round_stats(store: LabelStore, round_: int) -> dict:
     """What the metrics line says of round ``round_``: its strategy, voxels and the totals."""
     entry = store.rounds[round_ - 1]
-    return {"round": round_, "strategy": entry.strategy, "mode": entry.mode,
+    return {"round": round_, "strategy": entry.strategy, "reduce": entry.reduce,
+            "mode": entry.mode,
             "queried_voxels": entry.queried_voxels, **store.totals}
 
 
