@@ -47,9 +47,10 @@ def select_cmd(
     checkpoint: Annotated[Path | None, typer.Option(help="Score with this network's "
                                                     "predictions. E.g. --checkpoint "
                                                     "runs/src/best.pt.")] = None,
-    probs: Annotated[Path | None, typer.Option(help="Or read probabilities DIR/SS/NNNNNN.npy, "
-                                               "(N, C) in class order 1..C. E.g. --probs "
-                                               "probs/.")] = None,
+    probs: Annotated[Path | None, typer.Option(help="Or read probabilities "
+                                               "DIR/SS/NNNNNN.probs.npy (pcal predict "
+                                               "--save-probs) or DIR/SS/NNNNNN.npy, (N, C) in "
+                                               "class order 1..C. E.g. --probs preds/.")] = None,
     per_round: Annotated[int, typer.Option(help="Voxels chosen per scan this round. E.g. "
                                            "--per-round 1.")] = 1,
     select_voxel_size: Annotated[float, typer.Option(help="Selection voxel size in metres. "

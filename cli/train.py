@@ -293,26 +293,33 @@ def evaluate_cmd(
 
 
 @app.command("predict", epilog="Example: pcal predict --checkpoint runs/src/best.pt "
-                              "scans/*.bin --out preds --native --save-probs")
+                              "kitti/sequences/08 --out preds --native --save-probs")
 @reports_errors
 def predict_cmd(
     inputs: Annotated[list[Path], typer.Argument(help="Unlabelled scans: .bin (x4 or x5), "
-                                                 ".ply, .pcd, .npy. E.g. scans/*.pcd.")],
+                                                 ".ply, .pcd, .npy files, or folders of them "
+                                                 "(searched recursively). E.g. scans/*.pcd "
+                                                 "or kitti/sequences.")],
     checkpoint: Annotated[Path, typer.Option(help="A checkpoint of pcal train. E.g. "
                                              "--checkpoint runs/src/best.pt.")],
-    out: Annotated[Path, typer.Option(help="Output folder for NAME.label files. E.g. "
-                                      "--out preds.")],
+    out: Annotated[Path, typer.Option(help="Output folder: KEY.label per scan, KEY = SS/NNNNNN "
+                                      "for a KITTI layout, else the path below the input "
+                                      "folder. E.g. --out preds.")],
+    pattern: Annotated[str, typer.Option(help="In folders, the file names to read. E.g. "
+                                         "--pattern '*.pcd'.")] = "*",
     native: Annotated[bool, typer.Option(help="Write the training dataset's raw ids instead "
                                          "of unified train ids.")] = False,
-    save_probs: Annotated[bool, typer.Option(help="Also write NAME.probs.npy, (N, C) "
-                                             "float32 class probabilities.")] = False,
+    save_probs: Annotated[bool, typer.Option(help="Also write KEY.probs.npy, (N, C) float32 "
+                                             "class probabilities (what pcal select --probs "
+                                             "OUT reads).")] = False,
     device: _DEVICE = "auto",
 ) -> None:
     """Predict per-point classes of unlabelled scans (no labels needed)."""
-    from pcal.train.predict import predict_files
+    from pcal.train.predict import find_inputs, predict_files
 
-    progress, advance = counting_progress("predicting", len(inputs))
+    scans = find_inputs(inputs, pattern)
+    progress, advance = counting_progress("predicting", len(scans))
     with progress:
-        written = predict_files(checkpoint, inputs, out, native=native, save_probs=save_probs,
+        written = predict_files(checkpoint, scans, out, native=native, save_probs=save_probs,
                                 device=device, on_file=lambda _: advance())
     console.print(f"Wrote {counted(len(written), 'file')} to {out}")

@@ -288,3 +288,12 @@ def test_truncated_selection_grid_is_recorded_and_kept(pool, tmp_path):
         rounds.select_round(pool, LabelStore(store.root), "random", None)
     with pytest.raises(OptionError, match="unknown rounding 'round'"):
         rounds.select_round(pool, LabelStore(store.root), "random", None, rounding="round")
+
+
+def test_a_failed_first_round_leaves_no_store(pool, tmp_path, run_cli):
+    store = tmp_path / "s"
+    (tmp_path / "p").mkdir()  # no probabilities in it
+    assert_one_line_error(run_cli("select", "--data", pool.root, "--store", store,
+                                  "--strategy", "vcd", "--probs", tmp_path / "p"),
+                          "no such probabilities file")
+    assert not store.exists() and not (tmp_path / ".s.lock").exists()

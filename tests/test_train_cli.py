@@ -33,7 +33,48 @@ def test_train_evaluate_predict(trained, tmp_path, run_cli):
     scan = data / "sequences/08/velodyne/000000.bin"
     result = run_cli("predict", scan, "--checkpoint", run / "last.pt", "--out", tmp_path / "p")
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "p/000000.label").stat().st_size == 4 * 2_000
+    assert (tmp_path / "p/08/000000.label").stat().st_size == 4 * 2_000  # the scan's id
+
+
+def test_predict_a_dataset_folder_for_select(trained, tmp_path, run_cli):
+    import numpy as np
+
+    data, run = trained
+    result = run_cli("predict", data / "sequences", "--checkpoint", run / "last.pt", "--out",
+                     tmp_path / "p", "--save-probs")
+    assert result.exit_code == 0, result.output
+    assert "Wrote 4 files" in result.stdout  # 2 scans (00 and 08): labels + probabilities
+    probs = np.load(tmp_path / "p/00/000000.probs.npy")
+    assert probs.shape == (2_000, 19) and np.allclose(probs.sum(1), 1, atol=1e-4)
+    result = run_cli("select", "--data", data, "--store", tmp_path / "s", "--strategy", "vcd",
+                     "--probs", tmp_path / "p", "--split", "val")
+    assert result.exit_code == 0, result.output  # predict's layout is the one select reads
+
+
+def test_predict_refuses_two_scans_with_one_output(trained, tmp_path, run_cli):
+    import shutil
+
+    data, run = trained
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        shutil.copy(data / "sequences/00/velodyne/000000.bin", tmp_path / folder / "x.bin")
+    assert_one_line_error(run_cli("predict", tmp_path / "a/x.bin", tmp_path / "b/x.bin",
+                                  "--checkpoint", run / "last.pt", "--out", tmp_path / "o"),
+                          "b/x.bin", "same outputs (x.label) as")
+    assert not (tmp_path / "o").exists()
+    nested = tmp_path / "drive"
+    (nested / "left").mkdir(parents=True)
+    (nested / "right").mkdir()
+    for side in ("left", "right"):
+        shutil.copy(data / "sequences/00/velodyne/000000.bin", nested / side / "x.bin")
+    (nested / "notes.txt").write_text("not a scan")
+    result = run_cli("predict", nested, "--checkpoint", run / "last.pt", "--out", tmp_path / "o")
+    assert result.exit_code == 0, result.output  # one folder: the relative paths differ
+    assert sorted(p.relative_to(tmp_path / "o").as_posix()
+                  for p in (tmp_path / "o").rglob("*.label")) == ["left/x.label", "right/x.label"]
+    assert_one_line_error(run_cli("predict", nested, "--pattern", "*.ply", "--checkpoint",
+                                  run / "last.pt", "--out", tmp_path / "o2"),
+                          "drive", "holds no point files matching '*.ply'")
 
 
 def test_checkpoint_of_another_task(trained, tmp_path, run_cli):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import time
 import zlib
 from collections.abc import Callable
@@ -140,13 +141,20 @@ def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
     check_selection(strategy, reduce, per_round, voxel_size, rounding, cap)
     check_probability_source(strategy, probabilities)
     check_seed(seed)
+    made_here = not store.root.exists()
     with store.locked():
-        round_ = open_store(dataset, store, split, voxel_size, rounding, cap)
-        start = time.perf_counter()
-        queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split),
-                                       strategy, probabilities, per_round, reduce, seed, on_scan)
-        return store.commit_round(dataset, round_entry(round_, strategy, per_round, reduce,
-                                                       seed, queried, points, start))
+        try:
+            round_ = open_store(dataset, store, split, voxel_size, rounding, cap)
+            start = time.perf_counter()
+            queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split),
+                                           strategy, probabilities, per_round, reduce, seed,
+                                           on_scan)
+            return store.commit_round(dataset, round_entry(round_, strategy, per_round, reduce,
+                                                           seed, queried, points, start))
+        except BaseException:
+            if made_here:  # a first round that failed leaves no empty store behind
+                shutil.rmtree(store.root, ignore_errors=True)
+            raise
 
 
 def round_entry(round_: int, strategy: str, per_round: int, reduce: str, seed: int,
@@ -186,10 +194,13 @@ def check_probabilities(path: str | Path, probs: np.ndarray) -> None:
 
 
 def probabilities_from_dir(root: Path) -> ProbabilitySource:
-    """Probabilities saved as ``ROOT/SS/NNNNNN.npy`` (N, C) float."""
+    """Probabilities saved as ``ROOT/SS/NNNNNN.probs.npy`` (as ``pcal predict --save-probs``
+    writes them) or ``ROOT/SS/NNNNNN.npy``, (N, C) float."""
 
     def read(scan: Scan) -> np.ndarray:
-        path = Path(root) / f"{scan.scan_id}.npy"
+        path = Path(root) / f"{scan.scan_id}.probs.npy"
+        if not path.is_file():
+            path = path.with_name(f"{path.name.removesuffix('.probs.npy')}.npy")
         try:
             probs = np.load(path, allow_pickle=False)
         except FileNotFoundError:
