@@ -258,14 +258,23 @@ def iou_table(evaluation, title: str) -> Table:
     return table
 
 
-@app.command("evaluate", epilog="Example: pcal evaluate --checkpoint runs/src/best.pt "
-                               "--data kitti_u --split val --out preds --json eval.json")
+@app.command("evaluate", epilog="Examples: pcal evaluate --checkpoint runs/src/best.pt "
+                               "--data kitti_u --split val --out preds --json eval.json; "
+                               "pcal evaluate --pred preds --data kitti_u --split val")
 @reports_errors
 def evaluate_cmd(
-    checkpoint: Annotated[Path, typer.Option(help="A checkpoint of pcal train. E.g. "
-                                             "--checkpoint runs/src/best.pt.")],
     data: Annotated[Path, typer.Option(help="Converted dataset with ground truth. E.g. "
                                        "--data kitti_u.")],
+    checkpoint: Annotated[Path | None, typer.Option(help="A checkpoint of pcal train. E.g. "
+                                                    "--checkpoint runs/src/best.pt.")] = None,
+    pred: Annotated[Path | None, typer.Option(help="Or score saved predictions instead: "
+                                              "PRED/SS/NNNNNN.label (pcal predict) or "
+                                              "PRED/sequences/SS/predictions/NNNNNN.label "
+                                              "(pcal evaluate --out). E.g. --pred preds.")
+                    ] = None,
+    native: Annotated[bool, typer.Option(help="--pred holds the dataset's raw ids (pcal "
+                                         "predict --native, evaluate --out), not unified "
+                                         "ids.")] = False,
     split: Annotated[str, typer.Option(help="Split to evaluate. E.g. --split val.")] = "val",
     out: Annotated[Path | None, typer.Option(help="Also write native predictions (raw ids) "
                                              "as OUT/sequences/SS/predictions/NNNNNN.label. "
@@ -277,11 +286,17 @@ def evaluate_cmd(
     """Evaluate a checkpoint on a split: confusion matrix, per-class IoU and mIoU over all points."""  # noqa: E501
     from pcal.datasets.unified import UnifiedDataset
     from pcal.fileio import atomic_write_text
-    from pcal.train.evaluation import evaluate_checkpoint
+    from pcal.train.evaluation import evaluate_checkpoint, evaluate_predictions
 
+    if (checkpoint is None) == (pred is None):
+        raise OptionError("--checkpoint", "give --checkpoint or --pred (one of them)")
+    if pred is not None and out is not None:
+        raise OptionError("--out", "writes a checkpoint's predictions; --pred has them already")
     progress, advance = counting_progress("evaluating", len(UnifiedDataset(data).scan_ids(split)))
     with progress:
-        result = evaluate_checkpoint(checkpoint, data, split, device, out, on_scan=advance)
+        result = (evaluate_checkpoint(checkpoint, data, split, device, out, on_scan=advance)
+                  if pred is None else
+                  evaluate_predictions(data, split, pred, native, on_scan=advance))
     if json_out is not None:  # first: a closed pipe on stdout must not lose it
         atomic_write_text(json_out, json.dumps(result.to_dict(), indent=2))
     console.print(iou_table(result, f"{data} {split} ({counted(result.scans, 'scan')})"))

@@ -117,3 +117,30 @@ def test_empty_split_and_bad_options(trained, tmp_path, run_cli):
                           "no scans in split 'train'")
     assert_one_line_error(run_cli(*TRAIN, "--data", data, "--out", tmp_path / "r3",
                                   "--model", "pointnet"), "--model", "unknown value")
+
+
+def test_evaluate_saved_predictions(trained, tmp_path, run_cli):
+    import json
+
+    import numpy as np
+
+    data, run = trained
+    by_model = run_cli("evaluate", "--checkpoint", run / "last.pt", "--data", data, "--out",
+                       tmp_path / "native", "--json", tmp_path / "a.json")
+    assert by_model.exit_code == 0, by_model.output
+    assert run_cli("predict", data / "sequences", "--checkpoint", run / "last.pt", "--out",
+                   tmp_path / "unified").exit_code == 0
+    for pred, extra in ((tmp_path / "native", ["--native"]), (tmp_path / "unified", [])):
+        result = run_cli("evaluate", "--pred", pred, *extra, "--data", data, "--json",
+                         tmp_path / "b.json")
+        assert result.exit_code == 0, result.output
+        a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+        assert a["confusion"] == b["confusion"]  # the same labels, read back
+    label = tmp_path / "unified/08/000000.label"
+    np.zeros(5, np.uint32).tofile(label)
+    assert_one_line_error(run_cli("evaluate", "--pred", tmp_path / "unified", "--data", data),
+                          "000000.label", "holds 5 labels; scan 08/000000 has 2,000 points")
+    np.zeros(2_000, np.uint32).tofile(label)
+    assert_one_line_error(run_cli("evaluate", "--pred", tmp_path / "unified", "--data", data),
+                          "000000.label", "label 0 at point 0 is not one of the unified ids")
+    assert_one_line_error(run_cli("evaluate", "--data", data), "give --checkpoint or --pred")
