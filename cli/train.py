@@ -151,8 +151,10 @@ def train_cmd(
     augment: Annotated[bool | None, _opt("Random rotation, scaling, flips and translation of "
                                          "training scans (default on).",
                                          "--augment/--no-augment")] = None,
-    resume: Annotated[bool, typer.Option(help="Continue the run in --out from last.pt.")
-                      ] = False,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out from last.pt "
+                                         "(alone, its config.json gives the options; a larger "
+                                         "--epochs extends a finished run). E.g. --out run "
+                                         "--resume --epochs 20.")] = False,
     nproc: Annotated[int, typer.Option(min=1, help="Processes (DistributedDataParallel: gloo "
                                        "on CPU, nccl on CUDA); launches torchrun. E.g. "
                                        "--nproc 2.")] = 1,
@@ -166,6 +168,8 @@ def train_cmd(
     options = {k: v for k, v in locals().items() if k in OPTIONS and v is not None}
     if point_cap is not None:
         options["point_cap"] = check_point_cap("--point-cap", point_cap)
+    if config is None and resume and "out" in options and "setting" not in options:
+        config = Path(options["out"]) / "config.json"  # resume a run from its own record
     if config is not None:
         cfg = load_config(config, **options)
     else:

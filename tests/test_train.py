@@ -150,13 +150,13 @@ def test_collate_offsets(tmp_path):
 
 
 def test_predict_on_the_real_unlabelled_sweep(real, tmp_path):
-    from pcal.train.predict import predict_files
+    from pcal.train.predict import find_inputs, predict_files
 
     data = small_dataset(tmp_path, 2_000)
     fit(config(data, tmp_path / "run", epochs=1))
     sweep = next((real / "nuscenes/sweeps_unlabeled").glob("*.pcd.bin"))
-    written = predict_files(tmp_path / "run/last.pt", [sweep], tmp_path / "out", native=True,
-                            save_probs=True)
+    written = predict_files(tmp_path / "run/last.pt", find_inputs([sweep]), tmp_path / "out",
+                            native=True, save_probs=True)
     labels = kitti.read_labels(written[0])
     assert len(labels) == 34_688
     assert set(np.unique(labels).tolist()) <= set(TASKS["syn2kitti"].inverse("target").values())

@@ -144,3 +144,20 @@ def test_evaluate_saved_predictions(trained, tmp_path, run_cli):
     assert_one_line_error(run_cli("evaluate", "--pred", tmp_path / "unified", "--data", data),
                           "000000.label", "label 0 at point 0 is not one of the unified ids")
     assert_one_line_error(run_cli("evaluate", "--data", data), "give --checkpoint or --pred")
+
+
+def test_a_finished_run_is_extended_by_resume_with_more_epochs(tmp_path, run_cli):
+    import json
+
+    data = small_dataset(tmp_path, 1_000)
+    out = tmp_path / "run"
+    assert run_cli(*TRAIN, "--data", data, "--out", out).exit_code == 0
+    result = run_cli("train", "--out", out, "--resume", "--epochs", "3")  # no other option
+    assert result.exit_code == 0, result.output
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["epoch"] for m in lines] == [1, 2, 3]
+    assert json.loads((out / "config.json").read_text())["schedule"]["epochs"] == 3
+    assert_one_line_error(run_cli("train", "--out", out, "--resume", "--epochs", "2"),
+                          "--epochs", "has done 3 epochs already; give at least 3")
+    assert_one_line_error(run_cli("train", "--out", out, "--resume", "--lr", "0.5"),
+                          "last.pt", "other options (schedule.lr)")

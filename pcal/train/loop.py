@@ -355,12 +355,16 @@ def _read_config(path: Path) -> dict:
         raise BadFileError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
 
 
-def _check_config(path: Path, made_with: dict, cfg: TrainConfig) -> None:
-    now = cfg.to_dict()
-    if made_with != now:
-        changed = ", ".join(_differences(made_with, now))
+def _check_config(path: Path, made_with: dict, cfg: TrainConfig, done: int = 0) -> None:
+    """Refuse to resume a run made with other options; more epochs are allowed (the run goes
+    on with the schedule of the new total), fewer than the ``done`` ones are not."""
+    changed = [k for k in _differences(made_with, cfg.to_dict()) if k != "schedule.epochs"]
+    if changed:
         raise OptionError(path, f"was made with other options ({', '.join(changed)}); resume "
-                                "with the same command")
+                                "with the same command (only --epochs may grow)")
+    if cfg.num_epochs < done:
+        raise OptionError("--epochs", f"{path.parent} has done {done} epochs already; give at "
+                                      f"least {done} to resume it")
 
 
 def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
@@ -378,7 +382,7 @@ def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device,
             ranks: Ranks = ALONE) -> dict:
     checkpoint = load_checkpoint(path, device=str(device))
-    _check_config(path, checkpoint["config"], cfg)
+    _check_config(path, checkpoint["config"], cfg, checkpoint["epoch"])
     model.load_state_dict(checkpoint["model"])
     optimizer.load_state_dict(checkpoint["optimizer"])
     scaler.load_state_dict(checkpoint["scaler"])
