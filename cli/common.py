@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import sys
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Iterator
 from typing import Annotated
 
 import typer
@@ -12,7 +14,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from typer.core import TyperGroup
 
-from pcal.errors import PcalError, os_reason
+from pcal.errors import PcalError, PcalWarning, os_reason
 
 console = Console()
 
@@ -64,8 +66,13 @@ class OneLineErrors(TyperGroup):
     Click's box."""
 
     def main(self, *args, standalone_mode: bool = True, **kwargs):
-        """Run the command line; one line on stderr for a usage error."""
+        """Run the command line; one line on stderr for a usage error and for each kind of
+        warning of pcal's."""
         _untyped_flags(self)
+        with one_line_warnings():
+            return self._main(*args, standalone_mode=standalone_mode, **kwargs)
+
+    def _main(self, *args, standalone_mode: bool = True, **kwargs):
         if not standalone_mode:
             return super().main(*args, standalone_mode=False, **kwargs)
         try:
@@ -82,6 +89,29 @@ class OneLineErrors(TyperGroup):
             print("pcal: aborted", file=sys.stderr)
             sys.exit(1)
         sys.exit(code if isinstance(code, int) else 0)
+
+
+@contextlib.contextmanager
+def one_line_warnings() -> Iterator[None]:
+    """Print each :class:`PcalWarning` as ``pcal: warning: FILE: reason`` on stderr, the first
+    of each reason only (a folder of 4,500 scans without intensity warns once); other
+    warnings as Python prints them."""
+    seen: set[str] = set()
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", PcalWarning)
+        default = warnings.showwarning
+
+        def show(message, category, *args, **kwargs):
+            if not issubclass(category, PcalWarning):
+                return default(message, category, *args, **kwargs)
+            reason = str(message).split(": ", 1)[-1]
+            if reason not in seen:
+                seen.add(reason)
+                print(f"pcal: warning: {message}", file=sys.stderr)
+            return None
+
+        warnings.showwarning = show
+        yield
 
 
 def _untyped_flags(command) -> None:

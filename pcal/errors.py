@@ -6,6 +6,7 @@ The CLI prints ``str(error)`` as one line and exits with code 2.
 from __future__ import annotations
 
 import errno
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TypeVar
@@ -45,6 +46,16 @@ class WriteError(PcalError):
     def of(cls, path: str | Path, error: OSError) -> WriteError:
         """The error of writing ``path`` that raised ``error``, said in words."""
         return cls(path, f"cannot write: {os_reason(error)}")
+
+
+class PcalWarning(UserWarning):
+    """An input pcal can use but that is probably not what was meant (a wrong format, a file
+    of another kind); the CLI prints it as one ``pcal: warning:`` line."""
+
+
+def warn(where: str | Path, reason: str) -> None:
+    """Warn, naming the file (or option) ``where`` and the ``reason``."""
+    warnings.warn(PcalWarning(f"{where}: {reason}"), stacklevel=2)
 
 
 def os_reason(error: OSError) -> str:

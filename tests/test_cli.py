@@ -184,3 +184,16 @@ def test_device_auto_is_the_cpu_without_cuda():
 
     assert device_name("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
     assert device_name("cpu") == "cpu" and resolve_device("auto").type in ("cpu", "cuda")
+
+
+def test_a_conversion_that_ignores_most_points_warns_once(tmp_path, run_cli):
+    src = make_kitti(tmp_path / "src", {"00": 2})  # SemanticKITTI ids, converted as POSS
+    result = run_cli("convert", "--format", "semanticposs", "--task", "syn2poss", "--data", src,
+                     "--out", tmp_path / "out")
+    assert result.exit_code == 0, result.output
+    lines = [x for x in result.stderr.splitlines() if x.startswith("pcal: warning:")]
+    assert len(lines) == 1, result.stderr
+    assert "of the 400 points are ignored or of raw ids semanticposs does not define: is " \
+           "--format semanticposs right?" in lines[0]
+    ok = run_cli(*CONVERT, "--data", src, "--out", tmp_path / "ok")
+    assert ok.exit_code == 0 and "warning" not in ok.stderr

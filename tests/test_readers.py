@@ -143,3 +143,34 @@ def test_point_file_npy_and_bad_inputs(tmp_path):
         read_point_file(tmp_path / "c.npy")
     with pytest.raises(BadFileError, match=r"unknown point file type '\.txt'"):
         read_point_file(tmp_path / "x.txt")
+
+
+def _warnings_of(path):
+    import warnings
+
+    from pcal.errors import PcalWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        read_point_file(path)
+    return [str(w.message) for w in caught if issubclass(w.category, PcalWarning)]
+
+
+def test_odd_scans_read_with_a_warning(tmp_path):
+    rng = np.random.default_rng(0)
+    points = random_points(rng, 1_000)
+    np.save(tmp_path / "plain.npy", points)
+    assert _warnings_of(tmp_path / "plain.npy") == []
+    np.save(tmp_path / "xyz.npy", points[:, :3])
+    assert _warnings_of(tmp_path / "xyz.npy") == [
+        f"{tmp_path / 'xyz.npy'}: has no intensity channel: every point gets intensity 0, "
+        "which a model trained with intensity has not seen"]
+    no_return = points.copy()
+    no_return[:400, :3] = 0
+    no_return.astype(np.float32).tofile(tmp_path / "zeros.bin")
+    (said,) = _warnings_of(tmp_path / "zeros.bin")
+    assert "40% of its points lie at (0, 0, 0)" in said
+    labels = random_kitti_labels(rng, 4_000, "semantickitti")
+    kitti.write_labels(tmp_path / "000000.bin", labels)  # a .label renamed .bin
+    (said,) = _warnings_of(tmp_path / "000000.bin")
+    assert "integers read as float32, such as a .label file named .bin?" in said

@@ -27,7 +27,7 @@ from pcal.datasets.classmaps import RAW_CLASSES, ClassMap, check_side
 from pcal.datasets.formats import VAL_SHARE, NativeFormat, get_format
 from pcal.datasets.manifest import Manifest, write_manifest
 from pcal.datasets.scan import check_label_count, check_points
-from pcal.errors import BadFileError, OptionError, check_seed
+from pcal.errors import BadFileError, OptionError, check_seed, warn
 from pcal.fileio import atomic_write_text, exclusive, read_text
 
 SUMMARY_NAME = "conversion.json"
@@ -393,7 +393,21 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
+        _warn_if_mostly_ignored(summary, fmt)
         return summary
+
+
+#: Warn where more than this share of the converted points is ignored (or unknown).
+IGNORED_SHARE = 0.5
+
+
+def _warn_if_mostly_ignored(summary: ConversionSummary, fmt: str) -> None:
+    """A conversion that leaves most points ignored: the wrong --format or class map, mostly."""
+    points = summary.points
+    ignored = sum(int(c[0]) for c in summary.class_counts.values())
+    if points and ignored / points > IGNORED_SHARE:
+        warn(summary.out, f"{100 * ignored / points:.0f}% of the {points:,} points are ignored "
+                          f"or of raw ids {fmt} does not define: is --format {fmt} right?")
 
 
 def _add(summary: ConversionSummary, r: _ScanResult) -> None:

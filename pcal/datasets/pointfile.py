@@ -14,7 +14,7 @@ import numpy as np
 
 from pcal.datasets.binfiles import file_size, read_records
 from pcal.datasets.scan import check_points
-from pcal.errors import BadFileError
+from pcal.errors import BadFileError, warn
 
 SUFFIXES = (".bin", ".ply", ".pcd", ".npy")
 
@@ -71,6 +71,35 @@ def _native_stderr() -> Iterator[list[str]]:
             lines.extend(line.strip() for line in text.splitlines() if line.strip())
 
 
+#: Warn where more than this share of a scan's points lie at (0, 0, 0).
+ORIGIN_SHARE = 0.1
+#: Warn where more than this share of a .bin's values are tiny non-zero floats (subnormal):
+#: integers, such as a .label file's, read as float32.
+SUBNORMAL_SHARE = 0.5
+
+
+def warn_if_odd(path: Path, xyz: np.ndarray, intensity: np.ndarray | None) -> None:
+    """Warn (:func:`pcal.errors.warn`) of a scan that reads but is probably not what was
+    meant: many points at the origin (no-return points), no intensity channel, or a file of
+    integers read as floats (a ``.label`` renamed ``.bin``)."""
+    xyz = np.asarray(xyz)
+    if not len(xyz):
+        return
+    values = np.abs(xyz.astype(np.float32, copy=False))
+    subnormal = float(((values > 0) & (values < np.finfo(np.float32).tiny)).mean())
+    if subnormal > SUBNORMAL_SHARE:
+        warn(path, f"{100 * subnormal:.0f}% of its values are tiny non-zero floats: integers "
+                   "read as float32, such as a .label file named .bin?")
+        return
+    at_origin = float(np.all(xyz == 0, axis=1).mean())
+    if at_origin > ORIGIN_SHARE:
+        warn(path, f"{100 * at_origin:.0f}% of its points lie at (0, 0, 0), no-return points "
+                   "of the sensor? They are kept")
+    if intensity is None:
+        warn(path, "has no intensity channel: every point gets intensity 0, which a model "
+                   "trained with intensity has not seen")
+
+
 def _read_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         array = np.load(path, mmap_mode="r", allow_pickle=False)
@@ -114,6 +143,7 @@ def read_point_file(path: str | Path, columns: int | None = None,
         raise BadFileError(path, f"unknown point file type {suffix!r} "
                                  f"(pcal reads {', '.join(SUFFIXES)})")
     check_points(path, xyz if intensity is None else np.column_stack([xyz, intensity]))
+    warn_if_odd(path, xyz, intensity)
     points = np.zeros((len(xyz), 4), dtype=np.float32)
     points[:, :3] = xyz
     if intensity is not None:
