@@ -109,6 +109,10 @@ def print_summary(summary: ConversionSummary) -> None:
                   f"({summary.bytes_read / 1e6:.1f} MB in {summary.seconds:.2f} s, "
                   f"{mb_per_s:.0f} MB/s)")
     console.print("Scans per split: " + ", ".join(f"{k} {v}" for k, v in summary.scans.items()))
+    total = sum(summary.scans.values())
+    console.print(f"Point files: {summary.linked_scans:,} hard-linked to the source's (their "
+                  f"bytes need no change: no disk used), {total - summary.linked_scans:,} "
+                  "written")
     console.print(class_table("Points per class", summary.point_counts()))
     if summary.unknown_ids:
         ids = ", ".join(f"{k} ({v:,} points)" for k, v in sorted(summary.unknown_ids.items()))

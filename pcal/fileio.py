@@ -83,6 +83,24 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
+def link_or_none(source: str | Path, path: str | Path) -> bool:
+    """Make ``path`` a hard link of ``source`` (atomically: a link beside it, then a rename);
+    False, with nothing made, where the file system cannot (another device, no links)."""
+    path = Path(path)
+    tmp = _temp_beside(path)
+    tmp.unlink()
+    try:
+        os.link(source, tmp)
+    except OSError:
+        return False
+    try:
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise WriteError.of(path, e) from None
+    return True
+
+
 def atomic_write_array(path: str | Path, array: np.ndarray) -> None:
     """Write ``array`` as raw C-order bytes (``ndarray.tofile``) atomically."""
     with atomic_path(path) as tmp:

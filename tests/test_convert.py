@@ -177,3 +177,22 @@ def test_raw_intensity_keeps_nuscenes_0_to_255(tmp_path, run_cli):
     assert a.max() <= 1 < b.max() <= 255
     assert np.allclose(a, b / 255, atol=1e-6)
     assert raw.manifest.intensity_scale == 1.0 and raw.manifest.extra["raw_intensity"] is True
+
+
+def test_unchanged_point_files_are_hard_links_and_others_are_written(tmp_path):
+    import os
+
+    src = make_kitti(tmp_path / "src", {"00": 2})  # float32 x4, intensities in [0, 1]
+    summary = convert(src, tmp_path / "out", "semantickitti", TASKS["syn2kitti"])
+    assert summary.linked_scans == 2
+    for i in range(2):
+        a, b = kitti.scan_path(src, "00", i), kitti.scan_path(tmp_path / "out", "00", i)
+        assert os.path.samefile(a, b) and a.read_bytes() == b.read_bytes()
+    bright = kitti.scan_path(src, "00", 1)
+    points = np.fromfile(bright, np.float32).reshape(-1, 4)
+    points[0, 3] = 2.0  # an intensity that conversion clips: the bytes change
+    os.unlink(bright)  # (a new file: the first conversion's link keeps the old one)
+    points.tofile(bright)
+    summary = convert(src, tmp_path / "out2", "semantickitti", TASKS["syn2kitti"])
+    assert summary.linked_scans == 1 and summary.intensity_clipped == 1
+    assert not os.path.samefile(bright, kitti.scan_path(tmp_path / "out2", "00", 1))

@@ -28,7 +28,7 @@ from pcal.datasets.formats import VAL_SHARE, NativeFormat, get_format
 from pcal.datasets.manifest import Manifest, write_manifest
 from pcal.datasets.scan import check_label_count, check_points
 from pcal.errors import BadFileError, OptionError, check_seed, warn
-from pcal.fileio import atomic_write_text, exclusive, read_text
+from pcal.fileio import atomic_write_text, exclusive, link_or_none, read_text
 
 SUMMARY_NAME = "conversion.json"
 
@@ -70,6 +70,7 @@ class ConversionSummary:
     unknown_ids: Counter = field(default_factory=Counter)
     skipped: list[tuple[str, str]] = field(default_factory=list)
     intensity_clipped: int = 0
+    linked_scans: int = 0
     bytes_read: int = 0
     seconds: float = 0.0
 
@@ -91,8 +92,8 @@ class ConversionSummary:
             "point_counts": self.point_counts(),
             "unknown_ids": {int(k): int(v) for k, v in sorted(self.unknown_ids.items())},
             "skipped": [{"path": p, "why": w} for p, w in self.skipped],
-            "intensity_clipped": self.intensity_clipped, "bytes_read": self.bytes_read,
-            "seconds": round(self.seconds, 3),
+            "intensity_clipped": self.intensity_clipped, "linked_scans": self.linked_scans,
+            "bytes_read": self.bytes_read, "seconds": round(self.seconds, 3),
         }
 
 
@@ -217,6 +218,7 @@ class _ScanResult:
     unknown_ids: dict[int, int]
     intensity_clipped: int
     bytes_read: int
+    linked: bool = False
 
 
 @dataclass(frozen=True)
@@ -229,6 +231,15 @@ class _ScanConverter:
     defined: np.ndarray
     num_classes: int
     clip_intensity: bool = True
+
+    def _link_unchanged(self, p: PlannedScan, native: np.ndarray, points: np.ndarray) -> bool:
+        """Hard-link the converted points to the source where they are its very bytes (a
+        float32 x, y, z, intensity ``.bin`` whose intensities need no scaling or clipping);
+        False where they are not, or the file system cannot link."""
+        unchanged = (native.dtype == np.float32 and native.shape[1] == kitti.POINT_COLUMNS
+                     and p.scan.stat().st_size == points.nbytes
+                     and np.array_equal(native[:, 3], points[:, 3]))
+        return unchanged and link_or_none(p.scan, kitti.scan_path(self.out, p.sequence, p.index))
 
     def __call__(self, p: PlannedScan) -> _ScanResult:
         read_points, read_labels, _, _ = _LAYOUTS[self.fmt.layout]
@@ -253,13 +264,17 @@ class _ScanConverter:
         labels = unified.astype(np.uint32)
         if raw.dtype == np.uint32:
             labels |= raw & ~np.uint32(kitti.SEMANTIC_MASK)  # keep instance ids
-        kitti.write_scan(self.out, p.sequence, p.index, points, labels)
+        kitti.write_labels(kitti.label_path(self.out, p.sequence, p.index), labels)
+        linked = self._link_unchanged(p, native, points)
+        if not linked:
+            kitti.write_points(kitti.scan_path(self.out, p.sequence, p.index), points)
         return _ScanResult(
             split=p.split,
             class_counts=np.bincount(unified, minlength=self.num_classes + 1),
             unknown_ids=unknown,
             intensity_clipped=clipped,
             bytes_read=native.nbytes + raw.nbytes,
+            linked=linked,
         )
 
 
@@ -418,6 +433,7 @@ def _add(summary: ConversionSummary, r: _ScanResult) -> None:
         summary.class_counts[r.split] = r.class_counts.astype(np.int64)
     summary.unknown_ids.update(r.unknown_ids)
     summary.intensity_clipped += r.intensity_clipped
+    summary.linked_scans += r.linked
     summary.bytes_read += r.bytes_read
 
 
