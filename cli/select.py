@@ -29,10 +29,15 @@ def print_totals(totals: dict, title: str) -> None:
                   f"{totals['voxels_per_scan_max']}), {totals['open_voxels']:,} open; "
                   f"{totals['labelled_points']:,} of {totals['points']:,} points labelled "
                   f"({100 * totals['labelled_share']:.3f}%)")
+    labelled = sorted(((n, c) for n, c in totals["class_counts"].items() if c),
+                      key=lambda item: -item[1])
     table = Table("class", "labelled points", title="Labelled points per class")
-    for name, count in totals["class_counts"].items():
+    for name, count in labelled:
         table.add_row(name, f"{count:,}")
     console.print(table)
+    unlabelled = [n for n, c in totals["class_counts"].items() if not c]
+    if unlabelled:
+        console.print(f"No labelled point yet: {', '.join(unlabelled)}")
 
 
 @app.command("select", epilog="Example: pcal select --data kitti_u --store labels/ --strategy "
@@ -158,7 +163,9 @@ def store_info_cmd(
     if json_out is not None:  # first: a closed pipe on stdout must not lose it
         atomic_write_text(json_out, json.dumps(index.to_dict(), indent=2))
     made_for = index.dataset
-    console.print(f"Label store {store}: task {made_for['task']}, {made_for['source_path']} "
+    data = f"{index.data} (converted from {made_for['source_path']})" if index.data else \
+        f"converted from {made_for['source_path']}"
+    console.print(f"Label store {store}: task {made_for['task']}, dataset {data}, "
                   f"split {made_for['split']} ({counted(made_for['scans'], 'scan')}), voxel size "
                   f"{index.voxel_size} m ({index.rounding}), points per query: "
                   f"{index.point_cap}")

@@ -203,6 +203,8 @@ def test_select_cli_with_probs_dir_and_store_info(pool, tmp_path, run_cli):
     assert run_cli("annotate", "--data", pool.root, "--store", store, "--oracle").exit_code == 0
     info = run_cli("store-info", "--store", store, "--json", tmp_path / "index.json")
     assert info.exit_code == 0 and "margin (mean), eval" in info.stdout and "yes" in info.stdout
+    text = " ".join(info.stdout.split())
+    assert f"dataset {pool.root} (converted from" in text and "No labelled point yet:" in text
     assert json.loads((tmp_path / "index.json").read_text())["totals"]["scans"] == 3
 
 
@@ -239,7 +241,8 @@ def test_store_api_commits_marks_and_reloads(pool, tmp_path):
     assert other.totals == store.totals
     index = json.loads(store.index_path.read_text())
     assert list(index) == ["format", "dataset", "voxel_size", "rounding", "point_cap", "rounds",
-                           "totals"]
+                           "totals", "data"]
+    assert index["data"] == str(pool.root)  # the converted dataset, shown by store-info
     assert index["rounds"][0]["annotated"] is True
 
 

@@ -113,7 +113,8 @@ class Round:
 class StoreIndex:
     """``store.json``: the dataset split it labels (``dataset``: task, source_path, split,
     scans, classes), the selection grid, the points per voxel that a query covers
-    (:func:`pcal.voxel.point_cap`), the committed rounds, and the totals."""
+    (:func:`pcal.voxel.point_cap`), the committed rounds, the totals, and ``data``, the
+    converted dataset's folder when the store was made (shown, not checked: it may move)."""
 
     dataset: dict
     voxel_size: float
@@ -121,6 +122,7 @@ class StoreIndex:
     point_cap: int | str = "all"
     rounds: list[Round] = field(default_factory=list)
     totals: dict = field(default_factory=dict)
+    data: str | None = None
     format: int = FORMAT
 
     @classmethod
@@ -274,7 +276,7 @@ class LabelStore:
             if self.root.is_dir() and any(self.root.iterdir()):
                 raise OptionError(self.root, "is not empty and is not a label store")
             self.__dict__["index"] = StoreIndex(self.identity(dataset, split), voxel_size,
-                                                rounding, cap)
+                                                rounding, cap, data=str(dataset.root))
             self._write_index()
             return
         self.check(dataset, split, voxel_size, rounding, cap)
