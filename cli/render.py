@@ -26,7 +26,7 @@ _EXTENT = Annotated[float, typer.Option(help="Metres around the sensor in view. 
 _DEVICE = Annotated[str, typer.Option(help=f"{listed(DEVICES)}, for --checkpoint inference. "
                                       "E.g. --device cuda.")]
 #: What render-scan colours points by.
-COLOR_BY = ("gt", "pred", "selection")
+COLOR_BY = ("gt", "pred", "selection", "intensity", "height")
 
 
 def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None, pred: Path | None,
@@ -81,13 +81,24 @@ def render_errors_cmd(
     if not sources:
         raise OptionError("--pred", "give at least one --checkpoint or --pred")
     titles = list(title or [])
+    if titles and len(titles) != len(sources):
+        raise OptionError("--title", f"{len(titles)} titles for {len(sources)} panels: give "
+                                     "one per --checkpoint / --pred (checkpoints first), or none")
+    saved = {p: predictions(dataset, loaded, None, p) for p in pred or []}  # checked first
     panels = []
     for i, (ckpt, label_file) in enumerate(sources):
-        name = titles[i] if i < len(titles) else Path(ckpt or label_file).stem
-        panels.append(error_panel(loaded.points[:, :3], loaded.labels,
-                                  predictions(dataset, loaded, ckpt, label_file, device),
-                                  name))
+        labels = saved[label_file] if label_file is not None else \
+            predictions(dataset, loaded, ckpt, None, device)
+        panels.append(error_panel(loaded.points[:, :3], loaded.labels, labels,
+                                  titles[i] if titles else panel_title(ckpt or label_file)))
     _render(panels, out, view, size, point_size, extent)
+
+
+def panel_title(path: Path) -> str:
+    """A panel's default title: the run folder and file, ``asfda/best`` (not ``best``)."""
+    path = Path(path)
+    name = path.name.removesuffix(".label").removesuffix(".pt")
+    return f"{path.parent.name}/{name}" if path.parent.name else name
 
 
 @app.command("render-scan", epilog="Example: pcal render-scan --data kitti_u --scan 00/000000 "
@@ -112,7 +123,7 @@ def render_scan_cmd(
     extent: _EXTENT = 40.0, device: _DEVICE = "auto",
 ) -> None:
     """Draw a scan coloured by ground truth, by prediction, or by selection (the selected voxels' points in their class colours, the rest grey)."""  # noqa: E501
-    from pcal.render.scans import class_panel, selection_panel
+    from pcal.render.scans import class_panel, selection_panel, value_panel
 
     check_png(out)
     dataset = UnifiedDataset(data)
@@ -130,6 +141,10 @@ def render_scan_cmd(
         if store is None:
             raise OptionError("--store", "--color-by selection needs --store DIR")
         panel = selection_panel(dataset, loaded, store, boxes)
+    elif color_by in ("intensity", "height"):
+        values = loaded.points[:, 3] if color_by == "intensity" else loaded.points[:, 2]
+        panel = value_panel(loaded.points[:, :3], values, f"{scan}: {color_by}",
+                            "" if color_by == "intensity" else " m")
     else:
         raise OptionError("--color-by", f"unknown value {color_by!r} (choose "
                                         f"{listed(COLOR_BY)})")

@@ -1,6 +1,7 @@
 """Renderers: PNGs of the asked size, not blank, deterministic; error-map colours; chart data."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -113,9 +114,14 @@ def test_render_cli(sample, tmp_path, run_cli):
     base = ("--data", dataset.root, "--out")
     r = run_cli("render-errors", *base, tmp_path / "e.png", "--scan", "08/000000", "--pred",
                 tmp_path / "p.label", "--title", "perfect", "--pred", tmp_path / "p.label",
-                "--size", "800x400")
+                "--title", "again", "--size", "800x400")
     assert r.exit_code == 0, r.output
     assert_picture(tmp_path / "e.png", (800, 400))
+    for color_by in ("intensity", "height"):
+        r = run_cli("render-scan", *base, tmp_path / f"{color_by}.png", "--scan", "00/000000",
+                    "--color-by", color_by, "--size", "640x480")
+        assert r.exit_code == 0, r.output
+        assert_picture(tmp_path / f"{color_by}.png", (640, 480))
     r = run_cli("render-scan", *base, tmp_path / "s.png", "--scan", "00/000000",
                 "--color-by", "selection", "--store", store.root, "--boxes")
     assert r.exit_code == 0, r.output
@@ -132,6 +138,12 @@ def test_render_cli_errors(sample, tmp_path, run_cli):
                                   "short.label"), "has no scan 05/000009")
     assert_one_line_error(run_cli(*base, "--scan", "00/000000", "--pred", tmp_path /
                                   "short.label"), "short.label", "has 7 labels")
+    assert_one_line_error(run_cli(*base, "--scan", "00/000000", "--pred", tmp_path /
+                                  "short.label", "--pred", tmp_path / "short.label", "--title",
+                                  "one"), "--title", "1 titles for 2 panels")
+    assert_one_line_error(run_cli(*base, "--scan", "00/000000", "--checkpoint", tmp_path /
+                                  "missing.pt", "--pred", tmp_path / "short.label"),
+                          "short.label", "has 7 labels")  # before any model is loaded
     assert_one_line_error(run_cli("render-scan", "--data", dataset.root, "--scan", "00/000000",
                                   "--out", tmp_path / "y.png", "--view", "side"),
                           "--view", "unknown view 'side'")
@@ -145,3 +157,22 @@ def test_render_cli_errors(sample, tmp_path, run_cli):
 def test_store_counts_are_json(sample):
     _, store = sample
     assert json.loads(store.index_path.read_text())["totals"]["annotated_voxels"] == 3
+
+
+def test_default_panel_titles_name_the_run():
+    from cli.render import panel_title
+
+    assert panel_title(Path("runs/asfda/best.pt")) == "asfda/best"
+    assert panel_title(Path("preds/08/000000.label")) == "08/000000"
+    assert panel_title(Path("last.pt")) == "last"
+
+
+def test_value_panel_spreads_a_colormap_over_the_values():
+    from pcal.render.scans import value_panel
+
+    values = np.linspace(0, 1, 101)
+    panel = value_panel(np.zeros((101, 3)), values, "intensity")
+    assert panel.rgb.shape == (101, 3) and panel.rgb.dtype == np.uint8
+    assert not np.array_equal(panel.rgb[0], panel.rgb[-1])
+    assert [name for name, _ in panel.legend] == ["0.98", "0.74", "0.50", "0.26", "0.02"]
+    assert tuple(panel.rgb[-1]) == panel.legend[0][1]  # the top value has the top colour

@@ -43,6 +43,23 @@ def class_panel(xyz: np.ndarray, labels: np.ndarray, names: list[str], colors: l
     return Panel(xyz, table[labels], title, legend)
 
 
+def value_panel(xyz: np.ndarray, values: np.ndarray, title: str, unit: str = "",
+                colormap: str = "viridis") -> Panel:
+    """Points coloured by a number each (intensity, height) on ``colormap`` between the 2nd
+    and 98th percentile (so that a few outliers do not flatten it); the legend gives the
+    colours of five values."""
+    from matplotlib import colormaps
+
+    values = np.asarray(values, dtype=np.float64)
+    lo, hi = (np.percentile(values, [2, 98]) if len(values) else (0.0, 1.0))
+    hi = hi if hi > lo else lo + 1e-6
+    ramp = colormaps[colormap]
+    rgb = (ramp(np.clip((values - lo) / (hi - lo), 0, 1))[:, :3] * 255).astype(np.uint8)
+    legend = [(f"{v:.2f}{unit}", tuple(int(c * 255) for c in ramp(t)[:3]))
+              for t, v in zip(np.linspace(1, 0, 5), np.linspace(hi, lo, 5))]
+    return Panel(xyz, rgb, title, legend)
+
+
 def error_panel(xyz: np.ndarray, truth: np.ndarray, pred: np.ndarray, title: str) -> Panel:
     """Correct points blue, wrong ones red, ignored (ground truth 0) grey."""
     rgb = np.where((pred == truth)[:, None], CORRECT_RGB, WRONG_RGB).astype(np.uint8)
