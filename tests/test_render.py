@@ -12,7 +12,7 @@ from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
-from pcal.render.frequency import frequency_groups, log_heights, render_frequency
+from pcal.render.frequency import frequency_groups, render_frequency
 from pcal.render.scans import (
     CORRECT_RGB,
     WRONG_RGB,
@@ -90,21 +90,29 @@ def test_same_input_gives_the_same_png(sample, tmp_path):
     assert_picture(tmp_path / "a.png", (500, 400))
 
 
-def test_frequency_bars_equal_the_store_counts(sample, tmp_path):
+def test_frequency_bars_stand_on_their_class_ticks(sample, tmp_path):
     dataset, store = sample
     m = dataset.manifest
     counts = store.totals["class_counts"]
-    groups = frequency_groups(m.point_counts["train"], [counts], m.class_names)
-    plots = render_frequency(m.class_names, groups, ["split", "random"], tmp_path / "f.png",
-                             size=(900, 400))
+    groups = frequency_groups(m.point_counts["train"], [counts, counts], m.class_names)
+    chart = render_frequency(m.class_names, groups, ["split", "random", "again"],
+                             tmp_path / "f.png", size=(900, 400))
     assert_picture(tmp_path / "f.png", (900, 400))
     labelled = np.array([counts[n] for n in m.class_names], dtype=float)
-    assert np.allclose(plots[1].y[0], labelled / labelled.sum())
+    assert np.allclose(chart.bars[1, :, 2], labelled / labelled.sum())
     split = np.array([m.point_counts["train"][n] for n in m.class_names], dtype=float)
-    assert np.allclose(plots[0].y[0], split / split.sum())
-    logged = render_frequency(m.class_names, groups, ["split", "random"], tmp_path / "g.png",
-                              log=True, size=(900, 400))
-    assert np.allclose(logged[1].y[0], log_heights(labelled / labelled.sum()))
+    assert np.allclose(chart.bars[0, :, 2], split / split.sum())
+    left, width = chart.bars[..., 0], chart.bars[..., 1]
+    # each class's bars: side by side, centred on its tick, clear of the neighbours' slots
+    assert np.allclose((left[0] + left[-1] + width[-1]) / 2, chart.ticks)
+    assert np.allclose(left[1:], left[:-1] + width[:-1])
+    assert (left[0] > chart.ticks - 0.5).all() and (left[-1] + width[-1] < chart.ticks + 0.5).all()
+    w, h = chart.canvas
+    for x0, y0, x1, y1 in [chart.legend_box, *chart.label_boxes]:  # text inside the canvas
+        assert 0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h
+    render_frequency(m.class_names, groups, ["split", "random", "again"], tmp_path / "g.png",
+                     log=True, size=(900, 400))
+    assert_picture(tmp_path / "g.png", (900, 400))
 
 
 def test_render_cli(sample, tmp_path, run_cli):

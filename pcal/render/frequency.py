@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -10,15 +11,8 @@ from pcal.fileio import atomic_path
 
 SPLIT_RGB = (150, 150, 150)
 STORE_RGBS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
-
-
-#: log plots start at 10**LOG_FLOOR_DECADE (a share of 0 is drawn as no bar).
-LOG_FLOOR_DECADE = -6
-
-
-def log_heights(values: np.ndarray) -> np.ndarray:
-    """log10(share) above the floor: the bar height of a log plot (0 for shares below it)."""
-    return np.maximum(np.log10(np.maximum(values, 10.0**LOG_FLOOR_DECADE)) - LOG_FLOOR_DECADE, 0)
+#: The share of a class's slot that its bars fill (the rest separates neighbouring classes).
+GROUP_WIDTH = 0.8
 
 
 def shares(counts: dict[str, int], names: list[str]) -> np.ndarray:
@@ -33,39 +27,58 @@ def frequency_groups(split_counts: dict[str, int], store_counts: list[dict[str, 
     return np.stack([shares(split_counts, names), *(shares(c, names) for c in store_counts)])
 
 
-def render_frequency(names: list[str], groups: np.ndarray, group_titles: list[str],
-                     out: str | Path, log: bool = False, size: tuple[int, int] = (1600, 700)):
-    """Draw one bar group per class (a bar per row of ``groups``) into the PNG ``out``.
+@dataclass
+class FrequencyChart:
+    """What was drawn, in data and pixel units, for checking: each class's tick ``ticks``
+    (C,), each group's bars as (left, width, height) rows (groups, C, 3), and the pixel boxes
+    (x0, y0, x1, y1) of the legend, the tick labels and the canvas."""
 
-    With ``log``, bars are drawn as log10(share) above a floor of 1e-6 (VTK's chart axes have no
-    log scale for bars, which start at 0), with the y ticks labelled as powers of ten. Returns
-    the chart's bar plots (their ``y`` are the drawn heights) for inspection.
-    """
-    from pcal.render.scans import check_png, quiet_pyvista
+    ticks: np.ndarray
+    bars: np.ndarray
+    legend_box: tuple[float, float, float, float]
+    label_boxes: list[tuple[float, float, float, float]]
+    canvas: tuple[int, int]
+
+
+def render_frequency(names: list[str], groups: np.ndarray, group_titles: list[str],
+                     out: str | Path, log: bool = False,
+                     size: tuple[int, int] = (1600, 700)) -> FrequencyChart:
+    """Draw one bar group per class, a bar per row of ``groups``, centred on the class's tick,
+    into the PNG ``out`` (matplotlib; written atomically). With ``log`` the share axis is
+    logarithmic and a share of 0 draws no bar. The legend stands above the bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    from pcal.render.scans import check_png
 
     out = check_png(out)
-    pv = quiet_pyvista()
-    chart = pv.Chart2D()
-    width = len(groups) + 1
-    plots = []
+    ticks = np.arange(len(names), dtype=np.float64)
+    width = GROUP_WIDTH / len(groups)
+    fig, ax = plt.subplots(figsize=(size[0] / 100, size[1] / 100), dpi=100,
+                           layout="constrained")
+    bars = []
     for g, (heights, title) in enumerate(zip(groups, group_titles)):
         rgb = SPLIT_RGB if g == 0 else STORE_RGBS[(g - 1) % len(STORE_RGBS)]
-        y = log_heights(heights) if log else heights
-        plots.append(chart.bar(np.arange(len(names)) * width + g, y,
-                               color=np.array(rgb) / 255, label=title))
+        left = ticks - GROUP_WIDTH / 2 + g * width
+        drawn = np.where(heights > 0, heights, np.nan) if log else heights
+        ax.bar(left, drawn, width=width, align="edge", color=np.array(rgb) / 255, label=title)
+        bars.append(np.column_stack([left, np.full(len(names), width), heights]))
     if log:
-        decades = np.arange(LOG_FLOOR_DECADE, 1)
-        chart.y_axis.tick_locations = (decades - LOG_FLOOR_DECADE).tolist()
-        chart.y_axis.tick_labels = [f"1e{d}" if d else "1" for d in decades]
-    chart.x_axis.tick_locations = (np.arange(len(names)) * width
-                                   + (len(groups) - 1) / 2).tolist()
-    chart.x_axis.tick_labels = names
-    chart.x_axis.tick_label_size = 11
-    chart.x_axis.label = "class"
-    chart.y_axis.label = "share of points" + (" (log)" if log else "")
-    plotter = pv.Plotter(off_screen=True, window_size=list(size))
-    plotter.add_chart(chart)
-    with atomic_path(Path(out)) as tmp:
-        plotter.screenshot(str(tmp))
-    plotter.close()
-    return plots
+        ax.set_yscale("log")
+    ax.set_xticks(ticks, names, rotation=45, ha="right", rotation_mode="anchor")
+    ax.set_xlim(-0.6, len(names) - 0.4)
+    ax.set_ylabel("share of points" + (" (log scale)" if log else ""))
+    ax.grid(axis="y", alpha=0.3)
+    legend = ax.legend(loc="lower left", bbox_to_anchor=(0, 1.01), ncols=len(groups),
+                       frameon=False)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    chart = FrequencyChart(ticks, np.stack(bars), tuple(legend.get_window_extent(renderer).extents),
+                           [tuple(t.get_window_extent(renderer).extents)
+                            for t in ax.get_xticklabels()], size)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    return chart
