@@ -184,3 +184,31 @@ def test_value_panel_spreads_a_colormap_over_the_values():
     assert not np.array_equal(panel.rgb[0], panel.rgb[-1])
     assert [name for name, _ in panel.legend] == ["0.98", "0.74", "0.50", "0.26", "0.02"]
     assert tuple(panel.rgb[-1]) == panel.legend[0][1]  # the top value has the top colour
+
+
+@pytest.mark.parametrize("view", ["bev", "chase"])
+def test_every_selected_voxel_is_marked_and_the_legend_stays_off_the_points(sample, tmp_path,
+                                                                           view):
+    from pcal.render.scans import selection_panel
+
+    dataset, store = sample
+    scan = dataset.load("00/000000")
+    panel = selection_panel(dataset, scan, store.root, boxes=True)
+    assert len(panel.markers) == 3
+    drawn = render([panel], tmp_path / "s.png", view=view, size=(900, 600))
+    image = np.asarray(Image.open(tmp_path / "s.png").convert("RGB")).astype(int)
+    (x0, y0, x1, y1), = drawn.images
+    markers, inside = drawn.markers[0], drawn.inside[0]
+    if view == "bev":
+        assert inside.all()  # the sample's voxels lie within 40 m of the sensor
+    for (x, y), seen in zip(markers, inside):
+        if not seen:
+            continue  # (the chase view draws an arrow at the edge instead)
+        assert x0 <= x < x1 and y0 <= y < y1
+        ring = image[int(y) - 12:int(y) + 13, int(x) - 12:int(x) + 13]
+        assert (ring.sum(axis=2) < 60).any() and (ring[..., 2] < 80).any()  # black and gold
+    width, height = drawn.canvas
+    for tx0, ty0, tx1, ty1 in drawn.texts:  # title and legend inside the canvas
+        assert 0 <= tx0 < tx1 <= width and 0 <= ty0 < ty1 <= height
+    legend = drawn.texts[-1]
+    assert legend[0] >= x1  # beside the points, not over them
