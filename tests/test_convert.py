@@ -196,3 +196,58 @@ def test_unchanged_point_files_are_hard_links_and_others_are_written(tmp_path):
     summary = convert(src, tmp_path / "out2", "semantickitti", TASKS["syn2kitti"])
     assert summary.linked_scans == 1 and summary.intensity_clipped == 1
     assert not os.path.samefile(bright, kitti.scan_path(tmp_path / "out2", "00", 1))
+
+
+USER_MAP = """
+task: rellis2kitti
+source_format:
+  name: rellis3d
+  raw_classes: {0: void, 3: grass, 4: tree, 17: person, 18: fence}
+  intensity_scale: 1.0
+  train: ["00000"]
+  val: ["00001"]
+target_format: semantickitti
+classes:
+  - {name: person, color: [255, 30, 30], source: [17], target: [30]}
+  - {name: vegetation, color: [0, 175, 0], source: [3, 4], target: [70, 72]}
+  - {name: fence, color: [255, 120, 50], source: [18], target: [51]}
+"""
+
+
+def test_a_dataset_of_its_own_ontology_converts_with_a_user_format(tmp_path, run_cli):
+    from pcal.datasets.classmaps import load_class_map
+
+    (tmp_path / "map.yaml").write_text(USER_MAP)
+    rng = np.random.default_rng(0)
+    for seq in ("00000", "00001"):
+        points = rng.uniform(-20, 20, (300, 4)).astype(np.float32)
+        points[:, 3] = rng.uniform(0, 1, 300)
+        labels = rng.choice([0, 3, 4, 17, 18, 99], 300).astype(np.uint32)  # 99: undefined
+        kitti.write_scan(tmp_path / "rellis", seq, 0, points, labels)
+    cm = load_class_map(tmp_path / "map.yaml")
+    assert cm.source_format == "rellis3d" and cm.raw_classes("rellis3d")[17] == "person"
+    assert load_class_map_roundtrip(cm, tmp_path) == cm.to_dict()
+    result = run_cli("convert", "--data", tmp_path / "rellis", "--out", tmp_path / "u",
+                     "--format", "rellis3d", "--map", tmp_path / "map.yaml")
+    assert result.exit_code == 0, result.output
+    data = UnifiedDataset(tmp_path / "u")
+    assert data.scan_ids("train") == ["00000/000000"] and data.scan_ids("val") == ["00001/000000"]
+    scan = data.load("00000/000000")
+    raw = kitti.read_labels(tmp_path / "rellis/sequences/00000/labels/000000.label")
+    expected = np.select([raw == 17, np.isin(raw, [3, 4]), raw == 18], [1, 2, 3], 0)
+    assert np.array_equal(scan.labels, expected)
+    assert "99 (" in " ".join(result.stdout.split())  # the undefined raw id is reported
+    bad = USER_MAP.replace("name: rellis3d", "name: semantickitti")
+    (tmp_path / "bad.yaml").write_text(bad)
+    assert_bad_map = run_cli("convert", "--data", tmp_path / "rellis", "--out", tmp_path / "v",
+                             "--format", "rellis3d", "--map", tmp_path / "bad.yaml")
+    assert assert_bad_map.exit_code == 2 and "needs a new name" in assert_bad_map.stderr
+
+
+def load_class_map_roundtrip(cm, tmp_path):
+    import yaml
+
+    from pcal.datasets.classmaps import load_class_map
+
+    (tmp_path / "again.yaml").write_text(yaml.safe_dump(cm.to_dict()))
+    return load_class_map(tmp_path / "again.yaml").to_dict()

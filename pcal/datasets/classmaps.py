@@ -6,12 +6,13 @@ The tables are those of ``shared/spec/class-maps.md``. Train id 0 is "ignored"; 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from pcal.datasets.formats import NativeFormat, get_format
 from pcal.errors import OptionError, lookup
 from pcal.fileio import read_text
 
@@ -87,6 +88,23 @@ EXTRA_RGB: dict[str, tuple[int, int, int]] = {
 
 
 @dataclass(frozen=True)
+class UserFormat:
+    """A format that a class map defines for a dataset of its own ontology: the KITTI layout
+    (``sequences/SS/velodyne/*.bin`` float32 x4, ``labels/*.label`` uint32), its raw ids and
+    their names, its intensity scale and (optionally) its train / val sequences."""
+
+    native: NativeFormat
+    raw_classes: dict[int, str]
+
+    def to_dict(self) -> dict:
+        data = {"name": self.native.name, "intensity_scale": self.native.intensity_scale,
+                "raw_classes": dict(sorted(self.raw_classes.items()))}
+        if self.native.train is not None:
+            data.update(train=list(self.native.train), val=list(self.native.val))
+        return data
+
+
+@dataclass(frozen=True)
 class ClassMap:
     """The unified label space of one task and how each side's raw ids map into it.
 
@@ -100,6 +118,20 @@ class ClassMap:
     target_format: str
     source: dict[int, int] = field(repr=False)
     target: dict[int, int] = field(repr=False)
+    #: Formats this map defines itself (a dataset of its own ontology), by name.
+    user_formats: dict[str, UserFormat] = field(default_factory=dict, repr=False)
+
+    def native_format(self, name: str) -> NativeFormat:
+        """The format ``name``: one this map defines, else a built-in one."""
+        if name in self.user_formats:
+            return self.user_formats[name].native
+        return get_format(name)
+
+    def raw_classes(self, name: str) -> dict[int, str]:
+        """raw id -> class name of the format ``name`` (this map's own, or a built-in one)."""
+        if name in self.user_formats:
+            return self.user_formats[name].raw_classes
+        return RAW_CLASSES[name]
 
     @property
     def num_classes(self) -> int:
@@ -148,10 +180,14 @@ class ClassMap:
             })
         return {
             "task": self.task,
-            "source_format": self.source_format,
-            "target_format": self.target_format,
+            "source_format": self._format_data(self.source_format),
+            "target_format": self._format_data(self.target_format),
             "classes": rows,
         }
+
+    def _format_data(self, name: str) -> str | dict:
+        user = self.user_formats.get(name)
+        return name if user is None else user.to_dict()
 
 
 def raw_id_table(unified_to_raw: dict[int, int], num_classes: int) -> np.ndarray:
@@ -260,11 +296,12 @@ def _bad(path: Path, reason: str) -> OptionError:
     return OptionError(path, f"invalid class map: {reason}")
 
 
-def _raw_ids(path: Path, row: dict, side: str, fmt: str) -> list[int]:
+def _raw_ids(path: Path, row: dict, side: str, fmt: str,
+             raw_classes: dict[int, str]) -> list[int]:
     ids = row.get(side, [])
     if not isinstance(ids, list) or not all(isinstance(i, int) for i in ids):
         raise _bad(path, f"class {row.get('name')!r}: {side} must be a list of integers")
-    unknown = sorted(set(ids) - set(RAW_CLASSES[fmt]))
+    unknown = sorted(set(ids) - set(raw_classes))
     if unknown:
         raise _bad(path, f"class {row.get('name')!r}: {fmt} defines no raw id {unknown[0]}")
     return ids
@@ -277,9 +314,17 @@ def class_map_from_dict(data: dict, path: Path) -> ClassMap:
     for key in ("task", "source_format", "target_format", "classes"):
         if key not in data:
             raise _bad(path, f"missing key {key!r}")
+    user = {}
     for key in ("source_format", "target_format"):
-        if data[key] not in RAW_CLASSES:
-            raise _bad(path, f"{key} {data[key]!r} is not one of {', '.join(RAW_CLASSES)}")
+        if isinstance(data[key], dict):
+            fmt = _user_format(data[key], path, key)
+            user[fmt.native.name] = fmt
+            data = {**data, key: fmt.native.name}
+        elif data[key] not in RAW_CLASSES:
+            raise _bad(path, f"{key} {data[key]!r} is not one of {', '.join(RAW_CLASSES)}, nor "
+                             "a format of your own (name, raw_classes: see the README)")
+    raw_classes = {name: user[name].raw_classes if name in user else RAW_CLASSES[name]
+                   for name in (data["source_format"], data["target_format"])}
     rows = data["classes"]
     if not isinstance(rows, list) or not rows or len(rows) > 255:
         raise _bad(path, "classes must be a list of 1 to 255 entries")
@@ -295,13 +340,38 @@ def class_map_from_dict(data: dict, path: Path) -> ClassMap:
             raise _bad(path, f"class {row['name']!r}: color must be three integers 0-255")
         ids = {}
         for side, fmt_key in (("source", "source_format"), ("target", "target_format")):
-            ids[side] = _raw_ids(path, row, side, data[fmt_key])
+            ids[side] = _raw_ids(path, row, side, data[fmt_key], raw_classes[data[fmt_key]])
             twice = seen[side] & set(ids[side])
             if twice:
                 raise _bad(path, f"{side} raw id {min(twice)} is mapped to two classes")
             seen[side] |= set(ids[side])
         parsed.append((row["name"], color, ids["source"], ids["target"]))
-    return _task(str(data["task"]), data["source_format"], data["target_format"], parsed)
+    return replace(_task(str(data["task"]), data["source_format"], data["target_format"],
+                         parsed), user_formats=user)
+
+
+def _user_format(data: dict, path: Path, key: str) -> UserFormat:
+    """A format of the map's own: ``{name, raw_classes: {id: name}, intensity_scale, train,
+    val}`` (KITTI layout; without ``train``, val is a seeded share of each sequence)."""
+    name = data.get("name")
+    if not isinstance(name, str) or not name or name in RAW_CLASSES:
+        raise _bad(path, f"{key}: a format of your own needs a new name (not "
+                         f"{', '.join(RAW_CLASSES)})")
+    raw = data.get("raw_classes")
+    if (not isinstance(raw, dict) or not raw
+            or not all(isinstance(k, int) and 0 <= k < 1 << 16 and isinstance(v, str)
+                       for k, v in raw.items())):
+        raise _bad(path, f"{key} {name}: raw_classes must map raw ids 0-65535 to names")
+    scale = data.get("intensity_scale", 1.0)
+    if not isinstance(scale, int | float) or not 0 < scale < float("inf"):
+        raise _bad(path, f"{key} {name}: intensity_scale must be a positive number")
+    train, val = data.get("train"), data.get("val", [])
+    for split, seqs in (("train", train or []), ("val", val)):
+        if not isinstance(seqs, list) or not all(isinstance(q, str) for q in seqs):
+            raise _bad(path, f"{key} {name}: {split} must be a list of sequence names")
+    native = NativeFormat(name, "kitti", float(scale),
+                          train=None if train is None else tuple(train), val=tuple(val))
+    return UserFormat(native, dict(raw))
 
 
 def load_class_map(path: str | Path) -> ClassMap:

@@ -23,8 +23,8 @@ import numpy as np
 
 from pcal.datasets import kitti, nuscenes
 from pcal.datasets.binfiles import record_count
-from pcal.datasets.classmaps import RAW_CLASSES, ClassMap, check_side
-from pcal.datasets.formats import VAL_SHARE, NativeFormat, get_format
+from pcal.datasets.classmaps import ClassMap, check_side
+from pcal.datasets.formats import VAL_SHARE, NativeFormat
 from pcal.datasets.manifest import Manifest, write_manifest
 from pcal.datasets.scan import check_label_count, check_points
 from pcal.errors import BadFileError, OptionError, check_seed, warn
@@ -367,7 +367,7 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
     start = time.perf_counter()
     src, out = Path(src), Path(out)
     check_seed(seed)
-    native = get_format(fmt)
+    native = class_map.native_format(fmt)
     if raw_intensity:
         native = replace(native, intensity_scale=1.0)
     side = _resolve_side(class_map, native, side)
@@ -384,7 +384,7 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
             on_plan(len(planned), total_bytes)
 
         defined = np.zeros(1 << 16, dtype=bool)
-        defined[list(RAW_CLASSES[native.name])] = True
+        defined[list(class_map.raw_classes(native.name))] = True
         staging = out.with_name(f".{out.name}.converting")
         shutil.rmtree(staging, ignore_errors=True)
         converter = _ScanConverter(staging, native, class_map.lookup_table(side), defined,
