@@ -151,6 +151,71 @@ def render_scan_cmd(
     _render([panel], out, view, size, point_size, extent)
 
 
+@app.command("render-points", epilog="Example: pcal render-points scans/000123.pcd "
+                                    "--checkpoint runs/src/best.pt --color-by pred --out p.png")
+@reports_errors
+def render_points_cmd(
+    points: Annotated[Path, typer.Argument(help="A point file: .bin (x4 or x5), .ply, .pcd, "
+                                           ".npy. E.g. scans/000123.pcd.")],
+    out: Annotated[Path, typer.Option(help="PNG to write. E.g. --out scan.png.")],
+    color_by: Annotated[str, typer.Option(help="intensity, height or pred. E.g. --color-by "
+                                          "pred.")] = "height",
+    checkpoint: Annotated[Path | None, typer.Option(help="For --color-by pred: a model to "
+                                                    "predict with. E.g. --checkpoint "
+                                                    "runs/src/best.pt.")] = None,
+    pred: Annotated[Path | None, typer.Option(help="Or a .label of unified ids (pcal predict) "
+                                              "with --task for the class names. E.g. --pred "
+                                              "preds/000123.label.")] = None,
+    task: Annotated[str | None, typer.Option(help="The built-in task whose classes --pred "
+                                             "holds. E.g. --task syn2kitti.")] = None,
+    view: _VIEW = "bev", size: _SIZE = "1600x900", point_size: _POINT_SIZE = 2.0,
+    extent: _EXTENT = 40.0, device: _DEVICE = "auto",
+) -> None:
+    """Draw a point file that is in no converted dataset: coloured by intensity, height, or predicted class."""  # noqa: E501
+    from pcal.datasets.pointfile import read_point_file
+    from pcal.render.scans import class_panel, value_panel
+
+    check_png(out)
+    scan = read_point_file(points)
+    if color_by in ("intensity", "height"):
+        values = scan[:, 3] if color_by == "intensity" else scan[:, 2]
+        panel = value_panel(scan[:, :3], values, f"{points.name}: {color_by}",
+                            "" if color_by == "intensity" else " m")
+    elif color_by == "pred":
+        names, colors, labels = _predicted_classes(scan, checkpoint, pred, task, device, points)
+        panel = class_panel(scan[:, :3], labels, names, colors, f"{points.name}: prediction")
+    else:
+        raise OptionError("--color-by", f"unknown value {color_by!r} (choose intensity, "
+                                        "height or pred)")
+    _render([panel], out, view, size, point_size, extent)
+
+
+def _predicted_classes(scan: np.ndarray, checkpoint: Path | None, pred: Path | None,
+                       task: str | None, device: str, points: Path):
+    """(class names, colours, unified ids per point) from a model or a .label and a task."""
+    if (checkpoint is None) == (pred is None):
+        raise OptionError("--pred", "--color-by pred needs --checkpoint CKPT or --pred FILE")
+    if checkpoint is not None:
+        from pcal.train.predictor import Predictor
+
+        predictor = Predictor.load(checkpoint, device)
+        return predictor.task.class_names, predictor.task.colors, predictor.labels(scan)
+    if task is None:
+        raise OptionError("--task", "--pred needs --task, the classes its ids stand for")
+    from pcal.datasets.classmaps import get_task
+
+    cm = get_task(task)
+    labels = kitti.semantic(kitti.read_labels(pred)).astype(np.int64)
+    if len(labels) != len(scan):
+        raise BadFileError(pred, f"has {len(labels):,} labels but {points} has "
+                                 f"{len(scan):,} points")
+    if labels.max(initial=0) > cm.num_classes:
+        raise BadFileError(pred, f"holds id {int(labels.max())}; task {task} has "
+                                 f"{cm.num_classes} classes (unified ids, as pcal predict "
+                                 "writes without --native)")
+    return list(cm.classes), [list(c) for c in cm.colors], labels
+
+
 @app.command("render-frequency", epilog="Example: pcal render-frequency --data kitti_u --store "
                                        "runs/al/labels --store runs/asfda/labels --title AL "
                                        "--title ASFDA --log --out freq.png")

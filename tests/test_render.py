@@ -212,3 +212,26 @@ def test_every_selected_voxel_is_marked_and_the_legend_stays_off_the_points(samp
         assert 0 <= tx0 < tx1 <= width and 0 <= ty0 < ty1 <= height
     legend = drawn.texts[-1]
     assert legend[0] >= x1  # beside the points, not over them
+
+
+def test_render_a_bare_point_file(sample, tmp_path, run_cli):
+    dataset, _ = sample
+    scan = dataset.load("00/000000")
+    bare = tmp_path / "scan.npy"
+    np.save(bare, np.asarray(scan.points))
+    r = run_cli("render-points", bare, "--out", tmp_path / "h.png", "--size", "640x480")
+    assert r.exit_code == 0, r.output
+    assert_picture(tmp_path / "h.png", (640, 480))
+    kitti.write_labels(tmp_path / "p.label", scan.labels.astype(np.uint32))
+    r = run_cli("render-points", bare, "--color-by", "pred", "--pred", tmp_path / "p.label",
+                "--task", "syn2kitti", "--out", tmp_path / "p.png", "--size", "640x480")
+    assert r.exit_code == 0, r.output
+    assert_picture(tmp_path / "p.png", (640, 480))
+    assert_one_line_error(run_cli("render-points", bare, "--color-by", "pred", "--pred",
+                                  tmp_path / "p.label", "--out", tmp_path / "q.png"),
+                          "--task", "needs --task")
+    kitti.write_labels(tmp_path / "short.label", np.ones(5, np.uint32))
+    assert_one_line_error(run_cli("render-points", bare, "--color-by", "pred", "--pred",
+                                  tmp_path / "short.label", "--task", "syn2kitti", "--out",
+                                  tmp_path / "q.png"), "short.label", "has 5 labels")
+    assert not (tmp_path / "q.png").exists()
