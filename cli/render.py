@@ -123,7 +123,7 @@ def render_scan_cmd(
     extent: _EXTENT = 40.0, device: _DEVICE = "auto",
 ) -> None:
     """Draw a scan coloured by ground truth, by prediction, or by selection (the selected voxels' points in their class colours, the rest grey)."""  # noqa: E501
-    from pcal.render.scans import class_panel, selection_panel, value_panel
+    from pcal.render.scans import class_panel, selection_panel
 
     check_png(out)
     dataset = UnifiedDataset(data)
@@ -142,9 +142,7 @@ def render_scan_cmd(
             raise OptionError("--store", "--color-by selection needs --store DIR")
         panel = selection_panel(dataset, loaded, store, boxes)
     elif color_by in ("intensity", "height"):
-        values = loaded.points[:, 3] if color_by == "intensity" else loaded.points[:, 2]
-        panel = value_panel(loaded.points[:, :3], values, f"{scan}: {color_by}",
-                            "" if color_by == "intensity" else " m")
+        panel = _value_panel(np.asarray(loaded.points), color_by, scan)
     else:
         raise OptionError("--color-by", f"unknown value {color_by!r} (choose "
                                         f"{listed(COLOR_BY)})")
@@ -173,14 +171,12 @@ def render_points_cmd(
 ) -> None:
     """Draw a point file that is in no converted dataset: coloured by intensity, height, or predicted class."""  # noqa: E501
     from pcal.datasets.pointfile import read_point_file
-    from pcal.render.scans import class_panel, value_panel
+    from pcal.render.scans import class_panel
 
     check_png(out)
     scan = read_point_file(points)
     if color_by in ("intensity", "height"):
-        values = scan[:, 3] if color_by == "intensity" else scan[:, 2]
-        panel = value_panel(scan[:, :3], values, f"{points.name}: {color_by}",
-                            "" if color_by == "intensity" else " m")
+        panel = _value_panel(scan, color_by, points.name)
     elif color_by == "pred":
         names, colors, labels = _predicted_classes(scan, checkpoint, pred, task, device, points)
         panel = class_panel(scan[:, :3], labels, names, colors, f"{points.name}: prediction")
@@ -188,6 +184,15 @@ def render_points_cmd(
         raise OptionError("--color-by", f"unknown value {color_by!r} (choose intensity, "
                                         "height or pred)")
     _render([panel], out, view, size, point_size, extent)
+
+
+def _value_panel(points: np.ndarray, color_by: str, name: str):
+    """(N, 4) points coloured by ``intensity`` or ``height`` (z, metres)."""
+    from pcal.render.scans import value_panel
+
+    values = points[:, 3] if color_by == "intensity" else points[:, 2]
+    return value_panel(points[:, :3], values, f"{name}: {color_by}",
+                       "" if color_by == "intensity" else " m")
 
 
 def _predicted_classes(scan: np.ndarray, checkpoint: Path | None, pred: Path | None,
