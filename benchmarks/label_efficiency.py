@@ -221,6 +221,7 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
         "task": task, "cell": cell.name, "base": cell.base, "budget": cell.budget,
         "variant": cell.variant, "seed": seed, "val_miou": lines[-1]["val_miou"],
         "curve": [line.get("val_miou") for line in lines],
+        "loss_curve": [line.get("loss") for line in lines],
         "real_scan_miou": None if real is None else final_miou(cfg, real, "train"),
         "labelled": next((line["round"] for line in reversed(lines) if "round" in line), None),
         "epochs": len(lines), "threads": sorted({line.get("threads") for line in lines} - {None}),

@@ -49,13 +49,26 @@ def share_of_target(cell: dict[int, float], target: dict[int, float]) -> Interva
     return mean_interval([100 * cell[s] / target[s] for s in seeds]) if seeds else None
 
 
-def last_fifth_change(curve: list[float | None]) -> float | None:
-    """Mean val mIoU (points) over the last fifth of the epochs minus over the fifth before."""
+def last_fifths(curve: list[float | None]) -> tuple[float, float] | None:
+    """Means of a per-epoch curve over the fifth of the epochs before the last, and the last."""
     values = [v for v in curve if v is not None]
     fifth = max(1, len(values) // 5)
     if len(values) < 2 * fifth:
         return None
-    return 100 * (statistics.fmean(values[-fifth:]) - statistics.fmean(values[-2 * fifth:-fifth]))
+    return statistics.fmean(values[-2 * fifth:-fifth]), statistics.fmean(values[-fifth:])
+
+
+def last_fifth_change(curve: list[float | None]) -> float | None:
+    """Mean val mIoU (points) over the last fifth of the epochs minus over the fifth before."""
+    means = last_fifths(curve)
+    return None if means is None else 100 * (means[1] - means[0])
+
+
+def last_fifth_loss_change(curve: list[float | None]) -> float | None:
+    """The training loss's relative change (%) from the fifth before the last to the last:
+    whether a run converged on what it trains on (Source-only: its source)."""
+    means = last_fifths(curve)
+    return None if means is None or not means[0] else 100 * (means[1] - means[0]) / means[0]
 
 
 def differences(cells: dict[str, dict[int, dict]]) -> dict[str, dict[str, Interval]]:
@@ -115,6 +128,8 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
             if name in ("Source-only", "Target-only"):
                 changes = [last_fifth_change(r["curve"]) for r in runs.values()]
                 table[name]["last_fifth_change"] = changes
+                table[name]["last_fifth_loss_change"] = [
+                    last_fifth_loss_change(r.get("loss_curve", [])) for r in runs.values()]
                 table[name]["flat"] = all(c is not None and abs(c) <= FLAT_POINTS
                                           for c in changes)
         summary[task] = {
@@ -179,9 +194,12 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
             if cell:
                 changes = ", ".join("-" if c is None else f"{c:+.1f}"
                                     for c in cell["last_fifth_change"])
-                lines.append(f"- {name}: last fifth of the epochs vs the fifth before: "
-                             f"{changes} points per seed ({'flat' if cell['flat'] else 'NOT flat'}"
-                             f", threshold {FLAT_POINTS} point)")
+                losses = ", ".join("-" if c is None else f"{c:+.1f}%"
+                                   for c in cell["last_fifth_loss_change"])
+                flat = "flat" if cell["flat"] else "NOT flat"
+                lines.append(f"- {name}: last fifth of the epochs vs the fifth before: val "
+                             f"mIoU {changes} points per seed ({flat}, threshold "
+                             f"{FLAT_POINTS} point); training loss {losses}")
         reals = [(n, c["real_scan"]) for n, c in s["table"].items() if c.get("real_scan")]
         if reals:
             lines.append("- real SemanticKITTI scan mIoU %: " + "; ".join(

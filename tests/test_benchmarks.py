@@ -67,6 +67,7 @@ def test_paired_differences_and_shares_seed_by_seed():
     rows += [result(t, "ASFDA-vcd", s, v, real=0.05) for s, v in enumerate([0.27, 0.37, 0.46])]
     rows += [result(t, "ASFDA-random", s, v) for s, v in enumerate([0.24, 0.35, 0.43])]
     rows += [result(t, "Source-only", 0, 0.1, curve=[0.1, 0.2, 0.3, 0.4, 0.5])]
+    rows[-1]["loss_curve"] = [2.0, 1.5, 1.2, 1.0, 0.9]
     summary = summarize(rows, ())[t]
     vcd = summary["table"]["ASFDA-vcd"]
     assert vcd["miou"]["mean"] == pytest.approx(36.667, abs=1e-3) and vcd["miou"]["n"] == 3
@@ -80,7 +81,7 @@ def test_paired_differences_and_shares_seed_by_seed():
     text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
     assert "| ASFDA-vcd | 36.7 ± 23.6 (n=3) [92 ± 3%] |" in text
     assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
-    assert "Source-only: last fifth" in text and "NOT flat" in text
+    assert "Source-only: last fifth" in text and "NOT flat" in text and "training loss -10.0%" in text
 
 
 def test_the_budget_curve_comes_from_separate_runs():
@@ -103,6 +104,10 @@ def test_the_budget_curve_comes_from_separate_runs():
 
 
 def test_last_fifth_change():
+    from benchmarks.label_report import last_fifth_loss_change
+
+    assert last_fifth_loss_change([2.0] * 6 + [1.0, 1.0, 0.9, 0.9]) == pytest.approx(-10.0)
+    assert last_fifth_loss_change([1.0]) is None
     assert last_fifth_change([0.1] * 8 + [0.2, 0.2]) == pytest.approx(10.0)
     assert last_fifth_change([0.5] * 10) == 0.0
     assert last_fifth_change([0.5]) is None
