@@ -170,6 +170,9 @@ def train_cmd(
         options["point_cap"] = check_point_cap("--point-cap", point_cap)
     if config is None and resume and "out" in options and "setting" not in options:
         config = Path(options["out"]) / "config.json"  # resume a run from its own record
+        if not config.is_file():
+            raise OptionError(options["out"], "holds no run to resume (no config.json); give "
+                                              "--setting and --data to start one")
     if config is not None:
         cfg = load_config(config, **options)
     else:

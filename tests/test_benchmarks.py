@@ -81,7 +81,8 @@ def test_paired_differences_and_shares_seed_by_seed():
     text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
     assert "| ASFDA-vcd | 36.7 ± 23.6 (n=3) [92 ± 3%] |" in text
     assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
-    assert "Source-only: last fifth" in text and "NOT flat" in text and "training loss -10.0%" in text
+    assert "Source-only: last fifth" in text and "NOT flat" in text
+    assert "training loss -10.0%" in text
 
 
 def test_the_budget_curve_comes_from_separate_runs():

@@ -161,3 +161,5 @@ def test_a_finished_run_is_extended_by_resume_with_more_epochs(tmp_path, run_cli
                           "--epochs", "has done 3 epochs already; give at least 3")
     assert_one_line_error(run_cli("train", "--out", out, "--resume", "--lr", "0.5"),
                           "last.pt", "other options (schedule.lr)")
+    assert_one_line_error(run_cli("train", "--out", tmp_path / "none", "--resume"),
+                          "none", "holds no run to resume (no config.json)")
