@@ -288,10 +288,12 @@ def main() -> None:
             and (args.seeds is None or s in args.seeds)]
     command = "python -m benchmarks.label_efficiency " + " ".join(sys.argv[1:])
     if not args.report:
-        print(f"{len(runs)} runs planned, threads {threads.use(args.threads)}", flush=True)
+        todo = list(pending(runs, results))
+        print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
+              f"{threads.use(args.threads)}", flush=True)
         deadline = time.perf_counter() + 60 * args.minutes
         work = args.work or RESULTS / "tmp" / args.preset
-        for task, cell, seed in pending(runs, results):
+        for task, cell, seed in todo:
             print(f"{task} {cell.name} seed {seed} ...", flush=True)
             try:
                 r = run_one(task, cell, seed, preset, work, results, args.device,
