@@ -241,19 +241,25 @@ def run_summary(out: Path, metrics: dict) -> Table:
 
 
 def _launch_torchrun(nproc: int) -> int:
-    """Run this same command under torchrun with ``nproc`` processes; returns its exit code."""
+    """Run this same command under torchrun with ``nproc`` processes, the threads chosen for
+    this command shared out among them (a process would count its siblings as busy);
+    returns the exit code."""
+    from pcal import threads
+
     args, skip = [], False
     for arg in sys.argv[1:]:
-        if skip or arg.startswith("--nproc="):
+        if skip or arg.startswith(("--nproc=", "--threads=")):
             skip = False
             continue
-        if arg == "--nproc":
+        if arg in ("--nproc", "--threads"):
             skip = True
             continue
         args.append(arg)
+    per_process = str(max(1, threads.current() // nproc))
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
                f"--nproc_per_node={nproc}", "-m", "cli.main", *args]
-    return subprocess.run(command).returncode
+    env = {**os.environ, "PCAL_THREADS": per_process, "OMP_NUM_THREADS": per_process}
+    return subprocess.run(command, env=env).returncode
 
 
 def iou_table(evaluation, title: str) -> Table:

@@ -9,22 +9,58 @@ processes (``/proc``) when a command starts and leaves their cores to them.
 
 The count changes the last bits of float results (reductions split differently), so a command
 takes it once, at its start; ``pcal train`` records it in each epoch's metrics, and the same
-``--threads N`` reproduces a run bit for bit.
+``--threads N`` reproduces a run bit for bit. Choosing it imports no torch (commands such as
+``pcal convert`` never load it): before torch is loaded the count goes to ``OMP_NUM_THREADS``,
+which torch reads when it starts.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
-import torch
-
 from pcal.errors import OptionError
 
-#: torch's own choice (its thread count at import: the cores, or OMP_NUM_THREADS).
-DEFAULT_LIMIT = torch.get_num_threads()
+
+@functools.cache
+def default_limit() -> int:
+    """The threads torch takes by itself: ``OMP_NUM_THREADS`` where the user set it (read
+    before pcal sets it), else the physical cores this process may run on."""
+    return _omp_threads() or physical_cores()
+
+
+def current() -> int:
+    """The thread count torch has (or will take when it loads), without loading it."""
+    if "torch" in sys.modules:
+        return sys.modules["torch"].get_num_threads()
+    return _omp_threads() or default_limit()
+
+
+def _omp_threads() -> int | None:
+    given = os.environ.get("OMP_NUM_THREADS", "")
+    return int(given) if given.isdigit() and int(given) > 0 else None
+
+
+def physical_cores(cpuinfo: Path = Path("/proc/cpuinfo")) -> int:
+    """Distinct (socket, core) pairs among the CPUs this process may run on; where
+    ``cpuinfo`` cannot be read, the CPUs themselves."""
+    allowed = (os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity")
+               else set(range(os.cpu_count() or 1)))
+    try:
+        blocks = cpuinfo.read_text().split("\n\n")
+    except OSError:
+        return len(allowed)
+    cores = set()
+    for block in blocks:
+        fields = dict(line.split(":", 1) for line in block.splitlines() if ":" in line)
+        fields = {k.strip(): v.strip() for k, v in fields.items()}
+        if fields.get("processor", "").isdigit() and int(fields["processor"]) in allowed:
+            cores.add((fields.get("physical id"), fields.get("core id", fields["processor"])))
+    return len(cores) or len(allowed)
 
 
 def busy_elsewhere(proc: Path = Path("/proc"), samples: int = 3,
@@ -54,8 +90,10 @@ def _runnable_elsewhere(proc: Path) -> int:
     return count
 
 
-def free_threads(limit: int = DEFAULT_LIMIT, busy: int | None = None) -> int:
-    """``limit`` less the threads that other processes keep busy, at least 1."""
+def free_threads(limit: int | None = None, busy: int | None = None) -> int:
+    """``limit`` (None: :func:`default_limit`) less the threads that other processes keep
+    busy, at least 1."""
+    limit = default_limit() if limit is None else limit
     return max(1, limit - (busy_elsewhere() if busy is None else busy))
 
 
@@ -69,8 +107,13 @@ def parse(value: str) -> int | None:
 
 
 def use(value: str) -> int:
-    """Set torch's thread count from ``--threads`` (``auto`` or a number); return it."""
+    """Set torch's thread count from ``--threads`` (``auto`` or a number): at once where torch
+    is loaded, else through ``OMP_NUM_THREADS`` for when it is; return the count."""
     count = parse(value)
     count = free_threads() if count is None else count
-    torch.set_num_threads(count)
+    default_limit()  # the user's OMP_NUM_THREADS, read before it is set below
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(count)
+    else:
+        os.environ["OMP_NUM_THREADS"] = str(count)
     return count

@@ -84,3 +84,33 @@ def test_cli_threads_from_the_environment(monkeypatch):
         assert result.exit_code == 0 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_physical_cores_count_cores_not_hyperthreads(tmp_path):
+    allowed = sorted(os.sched_getaffinity(0))[:2]
+    if len(allowed) < 2:
+        pytest.skip("needs two CPUs this process may run on")
+    a, b = allowed
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(f"processor\t: {a}\nphysical id\t: 0\ncore id\t\t: 0\n\n"
+                       f"processor\t: {b}\nphysical id\t: 0\ncore id\t\t: 0\n\n")
+    assert threads.physical_cores(cpuinfo) == 1  # two hyperthreads of one core
+    cpuinfo.write_text(cpuinfo.read_text().replace("core id\t\t: 0\n\n", "core id\t\t: 1\n\n", 1)
+                       .replace("core id\t\t: 0\n\n", "core id\t\t: 7\n\n"))
+    assert threads.physical_cores(cpuinfo) == 2
+    assert threads.physical_cores(tmp_path / "missing") == len(os.sched_getaffinity(0))
+
+
+def test_choosing_threads_loads_no_torch():
+    code = ("import sys\n"
+            "from typer.testing import CliRunner\n"
+            "from cli.main import app\n"
+            "result = CliRunner().invoke(app, ['--threads', '1', 'info', '--help'])\n"
+            "assert result.exit_code == 0 and 'torch' not in sys.modules\n"
+            "import torch\n"
+            "print(torch.get_num_threads())\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "PCAL_THREADS")}
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            env=env, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "1"  # torch, loaded later, takes the count
