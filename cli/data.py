@@ -104,12 +104,12 @@ def convert_cmd(
 def print_summary(summary: ConversionSummary) -> None:
     """Print a conversion summary as rich tables."""
     mb_per_s = summary.bytes_read / 1e6 / max(summary.seconds, 1e-9)
-    console.print(f"[bold]Converted[/] {counted(sum(summary.scans.values()), 'scan')}, "
+    total = sum(summary.scans.values())
+    console.print(f"[bold]Converted[/] {counted(total, 'scan')}, "
                   f"{summary.points:,} points into {summary.out} "
                   f"({summary.bytes_read / 1e6:.1f} MB in {summary.seconds:.2f} s, "
                   f"{mb_per_s:.0f} MB/s)")
     console.print("Scans per split: " + ", ".join(f"{k} {v}" for k, v in summary.scans.items()))
-    total = sum(summary.scans.values())
     console.print(f"Point files: {summary.linked_scans:,} hard-linked to the source's (their "
                   f"bytes need no change: no disk used), {total - summary.linked_scans:,} "
                   "written")

@@ -35,14 +35,19 @@ def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None, pred: Pa
     if (checkpoint is None) == (pred is None):
         raise OptionError("--pred", "give --checkpoint CKPT or --pred FILE.label for each panel")
     if pred is not None:
-        labels = kitti.semantic(kitti.read_labels(pred)).astype(np.int64)
-        if len(labels) != scan.num_points:
-            raise BadFileError(pred, f"has {len(labels)} labels but scan {scan.scan_id} has "
-                                     f"{scan.num_points} points")
-        return labels
+        return saved_labels(pred, scan.num_points, f"scan {scan.scan_id}")
     from pcal.train.predictor import Predictor
 
     return Predictor.load(checkpoint, device, dataset.manifest.class_names).labels(scan)
+
+
+def saved_labels(pred: Path, num_points: int, owner: str) -> np.ndarray:
+    """The semantic ids of a ``.label`` file, which must hold one per point of ``owner``."""
+    labels = kitti.semantic(kitti.read_labels(pred)).astype(np.int64)
+    if len(labels) != num_points:
+        raise BadFileError(pred, f"has {len(labels):,} labels but {owner} has {num_points:,} "
+                                 "points")
+    return labels
 
 
 def _render(panels, out, view, size, point_size, extent) -> None:
@@ -210,10 +215,7 @@ def _predicted_classes(scan: np.ndarray, checkpoint: Path | None, pred: Path | N
     from pcal.datasets.classmaps import get_task
 
     cm = get_task(task)
-    labels = kitti.semantic(kitti.read_labels(pred)).astype(np.int64)
-    if len(labels) != len(scan):
-        raise BadFileError(pred, f"has {len(labels):,} labels but {points} has "
-                                 f"{len(scan):,} points")
+    labels = saved_labels(pred, len(scan), str(points))
     if labels.max(initial=0) > cm.num_classes:
         raise BadFileError(pred, f"holds id {int(labels.max())}; task {task} has "
                                  f"{cm.num_classes} classes (unified ids, as pcal predict "

@@ -83,7 +83,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
-def link_or_none(source: str | Path, path: str | Path) -> bool:
+def hard_link(source: str | Path, path: str | Path) -> bool:
     """Make ``path`` a hard link of ``source`` (atomically: a link beside it, then a rename);
     False, with nothing made, where the file system cannot (another device, no links)."""
     path = Path(path)

@@ -129,9 +129,7 @@ class ClassMap:
 
     def raw_classes(self, name: str) -> dict[int, str]:
         """raw id -> class name of the format ``name`` (this map's own, or a built-in one)."""
-        if name in self.user_formats:
-            return self.user_formats[name].raw_classes
-        return RAW_CLASSES[name]
+        return _raw_classes(name, self.user_formats)
 
     @property
     def num_classes(self) -> int:
@@ -323,8 +321,6 @@ def class_map_from_dict(data: dict, path: Path) -> ClassMap:
         elif data[key] not in RAW_CLASSES:
             raise _bad(path, f"{key} {data[key]!r} is not one of {', '.join(RAW_CLASSES)}, nor "
                              "a format of your own (name, raw_classes: see the README)")
-    raw_classes = {name: user[name].raw_classes if name in user else RAW_CLASSES[name]
-                   for name in (data["source_format"], data["target_format"])}
     rows = data["classes"]
     if not isinstance(rows, list) or not rows or len(rows) > 255:
         raise _bad(path, "classes must be a list of 1 to 255 entries")
@@ -340,7 +336,8 @@ def class_map_from_dict(data: dict, path: Path) -> ClassMap:
             raise _bad(path, f"class {row['name']!r}: color must be three integers 0-255")
         ids = {}
         for side, fmt_key in (("source", "source_format"), ("target", "target_format")):
-            ids[side] = _raw_ids(path, row, side, data[fmt_key], raw_classes[data[fmt_key]])
+            ids[side] = _raw_ids(path, row, side, data[fmt_key],
+                                 _raw_classes(data[fmt_key], user))
             twice = seen[side] & set(ids[side])
             if twice:
                 raise _bad(path, f"{side} raw id {min(twice)} is mapped to two classes")
@@ -348,6 +345,11 @@ def class_map_from_dict(data: dict, path: Path) -> ClassMap:
         parsed.append((row["name"], color, ids["source"], ids["target"]))
     return replace(_task(str(data["task"]), data["source_format"], data["target_format"],
                          parsed), user_formats=user)
+
+
+def _raw_classes(name: str, user_formats: dict[str, UserFormat]) -> dict[int, str]:
+    """raw id -> class name of the format ``name``: one of ``user_formats``, else built in."""
+    return user_formats[name].raw_classes if name in user_formats else RAW_CLASSES[name]
 
 
 def _user_format(data: dict, path: Path, key: str) -> UserFormat:

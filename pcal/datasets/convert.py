@@ -28,7 +28,7 @@ from pcal.datasets.formats import VAL_SHARE, NativeFormat
 from pcal.datasets.manifest import Manifest, write_manifest
 from pcal.datasets.scan import check_label_count, check_points
 from pcal.errors import BadFileError, OptionError, check_seed, warn
-from pcal.fileio import atomic_write_text, exclusive, link_or_none, read_text
+from pcal.fileio import atomic_write_text, exclusive, hard_link, read_text
 
 SUMMARY_NAME = "conversion.json"
 
@@ -239,7 +239,7 @@ class _ScanConverter:
         unchanged = (native.dtype == np.float32 and native.shape[1] == kitti.POINT_COLUMNS
                      and p.scan.stat().st_size == points.nbytes
                      and np.array_equal(native[:, 3], points[:, 3]))
-        return unchanged and link_or_none(p.scan, kitti.scan_path(self.out, p.sequence, p.index))
+        return unchanged and hard_link(p.scan, kitti.scan_path(self.out, p.sequence, p.index))
 
     def __call__(self, p: PlannedScan) -> _ScanResult:
         read_points, read_labels, _, _ = _LAYOUTS[self.fmt.layout]

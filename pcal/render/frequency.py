@@ -46,18 +46,17 @@ def render_frequency(names: list[str], groups: np.ndarray, group_titles: list[st
     """Draw one bar group per class, a bar per row of ``groups``, centred on the class's tick,
     into the PNG ``out`` (matplotlib; written atomically). With ``log`` the share axis is
     logarithmic and a share of 0 draws no bar. The legend stands above the bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     from pcal.render.scans import check_png
 
     out = check_png(out)
     ticks = np.arange(len(names), dtype=np.float64)
     width = GROUP_WIDTH / len(groups)
-    fig, ax = plt.subplots(figsize=(size[0] / 100, size[1] / 100), dpi=100,
-                           layout="constrained")
+    fig = Figure(figsize=(size[0] / 100, size[1] / 100), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)  # no pyplot: no global figure state, no backend switch
+    ax = fig.subplots()
     bars = []
     for g, (heights, title) in enumerate(zip(groups, group_titles)):
         rgb = SPLIT_RGB if g == 0 else STORE_RGBS[(g - 1) % len(STORE_RGBS)]
@@ -80,5 +79,4 @@ def render_frequency(names: list[str], groups: np.ndarray, group_titles: list[st
                             for t in ax.get_xticklabels()], size)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, dpi=100)
-    plt.close(fig)
     return chart

@@ -198,9 +198,8 @@ def probabilities_from_dir(root: Path) -> ProbabilitySource:
     writes them) or ``ROOT/SS/NNNNNN.npy``, (N, C) float."""
 
     def read(scan: Scan) -> np.ndarray:
-        path = Path(root) / f"{scan.scan_id}.probs.npy"
-        if not path.is_file():
-            path = path.with_name(f"{path.name.removesuffix('.probs.npy')}.npy")
+        saved, plain = (Path(root) / f"{scan.scan_id}{suffix}" for suffix in (".probs.npy", ".npy"))
+        path = saved if saved.is_file() else plain
         try:
             probs = np.load(path, allow_pickle=False)
         except FileNotFoundError:
