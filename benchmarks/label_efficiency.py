@@ -92,10 +92,10 @@ STRATEGIES_OF = {"synthetic->kitti64": ("random", "entropy", "margin", "vcd"),
                  "synthetic->poss40": ("random", "vcd"),
                  "nuscenes32->kitti64": ("random", "vcd")}
 PAIRED_TASK = "synthetic->kitti64"
-#: Ablations: name -> the options they change (``recipe``: pcal's own defaults for every
-#: switch instead of the official values).
+#: Ablations: name -> the options they change over the official recipe (``pcal-recipe``
+#: changes the recipe itself: :func:`pcal_recipe`).
 VARIANTS = {"eval-mode": {"select_mode": "eval"}, "no-cap": {"point_cap": "all"},
-            "pcal-recipe": "recipe"}
+            "pcal-recipe": {}}
 CURVE_BUDGETS = (1, 2, 3)
 CURVE_CELLS = ("ASFDA-vcd", "ASFDA-random")
 ABLATION_CELLS = ("AL-vcd", "ASFDA-vcd")
@@ -186,12 +186,16 @@ def cell_run(cell: Cell, task: str, data: TaskData, runs: Path, scale: Scale, se
     recipe = pcal_recipe if cell.variant == "pcal-recipe" else official_recipe
     cfg = cell_config(cell.base, data, runs, scale, seed, device,
                       recipe=functools.partial(recipe, task))
-    change = VARIANTS.get(cell.variant, {}) if cell.variant != "pcal-recipe" else {}
+    change = dict(VARIANTS.get(cell.variant, {}))
     if cfg.active:
         change = {**change, "budget": cell.budget}
     if cfg.model.init:
         change["init"] = str(runs / source_cell(cell).slug / LAST)
     return cfg.with_options(out=str(runs / cell.slug), **change)
+
+
+#: The real scan converted for a task's target once per invocation (not once per cell).
+_real_target = functools.cache(convert_real_target)
 
 
 class OutOfTimeError(Exception):
@@ -216,7 +220,7 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
         # machine; the run is seeded, so training it again gives the same model)
         train(cell_run(source_cell(cell), task, data, runs, scale, seed, device), deadline)
     lines = train(cfg, deadline)
-    real = convert_real_target(real_data, task, seed_work / "real_u")
+    real = _real_target(real_data, task, seed_work / "real_u")
     result = {
         "task": task, "cell": cell.name, "base": cell.base, "budget": cell.budget,
         "variant": cell.variant, "seed": seed, "val_miou": lines[-1]["val_miou"],
