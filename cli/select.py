@@ -99,7 +99,9 @@ def select_cmd(
                   f"Next: pcal annotate --data {data} --store {store} --oracle")
 
 
-@app.command("annotate", epilog="Example: pcal annotate --data kitti_u --store labels/ --oracle")
+@app.command("annotate", epilog="Examples: pcal annotate --data kitti_u --store labels/ "
+                                "--oracle; pcal annotate --data kitti_u --store labels/ --serve "
+                                "--checkpoint runs/src/best.pt")
 @reports_errors
 def annotate_cmd(
     data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
@@ -110,21 +112,65 @@ def annotate_cmd(
                                                     "annotator's DIR/SS/NNNNNN.label files "
                                                     "(unified ids; only queried points). E.g. "
                                                     "--import annotated/.")] = None,
+    serve: Annotated[bool, typer.Option("--serve", help="Or label them yourself in the "
+                                        "browser: serve the labelling page until Ctrl-C.")
+                     ] = False,
+    host: Annotated[str, typer.Option(help="For --serve: the address to listen on (0.0.0.0 "
+                                      "for other machines too). E.g. --host 0.0.0.0.")
+                    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="For --serve: the port (the next free one if it "
+                                      "is taken). E.g. --port 8765.")] = 8765,
+    checkpoint: Annotated[Path | None, typer.Option(help="For --serve: a model whose "
+                                                    "predictions pre-fill each voxel. E.g. "
+                                                    "--checkpoint runs/src/best.pt.")] = None,
+    device: Annotated[str, typer.Option(help=f"{listed(DEVICES)}, for --checkpoint. E.g. "
+                                        "--device cuda.")] = "auto",
 ) -> None:
-    """Label the open queries of the label store, from the ground truth or from imported files."""
+    """Label the open queries of the label store: from the ground truth, from imported files, or by hand on a page in the browser."""  # noqa: E501
     from pcal.select import rounds
 
-    if oracle == (import_dir is not None):
-        raise OptionError("--oracle", "give either --oracle or --import DIR")
+    if sum([oracle, import_dir is not None, serve]) != 1:
+        raise OptionError("--oracle", "give one of --oracle, --import DIR or --serve")
+    if checkpoint is not None and not serve:
+        raise OptionError("--checkpoint", "pre-fills the labelling page: give it with --serve")
     dataset = UnifiedDataset(data)
     label_store = LabelStore(store)
     label_store.check(dataset)
+    if serve:
+        _serve(dataset, label_store, host, port, checkpoint, device)
+        return
     source = rounds.oracle if oracle else rounds.labels_from_dir(
         import_dir, dataset.manifest.num_classes)
     progress, advance = counting_progress("annotating", len(dataset.scan_ids(label_store.split)))
     with progress:
         totals = rounds.annotate_round(dataset, label_store, source, on_scan=advance)
     print_totals(totals, f"Store {store}")
+
+
+def _serve(dataset: UnifiedDataset, store: LabelStore, host: str, port: int,
+           checkpoint: Path | None, device: str) -> None:
+    """``annotate --serve``: the page until Ctrl-C, then what was saved."""
+    from pcal.serve.server import serve
+
+    predict = None
+    if checkpoint is not None:
+        from pcal.train.predictor import Predictor
+
+        predict = Predictor.load(checkpoint, device, dataset.manifest.class_names).labels
+
+    def ready(address: str, session) -> None:
+        p = session.progress
+        console.print(f"Labelling round {session.round} of {store.root}: "
+                      f"{p.total_saved} of {counted(p.total_queried, 'voxel')} saved, in "
+                      f"{counted(len(session.scan_ids), 'scan')}. Open {address} in a browser; "
+                      "Ctrl-C stops (every saved voxel is in the store).", highlight=False)
+
+    session = serve(dataset, store, host, port, predict, on_ready=ready)
+    p = session.progress
+    done = "the round is annotated" if session.done else \
+        f"{p.total_queried - p.total_saved} still open"
+    console.print(f"Saved {p.total_saved} of {counted(p.total_queried, 'voxel')} of round "
+                  f"{session.round} in {store.root}: {done}.", highlight=False)
 
 
 @app.command("export-queries", epilog="Example: pcal export-queries --data kitti_u --store "

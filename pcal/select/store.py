@@ -84,6 +84,13 @@ class ScanLabels:
         self.labels[points] = labels
         self.labelled_round[points] = round_
 
+    def reopen(self, round_: int, key: np.ndarray, points: np.ndarray) -> None:
+        """Undo :meth:`annotate`: query (round_, key) open again, ``points`` unlabelled."""
+        match = (self.queries[:, 0] == round_) & np.all(self.queries[:, 1:4] == key, axis=1)
+        self.queries[match, 4] = 0
+        self.labels[points] = 0
+        self.labelled_round[points] = 0
+
     def to_bytes(self) -> bytes:
         """The record as a compressed .npz."""
         buffer = io.BytesIO()
@@ -355,6 +362,12 @@ class LabelStore:
         self.index.totals = {}
         self._write_index()
 
+    def reopen_round(self) -> None:
+        """Mark the last round open again (a query of it was reopened) and forget the totals;
+        writes the index."""
+        self.index.rounds[-1].annotated = False
+        self.begin_annotation()
+
     def mark_annotated(self, totals: Totals) -> None:
         """Record annotation: the new totals and, where no query is open, every round as
         annotated; writes the index."""
@@ -397,6 +410,21 @@ class LabelStore:
         stale = record.labelled_round > committed
         record.labels[stale], record.labelled_round[stale] = 0, 0
         return record
+
+    def committed_queries(self, scan_id: str) -> np.ndarray:
+        """One scan's query rows of the committed rounds, read without its labels (a scan
+        with no record has none)."""
+        path = self.scan_path(scan_id)
+        if not path.is_file():
+            return np.zeros((0, 5), np.int64)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                queries = data["queries"]
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+            raise ManifestError(path, f"unreadable label store record ({e})") from None
+        if queries.ndim != 2 or queries.shape[1] != 5:
+            raise ManifestError(path, f"queries have shape {queries.shape}, not (Q, 5)")
+        return queries[queries[:, 0] <= len(self.rounds)]
 
     def query_points(self, scan: Scan, open_only: bool = False) -> ScanQueries:
         """The scan's record and its queries (all, or only the open ones) located among its

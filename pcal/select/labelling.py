@@ -1,0 +1,227 @@
+"""A person labelling the open round of a label store, one queried voxel at a time.
+
+The browser page (:mod:`pcal.serve.page`) is a view of a :class:`LabellingSession`: it shows
+the session's scans and voxels and turns key presses into the session's edits. Every edit that
+completes a voxel is written to the store at once, as ``annotate --import`` writes it (the
+scan's record atomically, only the query's points, ids of the task); while labelling goes on
+the index's totals are unknown (``{}``) and they are counted again when the round is done or
+the session closes. The caller holds the store's lock for the session's life.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pcal.datasets.scan import Scan
+from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import OptionError
+from pcal.select.store import LabelStore
+
+#: A point of a voxel no one has labelled yet (and no model pre-filled).
+UNLABELLED = -1
+#: Scans kept loaded (points, grid, predictions) while a person moves between them.
+CACHED_SCANS = 4
+
+
+@dataclass
+class VoxelQuery:
+    """One queried voxel: its query (round, key), the points it covers (indices into the
+    scan), its bounds in metres, the labels shown (one per point; :data:`UNLABELLED` where none
+    yet) and whether they are saved in the store."""
+
+    round: int
+    key: np.ndarray
+    points: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    labels: np.ndarray
+    saved: bool = False
+
+    @property
+    def center(self) -> np.ndarray:
+        """The voxel's centre, in metres."""
+        return (self.lower + self.upper) / 2
+
+    @property
+    def complete(self) -> bool:
+        """Whether every point has a label."""
+        return bool(np.all(self.labels != UNLABELLED))
+
+
+@dataclass
+class ScanWork:
+    """A scan being labelled: its points, its queried voxels of the open round and the
+    model's predicted ids (1..C per point) where a model pre-fills."""
+
+    scan: Scan
+    voxels: list[VoxelQuery]
+    predicted: np.ndarray | None = None
+
+    @property
+    def saved(self) -> int:
+        """Voxels saved in the store."""
+        return sum(v.saved for v in self.voxels)
+
+
+@dataclass
+class Edit:
+    """What one action changed, for undo: a voxel's labels and saved state before it."""
+
+    scan_id: str
+    voxel: int
+    labels: np.ndarray
+    saved: bool
+
+
+@dataclass
+class Progress:
+    """Voxels saved and queried per scan of the open round."""
+
+    saved: dict[str, int] = field(default_factory=dict)
+    queried: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def total_saved(self) -> int:
+        """Voxels saved over all scans."""
+        return sum(self.saved.values())
+
+    @property
+    def total_queried(self) -> int:
+        """Voxels queried over all scans."""
+        return sum(self.queried.values())
+
+
+class LabellingSession:
+    """The open round of ``store`` (whose lock the caller holds) on ``dataset``, labelled by
+    a person; ``predict`` (scan -> (N,) ids 1..C) pre-fills each voxel's labels.
+
+    Raises :class:`OptionError` naming the store where it has no open round.
+    """
+
+    def __init__(self, dataset: UnifiedDataset, store: LabelStore,
+                 predict: Callable[[Scan], np.ndarray] | None = None) -> None:
+        store.check(dataset)
+        open_round = store.open_round()
+        if open_round is None:
+            raise OptionError(store.root, "has no open queries to label (run pcal select, or "
+                                          "pcal train --pause-for-annotation, first)")
+        self.dataset = dataset
+        self.store = store
+        self.round = open_round.round
+        self.predict = predict
+        self.class_names = dataset.manifest.class_names
+        self.progress = Progress()
+        for scan_id in dataset.scan_ids(store.split):
+            rows = store.committed_queries(scan_id)
+            rows = rows[rows[:, 0] == self.round]
+            if len(rows):
+                self.progress.queried[scan_id] = len(rows)
+                self.progress.saved[scan_id] = int((rows[:, 4] == 1).sum())
+        self.scan_ids = list(self.progress.queried)
+        self._loaded: OrderedDict[str, ScanWork] = OrderedDict()
+        self._undo: list[Edit] = []
+        self._writing = False
+
+    @property
+    def done(self) -> bool:
+        """Whether every voxel of the round is saved."""
+        return self.progress.total_saved == self.progress.total_queried
+
+    def work(self, scan_id: str) -> ScanWork:
+        """The scan with its queried voxels (loaded on first use, a few kept)."""
+        if scan_id in self._loaded:
+            self._loaded.move_to_end(scan_id)
+            return self._loaded[scan_id]
+        if scan_id not in self.progress.queried:
+            raise OptionError("--store", f"scan {scan_id} has no queries in round {self.round}")
+        scan = self.dataset.load(scan_id, with_labels=False)
+        predicted = self.predict(scan) if self.predict is not None else None
+        queries = self.store.query_points(scan)
+        lower, upper = queries.bounds()
+        voxels = []
+        for q, row in enumerate(queries.rows):
+            if row[0] != self.round:
+                continue
+            points = queries.points(q)
+            saved = bool(row[4])
+            if saved:
+                labels = queries.record.labels[points].astype(np.int64)
+            elif predicted is not None:
+                labels = predicted[points].astype(np.int64)
+            else:
+                labels = np.full(len(points), UNLABELLED, np.int64)
+            voxels.append(VoxelQuery(int(row[0]), row[1:4].copy(), points, lower[q], upper[q],
+                                     labels, saved))
+        self._loaded[scan_id] = ScanWork(scan, voxels, predicted)
+        while len(self._loaded) > CACHED_SCANS:
+            self._loaded.popitem(last=False)
+        return self._loaded[scan_id]
+
+    def label(self, scan_id: str, voxel: int, class_id: int,
+              points: np.ndarray | None = None, save: bool = False) -> None:
+        """Give ``class_id`` (1..C) to ``points`` (a mask over the voxel's points; all where
+        None) of voxel ``voxel``; with ``save`` the voxel is then written to the store."""
+        if not 1 <= class_id <= len(self.class_names):
+            raise OptionError("class", f"{class_id} is not a class of the task "
+                                       f"(1..{len(self.class_names)})")
+        query = self.work(scan_id).voxels[voxel]
+        self._remember(scan_id, voxel)
+        query.labels[slice(None) if points is None else points] = class_id
+        if save:
+            self._write(scan_id, query, saved=True)
+
+    def save(self, scan_id: str, voxel: int) -> None:
+        """Write voxel ``voxel`` as shown to the store (accepting pre-filled labels); raises
+        :class:`OptionError` while a point has no label."""
+        query = self.work(scan_id).voxels[voxel]
+        if not query.complete:
+            missing = int((query.labels == UNLABELLED).sum())
+            raise OptionError("voxel", f"{missing} of its {len(query.labels)} points have no "
+                                       "label yet")
+        self._remember(scan_id, voxel)
+        self._write(scan_id, query, saved=True)
+
+    def undo(self) -> tuple[str, int] | None:
+        """Take back the last edit (reopening a voxel in the store where the edit saved it);
+        returns the scan and voxel it touched, None where there is nothing to undo."""
+        if not self._undo:
+            return None
+        edit = self._undo.pop()
+        query = self.work(edit.scan_id).voxels[edit.voxel]
+        was_saved = query.saved
+        query.labels[:] = edit.labels
+        if edit.saved or was_saved:
+            self._write(edit.scan_id, query, saved=edit.saved)
+        return edit.scan_id, edit.voxel
+
+    def close(self) -> None:
+        """Count the store's totals again if anything was written (they are unknown while
+        labelling goes on)."""
+        if self._writing:
+            self.store.mark_annotated(self.store.count(self.dataset))
+            self._writing = False
+
+    def _remember(self, scan_id: str, voxel: int) -> None:
+        query = self.work(scan_id).voxels[voxel]
+        self._undo.append(Edit(scan_id, voxel, query.labels.copy(), query.saved))
+
+    def _write(self, scan_id: str, query: VoxelQuery, saved: bool) -> None:
+        """Write the scan's record with ``query`` answered (``saved``) or open again."""
+        scan = self.work(scan_id).scan
+        record = self.store.load_scan(scan_id, scan.num_points)
+        if saved:
+            record.annotate(query.round, query.key, query.points, query.labels.astype(np.uint16))
+        else:
+            record.reopen(query.round, query.key, query.points)
+        if not self._writing or (not saved and self.done):
+            self.store.reopen_round() if self.done else self.store.begin_annotation()
+            self._writing = True
+        self.store.save_scan(record)
+        self.progress.saved[scan_id] += int(saved) - int(query.saved)
+        query.saved = saved
+        if self.done:
+            self.close()

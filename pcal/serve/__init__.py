@@ -1,0 +1,1 @@
+"""The labelling page in the browser (``pcal annotate --serve``)."""

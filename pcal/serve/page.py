@@ -1,0 +1,382 @@
+"""The labelling page: a viser server showing a :class:`LabellingSession` in the browser.
+
+Each browser tab is a viser client with its own place (scan, voxel, selection, colouring);
+all tabs share the session, so labels saved in one show in the others. Callbacks are
+``async`` and never await: viser runs them one at a time on its event loop, in the order the
+keys arrived, so two tabs never write the store at once.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+import viser
+
+from pcal.errors import PcalError
+from pcal.select.labelling import LabellingSession, ScanWork, VoxelQuery
+from pcal.serve import view
+
+#: Keys of classes 1..10; with Shift held, classes 11..20.
+CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")
+COLOR_MODES = ("intensity", "prediction")
+#: World-space point sizes (metres): the scan, the other queried voxels, the current voxel.
+SCAN_POINT, QUERY_POINT, VOXEL_POINT = 0.04, 0.05, 0.06
+KEY_HELP = """**Keys** (click the scene first)
+
+| key | does |
+|---|---|
+| 1..9, 0 | class 1..10 (Shift: 11..20): the selection, or else all points, saved |
+| Enter | save the voxel as shown (accept the pre-filled labels) |
+| → / ← | next / previous voxel |
+| PgDn / PgUp | next / previous scan |
+| Shift + drag | select the points in a rectangle |
+| Shift + click | brush: select the points under the cursor |
+| I / Esc | invert / clear the selection |
+| Z | undo |
+| C | colour by intensity / prediction |
+| F | fly to the voxel again |
+"""
+
+
+def class_key(class_id: int) -> str:
+    """The key of class ``class_id`` (1..20) as the page shows it, e.g. ``3`` or ``Shift+1``.
+
+    >>> class_key(3), class_key(10), class_key(11)
+    ('3', '0', 'Shift+1')
+    """
+    key = CLASS_KEYS[(class_id - 1) % 10]
+    return key if class_id <= 10 else f"Shift+{key}"
+
+
+@dataclass
+class ClientView:
+    """One tab's place in the session: scan, voxel, selected points, colouring, message."""
+
+    client: viser.ClientHandle
+    scan_id: str
+    voxel: int = 0
+    selection: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    color_mode: str = "intensity"
+    message: str = ""
+    gui: dict = field(default_factory=dict)
+
+
+class LabellingPage:
+    """The page of ``session`` on ``server``; ``lock`` guards the session against the thread
+    that closes it."""
+
+    def __init__(self, server: viser.ViserServer, session: LabellingSession,
+                 lock: threading.Lock) -> None:
+        self.server = server
+        self.session = session
+        self.lock = lock
+        self.colors = [c["color"] for c in session.dataset.manifest.classes]
+        self.views: dict[int, ClientView] = {}
+        server.on_client_connect(self._connect)
+        server.on_client_disconnect(lambda client: self.views.pop(client.client_id, None))
+
+    # ---- per tab set-up -------------------------------------------------------------------
+
+    async def _connect(self, client: viser.ClientHandle) -> None:
+        with self.lock:
+            first = self._next_open(self.session.scan_ids[0], -1) or \
+                (self.session.scan_ids[0], 0)
+            v = ClientView(client, first[0], first[1])
+            if self.session.predict is not None:
+                v.color_mode = "prediction"
+            self.views[client.client_id] = v
+            client.gui.configure_theme(dark_mode=True, control_width="large", show_logo=False)
+            client.scene.set_up_direction("+z")
+            self._build_gui(v)
+            self._bind_keys(v)
+            client.scene.on_rect_select(modifier="shift")(self._on(self._rectangle))
+            client.scene.on_click(modifier="shift")(self._on(self._brush))
+            self._show_scan(v)
+            self._refresh(v)
+
+    def _build_gui(self, v: ClientView) -> None:
+        gui = v.client.gui
+        v.gui["title"] = gui.add_markdown("")
+        v.gui["progress"] = gui.add_progress_bar(0.0)
+        v.gui["scan"] = gui.add_dropdown("Scan", self._scan_options(),
+                                          initial_value=self._scan_option(v.scan_id))
+        v.gui["scan"].on_update(self._on(self._choose_scan))
+        v.gui["status"] = gui.add_markdown("")
+        v.gui["palette"] = gui.add_html("")
+        with gui.add_folder("Buttons", expand_by_default=False):
+            for label, action in (("Save voxel (Enter)", self._accept),
+                                  ("Next voxel (→)", self._next_voxel),
+                                  ("Previous voxel (←)", self._previous_voxel),
+                                  ("Undo (Z)", self._undo),
+                                  ("Colour: intensity / prediction (C)", self._toggle_color)):
+                gui.add_button(label).on_click(self._on(action))
+            v.gui["brush"] = gui.add_slider("Brush radius (m)", 0.01, 0.25, 0.01, 0.05)
+            for class_id, name in enumerate(self.session.class_names, start=1):
+                gui.add_button(f"{class_key(class_id)}: {name}",
+                               color=tuple(self.colors[class_id - 1])
+                               ).on_click(self._on(self._class_action(class_id)))
+        gui.add_markdown(KEY_HELP)
+
+    def _bind_keys(self, v: ClientView) -> None:
+        gui = v.client.gui
+        for class_id, name in enumerate(self.session.class_names[:20], start=1):
+            gui.add_command(f"Class {class_id}: {name}", hotkey=CLASS_KEYS[(class_id - 1) % 10],
+                            modifier=None if class_id <= 10 else "shift"
+                            ).on_trigger(self._on(self._class_action(class_id)))
+        for label, key, action in (("Save voxel", "enter", self._accept),
+                                   ("Next voxel", "arrowright", self._next_voxel),
+                                   ("Previous voxel", "arrowleft", self._previous_voxel),
+                                   ("Next scan", "pagedown", self._next_scan),
+                                   ("Previous scan", "pageup", self._previous_scan),
+                                   ("Invert selection", "I", self._invert),
+                                   ("Clear selection", "escape", self._clear),
+                                   ("Undo", "Z", self._undo),
+                                   ("Colour by intensity / prediction", "C", self._toggle_color),
+                                   ("Fly to the voxel", "F", self._fly)):
+            gui.add_command(label, hotkey=key).on_trigger(self._on(action))
+
+    def _on(self, action):
+        """A viser callback running ``action(view, event)`` for the tab that sent the event,
+        under the lock; a refused edit becomes the tab's message; the tab is redrawn."""
+
+        async def callback(event) -> None:
+            v = self.views.get(event.client.client_id) if event.client is not None else None
+            if v is None:  # a tab gone, or a value the server set (no client)
+                return
+            with self.lock:
+                v.message = ""
+                try:
+                    action(v, event)
+                except PcalError as e:
+                    v.message = f"Not done: {e.reason}"
+                self._refresh(v)
+
+        return callback
+
+    # ---- actions: (view, event) -> None ---------------------------------------------------
+
+    def _class_action(self, class_id: int):
+        def label(v: ClientView, event) -> None:
+            if v.selection.any():
+                count = int(v.selection.sum())
+                self.session.label(v.scan_id, v.voxel, class_id, points=v.selection)
+                v.message = f"{count} selected points: {self.session.class_names[class_id - 1]}"
+                self._select_none(v)
+            else:
+                self.session.label(v.scan_id, v.voxel, class_id, save=True)
+                self._after_save(v)
+        return label
+
+    def _accept(self, v: ClientView, event) -> None:
+        self.session.save(v.scan_id, v.voxel)
+        self._after_save(v)
+
+    def _next_voxel(self, v: ClientView, event) -> None:
+        self._step_voxel(v, +1)
+
+    def _previous_voxel(self, v: ClientView, event) -> None:
+        self._step_voxel(v, -1)
+
+    def _next_scan(self, v: ClientView, event) -> None:
+        self._step_scan(v, +1)
+
+    def _previous_scan(self, v: ClientView, event) -> None:
+        self._step_scan(v, -1)
+
+    def _choose_scan(self, v: ClientView, event) -> None:
+        scan_id = v.gui["scan"].value.split(" ")[0]
+        if scan_id != v.scan_id:
+            self._go(v, scan_id, 0)
+
+    def _invert(self, v: ClientView, event) -> None:
+        v.selection = ~v.selection
+
+    def _clear(self, v: ClientView, event) -> None:
+        self._select_none(v)
+
+    def _undo(self, v: ClientView, event) -> None:
+        touched = self.session.undo()
+        if touched is None:
+            v.message = "Nothing to undo"
+            return
+        self._go(v, *touched)
+        self._refresh_others(v)
+
+    def _toggle_color(self, v: ClientView, event) -> None:
+        if self.session.predict is None:
+            v.message = "No model predictions to colour by (start with --checkpoint)"
+            return
+        v.color_mode = COLOR_MODES[1 - COLOR_MODES.index(v.color_mode)]
+        self._draw_scan_points(v)
+
+    def _fly(self, v: ClientView, event) -> None:
+        self._fly_to(v)
+
+    def _rectangle(self, v: ClientView, event) -> None:
+        camera = v.client.camera
+        pinhole = view.Camera(camera.position, camera.wxyz, camera.fov, camera.aspect)
+        xyz = self._work(v).scan.points[self._query(v).points, :3]
+        v.selection |= view.in_rectangle(pinhole, xyz, event.screen_min, event.screen_max)
+
+    def _brush(self, v: ClientView, event) -> None:
+        xyz = self._work(v).scan.points[self._query(v).points, :3]
+        v.selection |= view.near_ray(xyz, np.array(event.ray_origin),
+                                     np.array(event.ray_direction), v.gui["brush"].value)
+
+    # ---- moving about ---------------------------------------------------------------------
+
+    def _work(self, v: ClientView) -> ScanWork:
+        return self.session.work(v.scan_id)
+
+    def _query(self, v: ClientView) -> VoxelQuery:
+        return self._work(v).voxels[v.voxel]
+
+    def _after_save(self, v: ClientView) -> None:
+        """After a voxel is saved: on to the next open voxel (this scan first), and every
+        tab's progress redrawn."""
+        target = self._next_open(v.scan_id, v.voxel)
+        if target is None:
+            v.message = f"Round {self.session.round} is labelled: every queried voxel is saved"
+        else:
+            self._go(v, *target)
+        self._refresh_others(v)
+
+    def _next_open(self, scan_id: str, voxel: int) -> tuple[str, int] | None:
+        """The first unsaved voxel after (scan_id, voxel), going on through the scans."""
+        ids = self.session.scan_ids
+        start = ids.index(scan_id)
+        for step in range(len(ids) + 1):
+            candidate = ids[(start + step) % len(ids)]
+            if self.session.progress.saved[candidate] == self.session.progress.queried[candidate]:
+                continue
+            voxels = self.session.work(candidate).voxels
+            first = voxel + 1 if step == 0 else 0
+            for index in range(first, len(voxels)):
+                if not voxels[index].saved:
+                    return candidate, index
+            if step == 0 and any(not q.saved for q in voxels[:first]):
+                return candidate, next(i for i, q in enumerate(voxels) if not q.saved)
+        return None
+
+    def _step_voxel(self, v: ClientView, step: int) -> None:
+        count = len(self._work(v).voxels)
+        index = v.voxel + step
+        if 0 <= index < count:
+            self._go(v, v.scan_id, index)
+        else:
+            self._step_scan(v, step, last=step < 0)
+
+    def _step_scan(self, v: ClientView, step: int, last: bool = False) -> None:
+        ids = self.session.scan_ids
+        scan_id = ids[(ids.index(v.scan_id) + step) % len(ids)]
+        self._go(v, scan_id, len(self.session.work(scan_id).voxels) - 1 if last else 0)
+
+    def _go(self, v: ClientView, scan_id: str, voxel: int) -> None:
+        changed_scan = scan_id != v.scan_id
+        v.scan_id, v.voxel = scan_id, voxel
+        self._select_none(v)
+        if changed_scan:
+            self._show_scan(v)
+        else:
+            self._draw_queries(v)
+            self._fly_to(v)
+
+    def _select_none(self, v: ClientView) -> None:
+        v.selection = np.zeros(len(self._query(v).points), bool)
+
+    # ---- drawing --------------------------------------------------------------------------
+
+    def _show_scan(self, v: ClientView) -> None:
+        self._select_none(v)
+        self._draw_scan_points(v)
+        self._draw_queries(v)
+        self._fly_to(v)
+
+    def _draw_scan_points(self, v: ClientView) -> None:
+        work = self._work(v)
+        points = work.scan.points
+        if v.color_mode == "prediction" and work.predicted is not None:
+            colors = view.class_rgb(work.predicted, self.colors)
+        else:
+            colors = view.intensity_rgb(points[:, 3])
+        v.client.scene.add_point_cloud("/scan", points[:, :3].astype(np.float32), colors,
+                                       point_size=SCAN_POINT, point_shading="flat")
+
+    def _draw_queries(self, v: ClientView) -> None:
+        """The queried voxels as boxes, their points (open ones highlighted, saved ones in
+        their classes) and the current voxel's points in their labels or the selection."""
+        work = self._work(v)
+        xyz = work.scan.points[:, :3].astype(np.float32)
+        others = [q for i, q in enumerate(work.voxels) if i != v.voxel]
+        edges = np.concatenate([view.box_edges(q.lower, q.upper) for q in work.voxels])
+        box_colors = [view.CURRENT_BOX_RGB if i == v.voxel else
+                      view.SAVED_BOX_RGB if q.saved else view.OPEN_RGB
+                      for i, q in enumerate(work.voxels)]
+        v.client.scene.add_line_segments(
+            "/boxes", edges, np.repeat(np.array(box_colors, np.uint8), 12 * 2, axis=0
+                                       ).reshape(-1, 2, 3),
+            thickness=2.0, thickness_units="screen")
+        if others:
+            points = np.concatenate([q.points for q in others])
+            colors = np.concatenate([view.class_rgb(q.labels, self.colors) if q.saved else
+                                     np.tile(np.array(view.OPEN_RGB, np.uint8), (len(q.points), 1))
+                                     for q in others])
+            v.client.scene.add_point_cloud("/queried", xyz[points], colors,
+                                           point_size=QUERY_POINT, point_shading="flat")
+        query = work.voxels[v.voxel]
+        colors = view.class_rgb(query.labels, self.colors)
+        colors[v.selection] = view.SELECTED_RGB
+        v.client.scene.add_point_cloud("/voxel", xyz[query.points], colors,
+                                       point_size=VOXEL_POINT, point_shading="flat")
+
+    def _fly_to(self, v: ClientView) -> None:
+        position, look_at = view.camera_pose(self._query(v).center)
+        v.client.camera.position = position
+        v.client.camera.look_at = look_at
+
+    def _refresh(self, v: ClientView) -> None:
+        """Redraw the tab's text and the current voxel."""
+        session = self.session
+        progress = session.progress
+        query = self._query(v)
+        saved, queried = progress.total_saved, progress.total_queried
+        v.gui["title"].content = (f"**pcal annotate** · round {session.round} · "
+                                  f"{saved} of {queried} voxels saved")
+        v.gui["progress"].value = 100.0 * saved / queried
+        v.gui["scan"].options = self._scan_options()
+        v.gui["scan"].value = self._scan_option(v.scan_id)
+        counts = np.bincount(query.labels + 1, minlength=len(session.class_names) + 2)
+        labelled = ", ".join(f"{session.class_names[c - 1]} {counts[c + 1]}"
+                             for c in range(1, len(session.class_names) + 1) if counts[c + 1])
+        state = "saved" if query.saved else "open"
+        unlabelled = f", unlabelled {counts[0]}" if counts[0] else ""
+        v.gui["status"].content = (
+            f"Scan **{v.scan_id}** · voxel **{v.voxel + 1} of {len(self._work(v).voxels)}** "
+            f"({state}) · {len(query.points)} points\n\n"
+            f"Labels: {labelled or 'none'}{unlabelled}\n\n"
+            f"Selected: {int(v.selection.sum())} points\n\n"
+            f"{v.message}")
+        v.gui["palette"].content = self._palette(counts[2:])
+        self._draw_queries(v)
+
+    def _refresh_others(self, v: ClientView) -> None:
+        for other in list(self.views.values()):
+            if other is not v:
+                self._refresh(other)
+
+    def _palette(self, counts: np.ndarray) -> str:
+        rows = "".join(
+            f'<tr><td style="background:rgb({r},{g},{b});width:14px"></td>'
+            f"<td><b>{class_key(i)}</b></td><td>{name}</td><td>{counts[i - 1] or ''}</td></tr>"
+            for i, (name, (r, g, b)) in enumerate(zip(self.session.class_names, self.colors),
+                                                  start=1))
+        return f'<table style="font-size:12px;border-spacing:4px 1px">{rows}</table>'
+
+    def _scan_option(self, scan_id: str) -> str:
+        p = self.session.progress
+        return f"{scan_id} ({p.saved[scan_id]}/{p.queried[scan_id]})"
+
+    def _scan_options(self) -> list[str]:
+        return [self._scan_option(s) for s in self.session.scan_ids]

@@ -1,0 +1,63 @@
+"""Serving the labelling page: the store locked, the session open, until Ctrl-C or SIGTERM."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from pcal.datasets.scan import Scan
+from pcal.datasets.unified import UnifiedDataset
+from pcal.select.labelling import LabellingSession
+from pcal.select.store import LabelStore
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+
+
+def serve(dataset: UnifiedDataset, store: LabelStore, host: str = DEFAULT_HOST,
+          port: int = DEFAULT_PORT, predict: Callable[[Scan], np.ndarray] | None = None,
+          on_ready: Callable[[str, LabellingSession], None] | None = None,
+          stop: threading.Event | None = None) -> LabellingSession:
+    """Serve the labelling page of ``store``'s open round until ``stop`` is set, Ctrl-C or
+    SIGTERM; returns the closed session.
+
+    The store's lock is held throughout (a second server or a training run on the same store
+    is refused, naming this process). ``on_ready`` gets the page's address once it is up.
+    """
+    import viser  # loaded on first use
+
+    stop = stop or threading.Event()
+    lock = threading.Lock()
+    with store.locked():
+        session = LabellingSession(dataset, store, predict)
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+        try:
+            from pcal.serve.page import LabellingPage
+
+            LabellingPage(server, session, lock)
+            if on_ready is not None:
+                on_ready(f"http://{host}:{server.get_port()}", session)
+            _wait(stop)
+        finally:
+            server.stop()
+            with lock:
+                session.close()
+    return session
+
+
+def _wait(stop: threading.Event) -> None:
+    """Block until ``stop`` is set or the process gets SIGINT / SIGTERM."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)

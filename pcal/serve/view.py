@@ -1,0 +1,111 @@
+"""What the labelling page draws and picks, in numpy: point colours, the camera pose that
+frames a voxel, and the points under a click (brush) or inside a dragged rectangle."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from matplotlib import colormaps
+
+from pcal.select.labelling import UNLABELLED
+
+#: Points of the current voxel that no one has labelled yet.
+UNLABELLED_RGB = (255, 255, 255)
+#: Points selected (by brush or rectangle) for the next class key.
+SELECTED_RGB = (0, 255, 255)
+#: Points of the other open voxels of the scan.
+OPEN_RGB = (255, 140, 0)
+#: Box colours: the current voxel, open voxels, saved voxels.
+CURRENT_BOX_RGB = (255, 40, 40)
+SAVED_BOX_RGB = (40, 200, 90)
+#: How far the camera stands from the voxel it frames (metres, behind it as seen from the
+#: sensor, and above it).
+CAMERA_BACK, CAMERA_UP = 2.2, 1.4
+
+
+def class_rgb(labels: np.ndarray, colors: list[list[int]]) -> np.ndarray:
+    """(N, 3) uint8 colours of unified ids 1..C (``colors[id - 1]``), :data:`UNLABELLED_RGB`
+    for :data:`UNLABELLED` and grey for 0 (ignored)."""
+    table = np.array([(128, 128, 128), *colors, UNLABELLED_RGB], np.uint8)
+    return table[np.where(labels == UNLABELLED, len(table) - 1, labels)]
+
+
+def intensity_rgb(intensity: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 colours of intensities in [0, 1] (viridis, stretched to the scan's 1st to
+    99th percentile so that a dim scan is not one colour)."""
+    low, high = np.percentile(intensity, [1, 99]) if len(intensity) else (0.0, 1.0)
+    scaled = np.clip((intensity - low) / max(high - low, 1e-6), 0, 1)
+    return (colormaps["viridis"](scaled)[:, :3] * 255).astype(np.uint8)
+
+
+def camera_pose(center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position, look_at) of a camera framing a voxel at ``center``: behind it on the line
+    from the sensor (at the origin) and above it, so the view is the sensor's, closer."""
+    outward = np.array([center[0], center[1], 0.0])
+    norm = np.linalg.norm(outward)
+    outward = outward / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
+    return center - CAMERA_BACK * outward + np.array([0.0, 0.0, CAMERA_UP]), center
+
+
+def box_edges(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """(12, 2, 3) float32: the edges of the axis-aligned box between two corners, as line
+    segments (start, end).
+
+    >>> box_edges(np.zeros(3), np.ones(3)).shape
+    (12, 2, 3)
+    """
+    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
+    pairs = [(a, b) for a in range(8) for b in range(a + 1, 8)
+             if np.abs(corners[a] - corners[b]).sum() == 1]
+    unit = corners[np.array(pairs)]
+    return (lower + unit * (np.asarray(upper) - lower)).astype(np.float32)
+
+
+@dataclass
+class Camera:
+    """A pinhole camera as the browser reports it: ``position``, orientation ``wxyz`` (camera
+    to world, OpenCV axes: x right, y down, z forward), vertical ``fov`` (radians), ``aspect``
+    (width / height)."""
+
+    position: np.ndarray
+    wxyz: np.ndarray
+    fov: float
+    aspect: float
+
+    def rotation(self) -> np.ndarray:
+        """(3, 3) camera-to-world rotation."""
+        w, x, y, z = self.wxyz
+        return np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+    def screen(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) screen positions (0..1, origin top left) of world points, and (N,) whether
+        each lies in front of the camera."""
+        local = (np.asarray(xyz, np.float64) - self.position) @ self.rotation()
+        depth = local[:, 2]
+        safe = np.where(depth > 1e-6, depth, 1.0)
+        half_height = np.tan(self.fov / 2)
+        u = 0.5 + local[:, 0] / safe / (2 * half_height * self.aspect)
+        v = 0.5 + local[:, 1] / safe / (2 * half_height)
+        return np.column_stack([u, v]), depth > 1e-6
+
+
+def in_rectangle(camera: Camera, xyz: np.ndarray, corner_a: tuple[float, float],
+                 corner_b: tuple[float, float]) -> np.ndarray:
+    """(N,) bool: points that project inside the screen rectangle between two corners."""
+    screen, ahead = camera.screen(xyz)
+    low, high = np.minimum(corner_a, corner_b), np.maximum(corner_a, corner_b)
+    return ahead & np.all((screen >= low) & (screen <= high), axis=1)
+
+
+def near_ray(xyz: np.ndarray, origin: np.ndarray, direction: np.ndarray,
+             radius: float) -> np.ndarray:
+    """(N,) bool: points ahead of the ray within ``radius`` metres of it (a brush stroke)."""
+    direction = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+    offset = np.asarray(xyz, np.float64) - origin
+    along = offset @ direction
+    across = np.linalg.norm(offset - along[:, None] * direction, axis=1)
+    return (along > 0) & (across <= radius)
