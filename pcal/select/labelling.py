@@ -125,6 +125,8 @@ class LabellingSession:
         self._loaded: OrderedDict[str, ScanWork] = OrderedDict()
         self._undo: list[Edit] = []
         self._writing = False
+        if self.done:  # every record answered, the index not told (a server killed at the end)
+            store.mark_annotated(store.count(dataset))
 
     @property
     def done(self) -> bool:

@@ -27,7 +27,7 @@ KEY_HELP = """**Keys** (click the scene first)
 
 | key | does |
 |---|---|
-| 1..9, 0 | class 1..10 (Shift: 11..20): the selection, or else all points, saved |
+| 1..9, 0 | class 1..10 (Shift: 11..20): the selected points, or all points (then saved) |
 | Enter | save the voxel as shown (accept the pre-filled labels) |
 | → / ← | next / previous voxel |
 | PgDn / PgUp | next / previous scan |
@@ -162,8 +162,8 @@ class LabellingPage:
             if v.selection.any():
                 count = int(v.selection.sum())
                 self.session.label(v.scan_id, v.voxel, class_id, points=v.selection)
-                v.message = f"{count} selected points: {self.session.class_names[class_id - 1]}"
-                self._select_none(v)
+                v.message = (f"{count} selected points: {self.session.class_names[class_id - 1]}"
+                             " (I selects the others, Enter saves)")
             else:
                 self.session.label(v.scan_id, v.voxel, class_id, save=True)
                 self._after_save(v)

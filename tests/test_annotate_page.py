@@ -1,0 +1,192 @@
+"""``pcal annotate --serve`` in a real browser: Debian's Chromium, headless, driven by
+Playwright. Skips, saying why, where either is missing (``make install`` installs both where
+it runs as root)."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from pcal.datasets.classmaps import TASKS
+from pcal.datasets.convert import convert
+from pcal.datasets.unified import UnifiedDataset
+from pcal.select import rounds
+from pcal.select.store import LabelStore
+from tests.helpers import REPO
+
+pytestmark = pytest.mark.slow
+CHROMIUM = os.environ.get("PCAL_CHROMIUM") or shutil.which("chromium")
+#: Headless Chromium on a machine without a GPU or a network (WebGL in software).
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader"]
+VIEWPORT = {"width": 1400, "height": 850}
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if CHROMIUM is None:
+        pytest.skip("no Chromium installed (Debian: apt-get install chromium; or set "
+                    "PCAL_CHROMIUM)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    with sync_api.sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture
+def sample(tmp_path):
+    """The kitti64 sample converted, with a label store of one open round (5 voxels)."""
+    convert(REPO / "data_samples" / "kitti64", tmp_path / "u", "semantickitti",
+            TASKS["syn2kitti"], side="target")
+    dataset = UnifiedDataset(tmp_path / "u")
+    store = LabelStore(tmp_path / "labels")
+    rounds.select_round(dataset, store, "random", None, per_round=5)
+    return dataset, store
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(dataset, store, *extra: str) -> tuple[subprocess.Popen, str]:
+    """``pcal annotate --serve`` in its own process; returns it and the page's address."""
+    command = [sys.executable, "-c", "from cli.main import app; app()", "--threads", "1",
+               "annotate", "--data", str(dataset.root), "--store", str(store.root), "--serve",
+               "--port", str(free_port()), *extra]
+    server = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, env={**os.environ,
+                                                                        "COLUMNS": "200"})
+    lines = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        line = server.stdout.readline()
+        lines.append(line)
+        found = re.search(r"Open (http://\S+) in a browser", line)
+        if found:
+            return server, found.group(1)
+        if not line and server.poll() is not None:
+            break
+    server.kill()
+    raise AssertionError("the server did not start:\n" + "".join(lines))
+
+
+def open_page(browser, address: str):
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(address)
+    page.get_by_text("voxels saved").wait_for(timeout=60_000)
+    page.mouse.click(VIEWPORT["width"] // 3, VIEWPORT["height"] // 2)  # focus the scene
+    return page
+
+
+def wait_for_text(page, pattern: str) -> str:
+    """The page's first text matching ``pattern`` (a regular expression), once it shows."""
+    locator = page.get_by_text(re.compile(pattern)).first
+    locator.wait_for(timeout=30_000)
+    return locator.inner_text()
+
+
+def record_of(dataset, store):
+    scan_id = dataset.scan_ids("train")[0]
+    return store.reload().load_scan(scan_id, dataset.load(scan_id).num_points)
+
+
+def query_points(dataset, store):
+    """The points of each query of the open round, in query order."""
+    scan = dataset.load(dataset.scan_ids("train")[0])
+    queries = store.reload().query_points(scan)
+    return [queries.points(q) for q in range(len(queries))]
+
+
+def test_keyboard_and_brush_labels_reach_the_store_and_survive_a_reload(browser, sample):
+    dataset, store = sample
+    server, address = start_server(dataset, store)
+    try:
+        page, other_tab = open_page(browser, address), open_page(browser, address)
+        wait_for_text(page, r"voxel 1 of 5 \(open\)")
+        page.keyboard.press("3")  # all points of voxel 1: motorcycle, saved
+        wait_for_text(page, "1 of 5 voxels saved")
+        wait_for_text(other_tab, "1 of 5 voxels saved")  # every tab sees it
+        points = query_points(dataset, store)
+        record = record_of(dataset, store)
+        assert np.all(record.labels[points[0]] == 3) and record.queries[0, 4] == 1
+
+        wait_for_text(page, r"voxel 2 of 5 \(open\)")  # moved on by itself
+        width, height = VIEWPORT["width"], VIEWPORT["height"]
+        page.keyboard.down("Shift")  # the left half of the view, as a rectangle
+        page.mouse.move(5, 5)
+        page.mouse.down()
+        page.mouse.move(width // 4, height // 2, steps=5)
+        page.mouse.move(width // 2, height - 5, steps=5)
+        page.mouse.up()
+        page.keyboard.up("Shift")
+        selected = int(re.search(r"Selected: (\d+)", wait_for_text(page, r"Selected: [1-9]"))[1])
+        total = len(points[1])
+        assert 0 < selected < total, "the rectangle should cover part of the voxel"
+        page.keyboard.press("5")  # the selection: other-vehicle
+        page.keyboard.press("i")  # the other points
+        wait_for_text(page, f"Selected: {total - selected} points")
+        page.keyboard.press("2")  # bicycle
+        page.keyboard.press("Enter")
+        wait_for_text(page, "2 of 5 voxels saved")
+
+        page.reload()
+        page.get_by_text("voxels saved").wait_for(timeout=60_000)
+        page.mouse.click(width // 3, height // 2)
+        wait_for_text(page, "2 of 5 voxels saved")
+        wait_for_text(page, r"voxel 3 of 5 \(open\)")
+        page.keyboard.press("ArrowLeft")
+        wait_for_text(page, fr"bicycle {total - selected}, other-vehicle {selected}")
+        page.keyboard.press("ArrowLeft")
+        wait_for_text(page, fr"motorcycle {len(points[0])}$")
+    finally:
+        server.send_signal(signal.SIGINT)
+        output = server.communicate(timeout=30)[0]
+    assert server.returncode == 0, output
+    assert "Saved 2 of 5 voxels" in output
+    record = record_of(dataset, store)
+    assert np.array_equal(np.flatnonzero(record.labelled), np.sort(np.concatenate(points[:2])))
+    assert np.all(record.labels[points[0]] == 3)
+    assert sorted(np.bincount(record.labels[points[1]], minlength=6)[[2, 5]]) == \
+        sorted([total - selected, selected])
+    assert (record.labels[points[1]] == 5).sum() == selected
+    assert record.queries[:, 4].tolist() == [1, 1, 0, 0, 0]
+    assert store.totals["annotated_voxels"] == 2  # counted again when the server stopped
+
+
+def test_a_killed_server_leaves_the_store_intact(browser, sample, run_cli):
+    dataset, store = sample
+    server, address = start_server(dataset, store)
+    try:
+        page = open_page(browser, address)
+        page.keyboard.press("3")
+        wait_for_text(page, "1 of 5 voxels saved")
+        second = run_cli("annotate", "--data", dataset.root, "--store", store.root, "--serve")
+        assert second.exit_code == 2 and "in use by process" in second.stderr  # one writer
+        page.keyboard.press("4")
+        page.keyboard.press("6")  # and killed while these are on their way
+    finally:
+        server.kill()
+        server.communicate(timeout=30)
+    points = query_points(dataset, store)
+    record = record_of(dataset, store)  # reads and checks: not torn
+    assert np.all(record.labels[points[0]] == 3)
+    for q in (1, 2):  # each voxel written whole or not at all
+        labelled = record.labelled[points[q]]
+        assert labelled.all() == bool(record.queries[q, 4]) and labelled.all() == labelled.any()
+    assert run_cli("store-info", "--store", store.root).exit_code == 0
+    finished = run_cli("annotate", "--data", dataset.root, "--store", store.root, "--oracle")
+    assert finished.exit_code == 0, finished.stderr
+    assert store.reload().totals["annotated_voxels"] == 5 and store.open_round() is None
+    assert np.all(record_of(dataset, store).labels[points[0]] == 3)  # the person's label kept
