@@ -21,6 +21,13 @@ $(STAMP): pyproject.toml Makefile
 	    echo "pcal: Open3D needs Debian's libusb-1.0-0: run 'sudo apt-get install libusb-1.0-0', then 'make install'" >&2; \
 	    exit 1; \
 	  fi; }
+	@command -v chromium >/dev/null || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing Debian's chromium (the labelling page's browser tests)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else \
+	    echo "pcal: no chromium: the labelling page's browser tests will be skipped ('sudo apt-get install chromium' runs them)"; \
+	  fi; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q $(TORCH)
 	$(BIN)/pip install -q -e '.[dev]'

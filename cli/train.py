@@ -214,10 +214,10 @@ def train_cmd(
     if "paused" in metrics:
         store = out / "labels"
         console.print(f"Paused for round {metrics['paused']}: its queries are in "
-                      f"{metrics['queries']}. Label them, run pcal annotate --data "
-                      f"{cfg.data.root} "
-                      f"--store {store} --import DIR, then the same pcal train command with "
-                      "--resume.")
+                      f"{metrics['queries']}. Label them in the browser with pcal annotate "
+                      f"--data {cfg.data.root} --store {store} --serve (or import a labelling "
+                      "tool's files with --import DIR), then run the same pcal train command "
+                      "with --resume.")
         return
     console.print(run_summary(out, metrics))
 

@@ -146,6 +146,29 @@ def test_pause_for_annotation_then_resume(domains, tmp_path, run_cli):
 
 
 @pytest.mark.slow
+def test_a_round_labelled_on_the_page_lets_the_paused_run_resume(domains, tmp_path):
+    from pcal.select.labelling import LabellingSession
+
+    target, _, _ = domains
+    cfg = config(target, tmp_path / "run", "al", pause_for_annotation=True)
+    assert fit(cfg)["paused"] == 1
+    dataset = UnifiedDataset(target)
+    store = LabelStore(tmp_path / "run/labels")
+    with store.locked():  # as annotate --serve holds it
+        session = LabellingSession(dataset, store)
+        for scan_id in session.scan_ids:  # a person who answers with the ground truth
+            work = session.work(scan_id)
+            for v, query in enumerate(work.voxels):
+                truth = dataset.load(scan_id).labels[query.points]
+                for class_id in np.unique(truth):  # 0: ignored (the page's X key)
+                    session.label(scan_id, v, int(class_id), points=truth == class_id)
+                session.save(scan_id, v)
+        assert session.done
+    assert store.reload().open_round() is None
+    assert fit(cfg, resume=True)["paused"] == 2  # trained on, paused before round 2
+
+
+@pytest.mark.slow
 def test_sigkill_during_training_then_resume(domains, tmp_path):
     target, _, _ = domains
     args = [sys.executable, "-m", "cli.main", "train", "--setting", "al", "--data",

@@ -131,6 +131,8 @@ def test_a_class_outside_the_task_is_refused(sample, store):
     session = LabellingSession(sample, store)
     with pytest.raises(OptionError, match="not a class of the task"):
         session.label(session.scan_ids[0], 0, 20, save=True)
+    with pytest.raises(OptionError, match="not a class of the task"):
+        session.label(session.scan_ids[0], 0, -1, save=True)
 
 
 def test_a_store_without_an_open_round_is_refused(sample, tmp_path):

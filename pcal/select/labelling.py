@@ -165,11 +165,12 @@ class LabellingSession:
 
     def label(self, scan_id: str, voxel: int, class_id: int,
               points: np.ndarray | None = None, save: bool = False) -> None:
-        """Give ``class_id`` (1..C) to ``points`` (a mask over the voxel's points; all where
-        None) of voxel ``voxel``; with ``save`` the voxel is then written to the store."""
-        if not 1 <= class_id <= len(self.class_names):
+        """Give ``class_id`` (1..C, or 0: ignored, e.g. noise) to ``points`` (a mask over the
+        voxel's points; all where None) of voxel ``voxel``; with ``save`` the voxel is then
+        written to the store."""
+        if not 0 <= class_id <= len(self.class_names):
             raise OptionError("class", f"{class_id} is not a class of the task "
-                                       f"(1..{len(self.class_names)})")
+                                       f"(0..{len(self.class_names)})")
         query = self.work(scan_id).voxels[voxel]
         self._remember(scan_id, voxel)
         query.labels[slice(None) if points is None else points] = class_id

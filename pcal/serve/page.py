@@ -20,6 +20,8 @@ from pcal.serve import view
 
 #: Keys of classes 1..10; with Shift held, classes 11..20.
 CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")
+#: The id and key of "ignored" (noise, or no class of the task fits).
+IGNORED, IGNORED_KEY = 0, "X"
 COLOR_MODES = ("intensity", "prediction")
 #: World-space point sizes (metres): the scan, the other queried voxels, the current voxel.
 SCAN_POINT, QUERY_POINT, VOXEL_POINT = 0.04, 0.05, 0.06
@@ -28,6 +30,7 @@ KEY_HELP = """**Keys** (click the scene first)
 | key | does |
 |---|---|
 | 1..9, 0 | class 1..10 (Shift: 11..20): the selected points, or all points (then saved) |
+| X | ignored (noise, no class fits), as a class key |
 | Enter | save the voxel as shown (accept the pre-filled labels) |
 | → / ← | next / previous voxel |
 | PgDn / PgUp | next / previous scan |
@@ -41,11 +44,13 @@ KEY_HELP = """**Keys** (click the scene first)
 
 
 def class_key(class_id: int) -> str:
-    """The key of class ``class_id`` (1..20) as the page shows it, e.g. ``3`` or ``Shift+1``.
+    """The key of class ``class_id`` (0: ignored, 1..20) as the page shows it, e.g. ``3``.
 
-    >>> class_key(3), class_key(10), class_key(11)
-    ('3', '0', 'Shift+1')
+    >>> class_key(3), class_key(10), class_key(11), class_key(0)
+    ('3', '0', 'Shift+1', 'X')
     """
+    if class_id == IGNORED:
+        return IGNORED_KEY
     key = CLASS_KEYS[(class_id - 1) % 10]
     return key if class_id <= 10 else f"Shift+{key}"
 
@@ -125,6 +130,8 @@ class LabellingPage:
             gui.add_command(f"Class {class_id}: {name}", hotkey=CLASS_KEYS[(class_id - 1) % 10],
                             modifier=None if class_id <= 10 else "shift"
                             ).on_trigger(self._on(self._class_action(class_id)))
+        gui.add_command("Ignored (noise, no class fits)", hotkey=IGNORED_KEY
+                        ).on_trigger(self._on(self._class_action(IGNORED)))
         for label, key, action in (("Save voxel", "enter", self._accept),
                                    ("Next voxel", "arrowright", self._next_voxel),
                                    ("Previous voxel", "arrowleft", self._previous_voxel),
@@ -162,8 +169,8 @@ class LabellingPage:
             if v.selection.any():
                 count = int(v.selection.sum())
                 self.session.label(v.scan_id, v.voxel, class_id, points=v.selection)
-                v.message = (f"{count} selected points: {self.session.class_names[class_id - 1]}"
-                             " (I selects the others, Enter saves)")
+                v.message = (f"{count} selected points: {self._name(class_id)} (I selects the "
+                             "others, Enter saves)")
             else:
                 self.session.label(v.scan_id, v.voxel, class_id, save=True)
                 self._after_save(v)
@@ -348,8 +355,8 @@ class LabellingPage:
         v.gui["scan"].options = self._scan_options()
         v.gui["scan"].value = self._scan_option(v.scan_id)
         counts = np.bincount(query.labels + 1, minlength=len(session.class_names) + 2)
-        labelled = ", ".join(f"{session.class_names[c - 1]} {counts[c + 1]}"
-                             for c in range(1, len(session.class_names) + 1) if counts[c + 1])
+        labelled = ", ".join(f"{self._name(c)} {counts[c + 1]}"
+                             for c in range(len(session.class_names) + 1) if counts[c + 1])
         state = "saved" if query.saved else "open"
         unlabelled = f", unlabelled {counts[0]}" if counts[0] else ""
         v.gui["status"].content = (
@@ -358,7 +365,7 @@ class LabellingPage:
             f"Labels: {labelled or 'none'}{unlabelled}\n\n"
             f"Selected: {int(v.selection.sum())} points\n\n"
             f"{v.message}")
-        v.gui["palette"].content = self._palette(counts[2:])
+        v.gui["palette"].content = self._palette(counts[1:])
         self._draw_queries(v)
 
     def _refresh_others(self, v: ClientView) -> None:
@@ -366,12 +373,18 @@ class LabellingPage:
             if other is not v:
                 self._refresh(other)
 
+    def _name(self, class_id: int) -> str:
+        return "ignored" if class_id == IGNORED else self.session.class_names[class_id - 1]
+
     def _palette(self, counts: np.ndarray) -> str:
+        """The classes as a table: colour, key, name, points of the voxel (``counts`` per id
+        0..C)."""
+        colors = [view.IGNORED_RGB, *map(tuple, self.colors)]
+        order = [*range(1, len(colors)), IGNORED]  # the classes, then ignored
         rows = "".join(
-            f'<tr><td style="background:rgb({r},{g},{b});width:14px"></td>'
-            f"<td><b>{class_key(i)}</b></td><td>{name}</td><td>{counts[i - 1] or ''}</td></tr>"
-            for i, (name, (r, g, b)) in enumerate(zip(self.session.class_names, self.colors),
-                                                  start=1))
+            f'<tr><td style="background:rgb{colors[i]};width:14px"></td>'
+            f"<td><b>{class_key(i)}</b></td><td>{self._name(i)}</td>"
+            f"<td>{counts[i] or ''}</td></tr>" for i in order)
         return f'<table style="font-size:12px;border-spacing:4px 1px">{rows}</table>'
 
     def _scan_option(self, scan_id: str) -> str:

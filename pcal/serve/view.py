@@ -12,6 +12,8 @@ from pcal.select.labelling import UNLABELLED
 
 #: Points of the current voxel that no one has labelled yet.
 UNLABELLED_RGB = (255, 255, 255)
+#: Points labelled "ignored" (id 0).
+IGNORED_RGB = (128, 128, 128)
 #: Points selected (by brush or rectangle) for the next class key.
 SELECTED_RGB = (0, 255, 255)
 #: Points of the other open voxels of the scan.
@@ -27,7 +29,7 @@ CAMERA_BACK, CAMERA_UP = 2.2, 1.4
 def class_rgb(labels: np.ndarray, colors: list[list[int]]) -> np.ndarray:
     """(N, 3) uint8 colours of unified ids 1..C (``colors[id - 1]``), :data:`UNLABELLED_RGB`
     for :data:`UNLABELLED` and grey for 0 (ignored)."""
-    table = np.array([(128, 128, 128), *colors, UNLABELLED_RGB], np.uint8)
+    table = np.array([IGNORED_RGB, *colors, UNLABELLED_RGB], np.uint8)
     return table[np.where(labels == UNLABELLED, len(table) - 1, labels)]
 
 
