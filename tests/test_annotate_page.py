@@ -4,14 +4,8 @@ it runs as root)."""
 
 from __future__ import annotations
 
-import os
 import re
-import shutil
 import signal
-import socket
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -21,14 +15,18 @@ from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.select import rounds
 from pcal.select.store import LabelStore
+from tests.browser import (
+    CHROMIUM,
+    VIEWPORT,
+    chromium,
+    drag_rectangle,
+    open_page,
+    start_server,
+    wait_for_text,
+)
 from tests.helpers import REPO
 
 pytestmark = pytest.mark.slow
-CHROMIUM = os.environ.get("PCAL_CHROMIUM") or shutil.which("chromium")
-#: Headless Chromium on a machine without a GPU or a network (WebGL in software).
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader"]
-VIEWPORT = {"width": 1400, "height": 850}
 
 
 @pytest.fixture(scope="module")
@@ -36,11 +34,17 @@ def browser():
     if CHROMIUM is None:
         pytest.skip("no Chromium installed (Debian: apt-get install chromium; or set "
                     "PCAL_CHROMIUM)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
-    with sync_api.sync_playwright() as p:
-        chromium = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        yield chromium
-        chromium.close()
+    pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    with chromium() as browser:
+        yield browser
+
+
+@pytest.fixture(autouse=True)
+def close_pages(browser):
+    """Close each test's pages after it (an open page keeps drawing, in software here)."""
+    yield
+    for context in browser.contexts:
+        context.close()
 
 
 @pytest.fixture
@@ -52,49 +56,6 @@ def sample(tmp_path):
     store = LabelStore(tmp_path / "labels")
     rounds.select_round(dataset, store, "random", None, per_round=5)
     return dataset, store
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_server(dataset, store, *extra: str) -> tuple[subprocess.Popen, str]:
-    """``pcal annotate --serve`` in its own process; returns it and the page's address."""
-    command = [sys.executable, "-c", "from cli.main import app; app()", "--threads", "1",
-               "annotate", "--data", str(dataset.root), "--store", str(store.root), "--serve",
-               "--port", str(free_port()), *extra]
-    server = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True, env={**os.environ,
-                                                                        "COLUMNS": "200"})
-    lines = []
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        line = server.stdout.readline()
-        lines.append(line)
-        found = re.search(r"Open (http://\S+) in a browser", line)
-        if found:
-            return server, found.group(1)
-        if not line and server.poll() is not None:
-            break
-    server.kill()
-    raise AssertionError("the server did not start:\n" + "".join(lines))
-
-
-def open_page(browser, address: str):
-    page = browser.new_page(viewport=VIEWPORT)
-    page.goto(address)
-    page.get_by_text("voxels saved").wait_for(timeout=60_000)
-    page.mouse.click(VIEWPORT["width"] // 3, VIEWPORT["height"] // 2)  # focus the scene
-    return page
-
-
-def wait_for_text(page, pattern: str) -> str:
-    """The page's first text matching ``pattern`` (a regular expression), once it shows."""
-    locator = page.get_by_text(re.compile(pattern)).first
-    locator.wait_for(timeout=30_000)
-    return locator.inner_text()
 
 
 def record_of(dataset, store):
@@ -111,7 +72,7 @@ def query_points(dataset, store):
 
 def test_keyboard_and_brush_labels_reach_the_store_and_survive_a_reload(browser, sample):
     dataset, store = sample
-    server, address = start_server(dataset, store)
+    server, address = start_server(dataset.root, store.root)
     try:
         page, other_tab = open_page(browser, address), open_page(browser, address)
         wait_for_text(page, r"voxel 1 of 5 \(open\)")
@@ -124,13 +85,7 @@ def test_keyboard_and_brush_labels_reach_the_store_and_survive_a_reload(browser,
 
         wait_for_text(page, r"voxel 2 of 5 \(open\)")  # moved on by itself
         width, height = VIEWPORT["width"], VIEWPORT["height"]
-        page.keyboard.down("Shift")  # the left half of the view, as a rectangle
-        page.mouse.move(5, 5)
-        page.mouse.down()
-        page.mouse.move(width // 4, height // 2, steps=5)
-        page.mouse.move(width // 2, height - 5, steps=5)
-        page.mouse.up()
-        page.keyboard.up("Shift")
+        drag_rectangle(page, (5, 5), (width // 2, height - 5))  # the left half of the view
         selected = int(re.search(r"Selected: (\d+)", wait_for_text(page, r"Selected: [1-9]"))[1])
         total = len(points[1])
         assert 0 < selected < total, "the rectangle should cover part of the voxel"
@@ -167,7 +122,7 @@ def test_keyboard_and_brush_labels_reach_the_store_and_survive_a_reload(browser,
 
 def test_a_killed_server_leaves_the_store_intact(browser, sample, run_cli):
     dataset, store = sample
-    server, address = start_server(dataset, store)
+    server, address = start_server(dataset.root, store.root)
     try:
         page = open_page(browser, address)
         page.keyboard.press("3")

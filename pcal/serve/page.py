@@ -24,7 +24,7 @@ CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")
 IGNORED, IGNORED_KEY = 0, "X"
 COLOR_MODES = ("intensity", "prediction")
 #: World-space point sizes (metres): the scan, the other queried voxels, the current voxel.
-SCAN_POINT, QUERY_POINT, VOXEL_POINT = 0.04, 0.05, 0.06
+SCAN_POINT, QUERY_POINT, VOXEL_POINT = 0.012, 0.04, 0.05
 KEY_HELP = """**Keys** (click the scene first)
 
 | key | does |
@@ -308,6 +308,7 @@ class LabellingPage:
             colors = view.class_rgb(work.predicted, self.colors)
         else:
             colors = view.intensity_rgb(points[:, 3])
+        colors = (colors * view.SCAN_DIMMING).astype(np.uint8)
         v.client.scene.add_point_cloud("/scan", points[:, :3].astype(np.float32), colors,
                                        point_size=SCAN_POINT, point_shading="flat")
 
@@ -324,7 +325,7 @@ class LabellingPage:
         v.client.scene.add_line_segments(
             "/boxes", edges, np.repeat(np.array(box_colors, np.uint8), 12 * 2, axis=0
                                        ).reshape(-1, 2, 3),
-            thickness=2.0, thickness_units="screen")
+            thickness=3.0, thickness_units="screen")
         if others:
             points = np.concatenate([q.points for q in others])
             colors = np.concatenate([view.class_rgb(q.labels, self.colors) if q.saved else

@@ -21,9 +21,11 @@ OPEN_RGB = (255, 140, 0)
 #: Box colours: the current voxel, open voxels, saved voxels.
 CURRENT_BOX_RGB = (255, 40, 40)
 SAVED_BOX_RGB = (40, 200, 90)
+#: The scan's own points are drawn this much darker, so that the queried voxels stand out.
+SCAN_DIMMING = 0.6
 #: How far the camera stands from the voxel it frames (metres, behind it as seen from the
 #: sensor, and above it).
-CAMERA_BACK, CAMERA_UP = 2.2, 1.4
+CAMERA_BACK, CAMERA_UP = 0.9, 1.3
 
 
 def class_rgb(labels: np.ndarray, colors: list[list[int]]) -> np.ndarray:

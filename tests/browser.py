@@ -1,0 +1,97 @@
+"""Driving the labelling page in a real browser (Debian's Chromium through Playwright), for
+its tests and the time-to-label benchmark."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from tests.helpers import REPO
+
+CHROMIUM = os.environ.get("PCAL_CHROMIUM") or shutil.which("chromium")
+#: Headless Chromium on a machine without a GPU or a network (WebGL in software).
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader"]
+VIEWPORT = {"width": 1400, "height": 850}
+
+
+@contextmanager
+def chromium() -> Iterator:
+    """Headless Chromium (:data:`CHROMIUM`) under Playwright, closed after the block."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(data, store, *extra: str) -> tuple[subprocess.Popen, str]:
+    """``pcal annotate --data DATA --store STORE --serve EXTRA`` in its own process; returns it
+    and the page's address."""
+    command = [sys.executable, "-c", "from cli.main import app; app()", "--threads", "1",
+               "annotate", "--data", str(data), "--store", str(store), "--serve",
+               "--port", str(free_port()), *extra]
+    server = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, env={**os.environ,
+                                                                        "COLUMNS": "200"})
+    lines = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        line = server.stdout.readline()
+        lines.append(line)
+        found = re.search(r"Open (http://\S+) in a browser", line)
+        if found:
+            return server, found.group(1)
+        if not line and server.poll() is not None:
+            break
+    server.kill()
+    raise AssertionError("the server did not start:\n" + "".join(lines))
+
+
+def open_page(browser, address: str):
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(address)
+    page.get_by_text("voxels saved").wait_for(timeout=60_000)
+    page.mouse.click(VIEWPORT["width"] // 3, VIEWPORT["height"] // 2)  # focus the scene
+    return page
+
+
+def wait_for_text(page, pattern: str) -> str:
+    """The page's first text matching ``pattern`` (a regular expression), once it shows."""
+    locator = page.get_by_text(re.compile(pattern)).first
+    locator.wait_for(timeout=30_000)
+    return locator.inner_text()
+
+
+def dismiss_notifications(page) -> None:
+    """Close the page's notices (headless Chromium draws WebGL in software, and says so)."""
+    for button in page.locator(".mantine-Notification-closeButton").all():
+        button.click(timeout=5_000)
+    page.wait_for_timeout(500)  # the notice slides away
+
+
+def drag_rectangle(page, start: tuple[int, int], end: tuple[int, int]) -> None:
+    """Shift + drag from ``start`` to ``end`` (pixels): the page's rectangle selection."""
+    page.keyboard.down("Shift")
+    page.mouse.move(*start)
+    page.mouse.down()
+    page.mouse.move((start[0] + end[0]) // 2, (start[1] + end[1]) // 2, steps=5)
+    page.mouse.move(*end, steps=5)
+    page.mouse.up()
+    page.keyboard.up("Shift")
