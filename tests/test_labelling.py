@@ -14,7 +14,7 @@ from pcal.select import rounds
 from pcal.select.labelling import UNLABELLED, LabellingSession
 from pcal.select.store import LabelStore
 from pcal.serve import view
-from tests.helpers import REPO
+from tests.helpers import REPO, assert_one_line_error
 
 
 @pytest.fixture(scope="module")
@@ -199,3 +199,21 @@ def test_the_brush_picks_exactly_the_points_within_its_radius(radius, seed):
     picked = view.near_ray(xyz, origin, direction, radius)
     distance = np.linalg.norm(xyz[:, 1:], axis=1)
     assert np.array_equal(picked, distance <= radius)
+
+
+@pytest.mark.parametrize("options, fragment", [
+    (["--serve", "--oracle"], "give one of --oracle, --import DIR or --serve"),
+    (["--oracle", "--checkpoint", "x.pt"], "give it with --serve"),
+    (["--serve", "--port", "70000"], "--port: must be 1 to 65535, got 70000"),
+    (["--serve", "--host", "999.1.1.1"], "--host: cannot listen on 999.1.1.1"),
+])
+def test_annotate_serve_refuses_bad_options_in_one_line(sample, store, run_cli, options,
+                                                        fragment):
+    result = run_cli("annotate", "--data", sample.root, "--store", store.root, *options)
+    assert_one_line_error(result, fragment)
+
+
+def test_annotate_serve_refuses_a_store_without_open_queries(sample, store, run_cli):
+    rounds.annotate_round(sample, store, rounds.oracle)
+    result = run_cli("annotate", "--data", sample.root, "--store", store.root, "--serve")
+    assert_one_line_error(result, "has no open queries to label")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import socket
 import threading
 from collections.abc import Callable
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
+from pcal.errors import OptionError, os_reason
 from pcal.select.labelling import LabellingSession
 from pcal.select.store import LabelStore
 
@@ -29,6 +31,7 @@ def serve(dataset: UnifiedDataset, store: LabelStore, host: str = DEFAULT_HOST,
     """
     import viser  # loaded on first use
 
+    check_address(host, port)
     stop = stop or threading.Event()
     lock = threading.Lock()
     with store.locked():
@@ -46,6 +49,19 @@ def serve(dataset: UnifiedDataset, store: LabelStore, host: str = DEFAULT_HOST,
             with lock:
                 session.close()
     return session
+
+
+def check_address(host: str, port: int) -> None:
+    """Raise :class:`OptionError` for a port outside 1..65535 or a host this machine cannot
+    listen on (a taken port is fine: the server takes the next free one)."""
+    if not 1 <= port <= 65535:
+        raise OptionError("--port", f"must be 1 to 65535, got {port}")
+    try:
+        family = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)[0][0]
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.bind((host, 0))
+    except OSError as e:
+        raise OptionError("--host", f"cannot listen on {host} ({os_reason(e)})") from None
 
 
 def _wait(stop: threading.Event) -> None:
