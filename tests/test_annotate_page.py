@@ -70,7 +70,8 @@ def query_points(dataset, store):
     return [queries.points(q) for q in range(len(queries))]
 
 
-def test_keyboard_and_brush_labels_reach_the_store_and_survive_a_reload(browser, sample):
+def test_keyboard_rectangle_and_brush_labels_reach_the_store_and_survive_a_reload(browser,
+                                                                                 sample):
     dataset, store = sample
     server, address = start_server(dataset.root, store.root)
     try:
@@ -96,11 +97,23 @@ def test_keyboard_and_brush_labels_reach_the_store_and_survive_a_reload(browser,
         page.keyboard.press("Enter")
         wait_for_text(page, "2 of 5 voxels saved")
 
+        wait_for_text(page, r"voxel 3 of 5 \(open\)")
+        page.keyboard.down("Shift")  # the brush, at the voxel's centre (the view's centre)
+        page.mouse.click(width // 2, height // 2)
+        page.keyboard.up("Shift")
+        brushed = int(re.search(r"Selected: (\d+)", wait_for_text(page, r"Selected: [1-9]"))[1])
+        assert 0 < brushed < len(points[2]), "the brush should cover part of the voxel"
+        for key in ("4", "i", "6", "Enter"):  # truck, the others person
+            page.keyboard.press(key)
+        wait_for_text(page, "3 of 5 voxels saved")
+
         page.reload()
         page.get_by_text("voxels saved").wait_for(timeout=60_000)
         page.mouse.click(width // 3, height // 2)
-        wait_for_text(page, "2 of 5 voxels saved")
-        wait_for_text(page, r"voxel 3 of 5 \(open\)")
+        wait_for_text(page, "3 of 5 voxels saved")
+        wait_for_text(page, r"voxel 4 of 5 \(open\)")
+        page.keyboard.press("ArrowLeft")
+        wait_for_text(page, fr"truck {brushed}, person {len(points[2]) - brushed}")
         page.keyboard.press("ArrowLeft")
         wait_for_text(page, fr"bicycle {total - selected}, other-vehicle {selected}")
         page.keyboard.press("ArrowLeft")
@@ -109,15 +122,17 @@ def test_keyboard_and_brush_labels_reach_the_store_and_survive_a_reload(browser,
         server.send_signal(signal.SIGINT)
         output = server.communicate(timeout=30)[0]
     assert server.returncode == 0, output
-    assert "Saved 2 of 5 voxels" in output
+    assert "Saved 3 of 5 voxels" in output
     record = record_of(dataset, store)
-    assert np.array_equal(np.flatnonzero(record.labelled), np.sort(np.concatenate(points[:2])))
+    assert np.array_equal(np.flatnonzero(record.labelled), np.sort(np.concatenate(points[:3])))
     assert np.all(record.labels[points[0]] == 3)
     assert sorted(np.bincount(record.labels[points[1]], minlength=6)[[2, 5]]) == \
         sorted([total - selected, selected])
     assert (record.labels[points[1]] == 5).sum() == selected
-    assert record.queries[:, 4].tolist() == [1, 1, 0, 0, 0]
-    assert store.totals["annotated_voxels"] == 2  # counted again when the server stopped
+    assert (record.labels[points[2]] == 4).sum() == brushed
+    assert (record.labels[points[2]] == 6).sum() == len(points[2]) - brushed
+    assert record.queries[:, 4].tolist() == [1, 1, 1, 0, 0]
+    assert store.totals["annotated_voxels"] == 3  # counted again when the server stopped
 
 
 def test_a_killed_server_leaves_the_store_intact(browser, sample, run_cli):

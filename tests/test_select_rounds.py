@@ -219,7 +219,7 @@ def test_select_cli_errors(pool, tmp_path, run_cli):
     assert_one_line_error(run_cli("store-info", "--store", tmp_path / "nowhere"), "store.json",
                           "not a pcal label store")
     assert_one_line_error(run_cli("annotate", "--data", pool.root, "--store", tmp_path / "s"),
-                          "give either --oracle or --import")
+                          "give one of --oracle, --import DIR or --serve")
     for cap in ("0", "most", "-3"):
         assert_one_line_error(run_cli("select", "--data", pool.root, "--store", tmp_path / "c",
                                       "--strategy", "random", "--point-cap", cap),

@@ -23,6 +23,8 @@ CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")
 #: The id and key of "ignored" (noise, or no class of the task fits).
 IGNORED, IGNORED_KEY = 0, "X"
 COLOR_MODES = ("intensity", "prediction")
+#: The brush's starting radius (metres around the click's ray): 0.4 of a 0.25 m voxel.
+BRUSH_RADIUS = 0.1
 #: World-space point sizes (metres): the scan, the other queried voxels, the current voxel.
 SCAN_POINT, QUERY_POINT, VOXEL_POINT = 0.012, 0.04, 0.05
 KEY_HELP = """**Keys** (click the scene first)
@@ -37,7 +39,7 @@ KEY_HELP = """**Keys** (click the scene first)
 | Shift + drag | select the points in a rectangle |
 | Shift + click | brush: select the points under the cursor |
 | I / Esc | invert / clear the selection |
-| Z | undo |
+| Z | undo (the last edit on this server, any tab) |
 | C | colour by intensity / prediction |
 | F | fly to the voxel again |
 """
@@ -66,6 +68,7 @@ class ClientView:
     color_mode: str = "intensity"
     message: str = ""
     gui: dict = field(default_factory=dict)
+    nodes: dict = field(default_factory=dict)
 
 
 class LabellingPage:
@@ -117,7 +120,7 @@ class LabellingPage:
                                   ("Undo (Z)", self._undo),
                                   ("Colour: intensity / prediction (C)", self._toggle_color)):
                 gui.add_button(label).on_click(self._on(action))
-            v.gui["brush"] = gui.add_slider("Brush radius (m)", 0.01, 0.25, 0.01, 0.05)
+            v.gui["brush"] = gui.add_slider("Brush radius (m)", 0.01, 0.25, 0.01, BRUSH_RADIUS)
             for class_id, name in enumerate(self.session.class_names, start=1):
                 gui.add_button(f"{class_key(class_id)}: {name}",
                                color=tuple(self.colors[class_id - 1])
@@ -285,10 +288,8 @@ class LabellingPage:
         v.scan_id, v.voxel = scan_id, voxel
         self._select_none(v)
         if changed_scan:
-            self._show_scan(v)
-        else:
-            self._draw_queries(v)
-            self._fly_to(v)
+            self._draw_scan_points(v)
+        self._fly_to(v)
 
     def _select_none(self, v: ClientView) -> None:
         v.selection = np.zeros(len(self._query(v).points), bool)
@@ -298,7 +299,6 @@ class LabellingPage:
     def _show_scan(self, v: ClientView) -> None:
         self._select_none(v)
         self._draw_scan_points(v)
-        self._draw_queries(v)
         self._fly_to(v)
 
     def _draw_scan_points(self, v: ClientView) -> None:
@@ -309,14 +309,13 @@ class LabellingPage:
         else:
             colors = view.intensity_rgb(points[:, 3])
         colors = (colors * view.SCAN_DIMMING).astype(np.uint8)
-        v.client.scene.add_point_cloud("/scan", points[:, :3].astype(np.float32), colors,
-                                       point_size=SCAN_POINT, point_shading="flat")
+        self._points(v, "/scan", points[:, :3], colors, SCAN_POINT)
 
     def _draw_queries(self, v: ClientView) -> None:
         """The queried voxels as boxes, their points (open ones highlighted, saved ones in
         their classes) and the current voxel's points in their labels or the selection."""
         work = self._work(v)
-        xyz = work.scan.points[:, :3].astype(np.float32)
+        xyz = work.scan.points[:, :3]
         others = [q for i, q in enumerate(work.voxels) if i != v.voxel]
         edges = np.concatenate([view.box_edges(q.lower, q.upper) for q in work.voxels])
         box_colors = [view.CURRENT_BOX_RGB if i == v.voxel else
@@ -331,13 +330,21 @@ class LabellingPage:
             colors = np.concatenate([view.class_rgb(q.labels, self.colors) if q.saved else
                                      np.tile(np.array(view.OPEN_RGB, np.uint8), (len(q.points), 1))
                                      for q in others])
-            v.client.scene.add_point_cloud("/queried", xyz[points], colors,
-                                           point_size=QUERY_POINT, point_shading="flat")
+            self._points(v, "/queried", xyz[points], colors, QUERY_POINT)
+        elif "/queried" in v.nodes:  # a scan with one voxel: none from the scan before
+            v.nodes.pop("/queried").remove()
         query = work.voxels[v.voxel]
         colors = view.class_rgb(query.labels, self.colors)
         colors[v.selection] = view.SELECTED_RGB
-        v.client.scene.add_point_cloud("/voxel", xyz[query.points], colors,
-                                       point_size=VOXEL_POINT, point_shading="flat")
+        self._points(v, "/voxel", xyz[query.points], colors, VOXEL_POINT)
+
+    def _points(self, v: ClientView, name: str, xyz: np.ndarray, colors: np.ndarray,
+                size: float) -> None:
+        """Draw (or replace) the tab's point cloud ``name``, in float32 (float16, viser's
+        default, moves a point 40 m out by up to 3 cm)."""
+        v.nodes[name] = v.client.scene.add_point_cloud(name, xyz, colors, point_size=size,
+                                                       point_shading="flat",
+                                                       precision="float32")
 
     def _fly_to(self, v: ClientView) -> None:
         position, look_at = view.camera_pose(self._query(v).center)
