@@ -74,10 +74,11 @@ def _scaled(epochs: int) -> dict:
 
 PRESETS = {
     # 48 train + 16 val target scans (4 sequences of 16), out to 15 m: a 0.1 m grid keeps
-    # the 0.25 m selection voxel 2.5 training voxels wide at about 24k voxels a scan. 60
-    # supervised epochs: at 40, Source-only still rose 1.1 points over its last fifth and
-    # Target-only about 1 point every 3 epochs (synthetic->kitti64, seed 0).
-    "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=60, target_epochs=60, batch_size=2,
+    # the 0.25 m selection voxel 2.5 training voxels wide at about 24k voxels a scan.
+    # Source-only 60 epochs: at 40 it still rose 1.1 points over its last fifth, at 60 it is
+    # flat. Target-only 90: at 60 it still rose 1.5 points over its last fifth
+    # (synthetic->kitti64, seed 0).
+    "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=60, target_epochs=90, batch_size=2,
                         lr=None, finetune_lr=None, sequences=4, range_max=15.0,
                         **_scaled(17))),
     "tiny": Preset(Scale(4, 6, 0.25, 0.3, source_epochs=2, target_epochs=3, batch_size=1,
