@@ -85,6 +85,7 @@ def test_keyboard_rectangle_and_brush_labels_reach_the_store_and_survive_a_reloa
         assert np.all(record.labels[points[0]] == 3) and record.queries[0, 4] == 1
 
         wait_for_text(page, r"voxel 2 of 5 \(open\)")  # moved on by itself
+        page.wait_for_timeout(1000)  # the camera's flight to it
         width, height = VIEWPORT["width"], VIEWPORT["height"]
         drag_rectangle(page, (5, 5), (width // 2, height - 5))  # the left half of the view
         selected = int(re.search(r"Selected: (\d+)", wait_for_text(page, r"Selected: [1-9]"))[1])
@@ -98,6 +99,7 @@ def test_keyboard_rectangle_and_brush_labels_reach_the_store_and_survive_a_reloa
         wait_for_text(page, "2 of 5 voxels saved")
 
         wait_for_text(page, r"voxel 3 of 5 \(open\)")
+        page.wait_for_timeout(1000)
         page.keyboard.down("Shift")  # the brush, at the voxel's centre (the view's centre)
         page.mouse.click(width // 2, height // 2)
         page.keyboard.up("Shift")

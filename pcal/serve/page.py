@@ -8,6 +8,7 @@ keys arrived, so two tabs never write the store at once.
 
 from __future__ import annotations
 
+import asyncio
 import threading
 from dataclasses import dataclass, field
 
@@ -23,6 +24,8 @@ CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")
 #: The id and key of "ignored" (noise, or no class of the task fits).
 IGNORED, IGNORED_KEY = 0, "X"
 COLOR_MODES = ("intensity", "prediction")
+#: How long the camera takes to fly to a voxel.
+FLIGHT_SECONDS = 0.4
 #: The brush's starting radius (metres around the click's ray): 0.4 of a 0.25 m voxel.
 BRUSH_RADIUS = 0.1
 #: World-space point sizes (metres): the scan, the other queried voxels, the current voxel.
@@ -69,6 +72,7 @@ class ClientView:
     message: str = ""
     gui: dict = field(default_factory=dict)
     nodes: dict = field(default_factory=dict)
+    flight: asyncio.Task | None = None
 
 
 class LabellingPage:
@@ -347,9 +351,25 @@ class LabellingPage:
                                                        precision="float32")
 
     def _fly_to(self, v: ClientView) -> None:
+        """Fly the tab's camera to frame the current voxel (a new flight replaces one on its
+        way; the first view of a tab jumps)."""
         position, look_at = view.camera_pose(self._query(v).center)
-        v.client.camera.position = position
-        v.client.camera.look_at = look_at
+        if v.flight is not None:
+            v.flight.cancel()
+        camera = v.client.camera
+        try:
+            start = camera.position.copy(), camera.look_at.copy()
+        except AssertionError:  # the browser has not reported its camera yet
+            start = position, look_at
+        v.flight = asyncio.get_running_loop().create_task(
+            self._flight(v, start, (position, look_at)))
+
+    async def _flight(self, v: ClientView, start: tuple, end: tuple) -> None:
+        for t in view.flight_steps():
+            with v.client.atomic():
+                v.client.camera.position = start[0] + t * (end[0] - start[0])
+                v.client.camera.look_at = start[1] + t * (end[1] - start[1])
+            await asyncio.sleep(FLIGHT_SECONDS / len(view.flight_steps()))
 
     def _refresh(self, v: ClientView) -> None:
         """Redraw the tab's text and the current voxel."""

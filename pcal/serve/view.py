@@ -66,6 +66,16 @@ def box_edges(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     return (lower + unit * (np.asarray(upper) - lower)).astype(np.float32)
 
 
+def flight_steps(count: int = 12) -> np.ndarray:
+    """Fractions 0 < t <= 1 of a camera flight, eased in and out (smoothstep), ending at 1.
+
+    >>> flight_steps(4).round(3).tolist()
+    [0.156, 0.5, 0.844, 1.0]
+    """
+    t = np.arange(1, count + 1) / count
+    return t * t * (3 - 2 * t)
+
+
 @dataclass
 class Camera:
     """A pinhole camera as the browser reports it: ``position``, orientation ``wxyz`` (camera
