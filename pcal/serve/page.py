@@ -125,9 +125,9 @@ class LabellingPage:
                                   ("Colour: intensity / prediction (C)", self._toggle_color)):
                 gui.add_button(label).on_click(self._on(action))
             v.gui["brush"] = gui.add_slider("Brush radius (m)", 0.01, 0.25, 0.01, BRUSH_RADIUS)
-            for class_id, name in enumerate(self.session.class_names, start=1):
-                gui.add_button(f"{class_key(class_id)}: {name}",
-                               color=tuple(self.colors[class_id - 1])
+            for class_id in [*range(1, len(self.colors) + 1), IGNORED]:
+                gui.add_button(f"{class_key(class_id)}: {self._name(class_id)}",
+                               color=self._rgb(class_id)
                                ).on_click(self._on(self._class_action(class_id)))
         gui.add_markdown(KEY_HELP)
 
@@ -380,7 +380,9 @@ class LabellingPage:
         v.gui["title"].content = (f"**pcal annotate** · round {session.round} · "
                                   f"{saved} of {queried} voxels saved")
         v.gui["progress"].value = 100.0 * saved / queried
-        v.gui["scan"].options = self._scan_options()
+        options = self._scan_options()
+        if tuple(options) != tuple(v.gui["scan"].options):  # only when progress changed
+            v.gui["scan"].options = options
         v.gui["scan"].value = self._scan_option(v.scan_id)
         counts = np.bincount(query.labels + 1, minlength=len(session.class_names) + 2)
         labelled = ", ".join(f"{self._name(c)} {counts[c + 1]}"
@@ -404,15 +406,17 @@ class LabellingPage:
     def _name(self, class_id: int) -> str:
         return "ignored" if class_id == IGNORED else self.session.class_names[class_id - 1]
 
+    def _rgb(self, class_id: int) -> tuple[int, int, int]:
+        return view.IGNORED_RGB if class_id == IGNORED else tuple(self.colors[class_id - 1])
+
     def _palette(self, counts: np.ndarray) -> str:
         """The classes as a table: colour, key, name, points of the voxel (``counts`` per id
-        0..C)."""
-        colors = [view.IGNORED_RGB, *map(tuple, self.colors)]
-        order = [*range(1, len(colors)), IGNORED]  # the classes, then ignored
+        0..C); the classes first, then ignored."""
         rows = "".join(
-            f'<tr><td style="background:rgb{colors[i]};width:14px"></td>'
+            f'<tr><td style="background:rgb{self._rgb(i)};width:14px"></td>'
             f"<td><b>{class_key(i)}</b></td><td>{self._name(i)}</td>"
-            f"<td>{counts[i] or ''}</td></tr>" for i in order)
+            f"<td>{counts[i] or ''}</td></tr>"
+            for i in [*range(1, len(self.colors) + 1), IGNORED])
         return f'<table style="font-size:12px;border-spacing:4px 1px">{rows}</table>'
 
     def _scan_option(self, scan_id: str) -> str:
