@@ -220,9 +220,11 @@ class LabellingSession:
             record.annotate(query.round, query.key, query.points, query.labels.astype(np.uint16))
         else:
             record.reopen(query.round, query.key, query.points)
-        if not self._writing or (not saved and self.done):
-            self.store.reopen_round() if self.done else self.store.begin_annotation()
-            self._writing = True
+        if self.done and not saved:  # the round was annotated: open again, totals unknown
+            self.store.reopen_round()
+        elif not self._writing:  # the totals are unknown until close()
+            self.store.begin_annotation()
+        self._writing = True
         self.store.save_scan(record)
         self.progress.saved[scan_id] += int(saved) - int(query.saved)
         query.saved = saved
