@@ -1,4 +1,4 @@
-"""Time to label on the labelling page: the real SemanticKITTI scan, a VCD round of 5 voxels,
+"""Time to label on the labelling page: the real SemanticKITTI scan, a round of 5 voxels (VCD),
 the page pre-filled by a checkpoint's predictions, labelled in headless Chromium by a scripted
 annotator who knows the ground truth.
 
@@ -10,6 +10,8 @@ pre-fill (one class key per voxel). Several runs, median. Screenshots of the pag
 ``--screenshots``.
 
     python -m benchmarks.label_time --checkpoint runs/src/best.pt --runs 3
+    python -m benchmarks.label_time --checkpoint runs/src/best.pt --strategy random \
+        --out benchmarks/results/label_time_random.json
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.fileio import atomic_write_text
 from pcal.select import rounds
 from pcal.select.store import LabelStore
+from pcal.select.strategies import STRATEGIES
 from pcal.serve.page import class_key
 from pcal.train.predictor import Predictor
 from tests.browser import (
@@ -46,15 +49,16 @@ from tests.browser import (
 RESULTS = Path(__file__).parent / "results" / "label_time.json"
 
 
-def prepare(work: Path, checkpoint: Path) -> tuple[UnifiedDataset, Path, list[dict]]:
-    """The real scan converted, a VCD round of 5 voxels selected with the checkpoint, and per
-    voxel its truth and the model's pre-fill."""
+def prepare(work: Path, checkpoint: Path, strategy: str = "vcd"
+            ) -> tuple[UnifiedDataset, Path, list[dict]]:
+    """The real scan converted, a round of 5 voxels selected by ``strategy`` with the
+    checkpoint, and per voxel its truth and the model's pre-fill."""
     convert(REAL_DATA / "semantickitti", work / "u", "semantickitti", TASKS["syn2kitti"],
             side="target")
     dataset = UnifiedDataset(work / "u")
     predictor = Predictor.load(checkpoint, "cpu", dataset.manifest.class_names)
     store = LabelStore(work / "labels")
-    rounds.select_round(dataset, store, "vcd", predictor.probabilities, per_round=5)
+    rounds.select_round(dataset, store, strategy, predictor.probabilities, per_round=5)
     scan = dataset.load(dataset.scan_ids("train")[0])
     predicted = predictor.labels(scan)
     queries = store.reload().query_points(scan)
@@ -127,11 +131,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--strategy", choices=STRATEGIES, default="vcd",
+                        help="which voxels are queried (VCD picks those the model is least "
+                             "sure of, where its pre-fill is least often right)")
     parser.add_argument("--screenshots", type=Path, default=None)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp())
-    dataset, store, voxels = prepare(work, args.checkpoint)
+    dataset, store, voxels = prepare(work, args.checkpoint, args.strategy)
     runs = {"prefilled": [], "no_prefill": []}
     with chromium() as browser:
         for run in range(args.runs):
@@ -144,7 +151,8 @@ def main() -> None:
                       "seconds": [r["seconds"] for r in rs], "keys": rs[0]["keys"],
                       "key_presses": len(rs[0]["keys"]),
                       "points_right": rs[0]["points_right"]} for name, rs in runs.items()}
-    result = {"checkpoint": str(args.checkpoint), "viewport": VIEWPORT, "runs": args.runs,
+    result = {"checkpoint": str(args.checkpoint), "strategy": args.strategy,
+              "viewport": VIEWPORT, "runs": args.runs,
               "voxels": [{k: v for k, v in voxel.items() if k not in ("truth", "prefill")}
                          for voxel in voxels], **summary,
               "ratio_prefilled_to_no_prefill": summary["prefilled"]["median_seconds"] /
