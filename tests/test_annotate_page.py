@@ -5,11 +5,13 @@ it runs as root)."""
 from __future__ import annotations
 
 import re
+import shutil
 import signal
 
 import numpy as np
 import pytest
 
+from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
@@ -162,3 +164,41 @@ def test_a_killed_server_leaves_the_store_intact(browser, sample, run_cli):
     assert finished.exit_code == 0, finished.stderr
     assert store.reload().totals["annotated_voxels"] == 5 and store.open_round() is None
     assert np.all(record_of(dataset, store).labels[points[0]] == 3)  # the person's label kept
+
+
+def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, tmp_path):
+    native = tmp_path / "native"
+    shutil.copytree(REPO / "data_samples" / "kitti64", native)
+    sample = native / "sequences" / "00"
+    kitti.write_scan(native, "00", 1, kitti.read_points(sample / "velodyne" / "000000.bin"),
+                     kitti.read_labels(sample / "labels" / "000000.label"))
+    convert(native, tmp_path / "u", "semantickitti", TASKS["syn2kitti"], side="target")
+    dataset = UnifiedDataset(tmp_path / "u")
+    store = LabelStore(tmp_path / "labels")
+    rounds.select_round(dataset, store, "random", None, per_round=2)
+    server, address = start_server(dataset.root, store.root)
+    try:
+        page = open_page(browser, address)
+        wait_for_text(page, r"Scan 00/000000 · voxel 1 of 2 \(open\)")
+        page.keyboard.press("1")
+        wait_for_text(page, r"Scan 00/000000 · voxel 2 of 2 \(open\)")
+        page.keyboard.press("1")  # the scan's last voxel: on to the next scan's first
+        wait_for_text(page, r"Scan 00/000001 · voxel 1 of 2 \(open\)")
+        wait_for_text(page, "2 of 4 voxels saved")
+        page.get_by_text("00/000000 (2/2)").first.wait_for(state="attached")  # the scan list
+        page.keyboard.press("PageUp")
+        wait_for_text(page, r"Scan 00/000000 · voxel 1 of 2 \(saved\)")
+        page.keyboard.press("PageDown")
+        wait_for_text(page, r"Scan 00/000001 · voxel 1 of 2 \(open\)")
+        page.keyboard.press("2")
+        page.keyboard.press("2")
+        wait_for_text(page, "4 of 4 voxels saved")
+        wait_for_text(page, "Round 1 is labelled")
+        assert store.reload().open_round() is None  # annotated while the page is still open
+        assert store.totals["annotated_voxels"] == 4
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.communicate(timeout=30)
+    for scan_id, class_id in (("00/000000", 1), ("00/000001", 2)):
+        record = store.load_scan(scan_id, dataset.load(scan_id).num_points)
+        assert set(record.labels[record.labelled].tolist()) == {class_id}
