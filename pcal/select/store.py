@@ -394,20 +394,11 @@ class LabelStore:
         path = self.scan_path(scan_id)
         if not path.is_file():
             return ScanLabels.empty(scan_id, num_points)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                record = ScanLabels(scan_id, data["queries"], data["labels"],
-                                    data["labelled_round"])
-        except (OSError, KeyError, ValueError, EOFError, NotImplementedError,
-                zipfile.BadZipFile, zlib.error) as e:
-            raise ManifestError(path, f"unreadable label store record "
-                                      f"({str(e).splitlines()[0] if str(e) else type(e).__name__})"
-                                ) from None
+        record = ScanLabels(scan_id, *_read_arrays(path, ("queries", "labels",
+                                                          "labelled_round")))
         _check_record(path, record, num_points)
-        committed = len(self.rounds)
-        keep = record.queries[:, 0] <= committed
-        record.queries = record.queries[keep]
-        stale = record.labelled_round > committed
+        record.queries = self._committed(record.queries)
+        stale = record.labelled_round > len(self.rounds)
         record.labels[stale], record.labelled_round[stale] = 0, 0
         return record
 
@@ -417,13 +408,12 @@ class LabelStore:
         path = self.scan_path(scan_id)
         if not path.is_file():
             return np.zeros((0, 5), np.int64)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                queries = data["queries"]
-        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-            raise ManifestError(path, f"unreadable label store record ({e})") from None
-        if queries.ndim != 2 or queries.shape[1] != 5:
-            raise ManifestError(path, f"queries have shape {queries.shape}, not (Q, 5)")
+        (queries,) = _read_arrays(path, ("queries",))
+        _check_queries(path, queries)
+        return self._committed(queries)
+
+    def _committed(self, queries: np.ndarray) -> np.ndarray:
+        """The rows of committed rounds (those the index lists)."""
         return queries[queries[:, 0] <= len(self.rounds)]
 
     def query_points(self, scan: Scan, open_only: bool = False) -> ScanQueries:
@@ -455,16 +445,35 @@ class LabelStore:
                           fsync=True)
 
 
+def _read_arrays(path: Path, names: tuple[str, ...]) -> list[np.ndarray]:
+    """The named arrays of a record's .npz; raises :class:`ManifestError` naming ``path``
+    where it cannot be read."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return [data[name] for name in names]
+    except (OSError, KeyError, ValueError, EOFError, NotImplementedError,
+            zipfile.BadZipFile, zlib.error) as e:
+        raise ManifestError(path, f"unreadable label store record "
+                                  f"({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+                            ) from None
+
+
+def _check_queries(path: Path, queries: np.ndarray) -> None:
+    """Raise :class:`ManifestError` unless ``queries`` is an integer (Q, 5) array."""
+    if queries.dtype.kind not in "iu":
+        raise ManifestError(path, "label store record holds non-integer arrays")
+    if queries.ndim != 2 or queries.shape[1] != 5:
+        raise ManifestError(path, f"queries have shape {queries.shape}, not (Q, 5)")
+
+
 def _check_record(path: Path, record: ScanLabels, num_points: int) -> None:
     """Raise :class:`ManifestError` unless the record's arrays have the shapes and types of
     one for a scan of ``num_points``."""
-    arrays = {"queries": record.queries, "labels": record.labels,
-              "labelled_round": record.labelled_round}
+    arrays = {"labels": record.labels, "labelled_round": record.labelled_round}
     if any(a.dtype.kind not in "iu" for a in arrays.values()):
         raise ManifestError(path, "label store record holds non-integer arrays")
-    if record.queries.ndim != 2 or record.queries.shape[1] != 5:
-        raise ManifestError(path, f"queries have shape {record.queries.shape}, not (Q, 5)")
-    for name in ("labels", "labelled_round"):
+    _check_queries(path, record.queries)
+    for name in arrays:
         if arrays[name].shape != (num_points,):
             raise ManifestError(path, f"has {name} of shape {arrays[name].shape}, the scan "
                                       f"{num_points} points")
