@@ -16,6 +16,7 @@ from pcal.errors import OptionError
 from pcal.fileio import atomic_write_text
 from pcal.select.store import LabelStore
 from pcal.select.strategies import REDUCTIONS, STRATEGIES, strategy_label
+from pcal.serve.server import DEFAULT_HOST, DEFAULT_PORT
 from pcal.train.config import DEVICES
 from pcal.voxel import ROUNDINGS, check_point_cap
 
@@ -117,9 +118,9 @@ def annotate_cmd(
                      ] = False,
     host: Annotated[str, typer.Option(help="For --serve: the address to listen on (0.0.0.0 "
                                       "for other machines too). E.g. --host 0.0.0.0.")
-                    ] = "127.0.0.1",
+                    ] = DEFAULT_HOST,
     port: Annotated[int, typer.Option(help="For --serve: the port (the next free one if it "
-                                      "is taken). E.g. --port 8765.")] = 8765,
+                                      "is taken). E.g. --port 8765.")] = DEFAULT_PORT,
     checkpoint: Annotated[Path | None, typer.Option(help="For --serve: a model whose "
                                                     "predictions pre-fill each voxel. E.g. "
                                                     "--checkpoint runs/src/best.pt.")] = None,

@@ -61,11 +61,6 @@ class ScanWork:
     voxels: list[VoxelQuery]
     predicted: np.ndarray | None = None
 
-    @property
-    def saved(self) -> int:
-        """Voxels saved in the store."""
-        return sum(v.saved for v in self.voxels)
-
 
 @dataclass
 class Edit:

@@ -95,17 +95,17 @@ class LabellingPage:
         with self.lock:
             first = self._next_open(self.session.scan_ids[0], -1) or \
                 (self.session.scan_ids[0], 0)
-            v = ClientView(client, first[0], first[1])
+            v = ClientView(client, scan_id="")  # nothing shown yet: _go draws the scan
             if self.session.predict is not None:
                 v.color_mode = "prediction"
             self.views[client.client_id] = v
             client.gui.configure_theme(dark_mode=True, control_width="large", show_logo=False)
             client.scene.set_up_direction("+z")
+            self._go(v, *first)
             self._build_gui(v)
             self._bind_keys(v)
             client.scene.on_rect_select(modifier="shift")(self._on(self._rectangle))
             client.scene.on_click(modifier="shift")(self._on(self._brush))
-            self._show_scan(v)
             self._refresh(v)
 
     def _build_gui(self, v: ClientView) -> None:
@@ -266,12 +266,10 @@ class LabellingPage:
             if self.session.progress.saved[candidate] == self.session.progress.queried[candidate]:
                 continue
             voxels = self.session.work(candidate).voxels
-            first = voxel + 1 if step == 0 else 0
+            first = voxel + 1 if step == 0 else 0  # the last step: this scan again, from 0
             for index in range(first, len(voxels)):
                 if not voxels[index].saved:
                     return candidate, index
-            if step == 0 and any(not q.saved for q in voxels[:first]):
-                return candidate, next(i for i, q in enumerate(voxels) if not q.saved)
         return None
 
     def _step_voxel(self, v: ClientView, step: int) -> None:
@@ -299,11 +297,6 @@ class LabellingPage:
         v.selection = np.zeros(len(self._query(v).points), bool)
 
     # ---- drawing --------------------------------------------------------------------------
-
-    def _show_scan(self, v: ClientView) -> None:
-        self._select_none(v)
-        self._draw_scan_points(v)
-        self._fly_to(v)
 
     def _draw_scan_points(self, v: ClientView) -> None:
         work = self._work(v)
@@ -365,11 +358,12 @@ class LabellingPage:
             self._flight(v, start, (position, look_at)))
 
     async def _flight(self, v: ClientView, start: tuple, end: tuple) -> None:
-        for t in view.flight_steps():
+        steps = view.flight_steps()
+        for t in steps:
             with v.client.atomic():
                 v.client.camera.position = start[0] + t * (end[0] - start[0])
                 v.client.camera.look_at = start[1] + t * (end[1] - start[1])
-            await asyncio.sleep(FLIGHT_SECONDS / len(view.flight_steps()))
+            await asyncio.sleep(FLIGHT_SECONDS / len(steps))
 
     def _refresh(self, v: ClientView) -> None:
         """Redraw the tab's text and the current voxel."""
