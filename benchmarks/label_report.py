@@ -20,7 +20,7 @@ from pcal.stats import Interval, mean_interval, paired_difference
 
 SETTINGS = ("AL", "ASFDA", "ADA")
 BASELINES = ("random", "entropy", "margin")
-#: A supervised curve is flat where its mean val mIoU over the last fifth of the epochs is
+#: A val curve is flat where its mean val mIoU over the last fifth of the epochs is
 #: within this many mIoU points of the fifth before.
 FLAT_POINTS = 1.0
 
@@ -125,13 +125,11 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                 "of_target_only": _iv(share_of_target(values, target)),
                 "real_scan": _pct(mean_interval(list(real.values()))) if real else None,
             }
-            if name in ("Source-only", "Target-only"):
-                changes = [last_fifth_change(r["curve"]) for r in runs.values()]
-                table[name]["last_fifth_change"] = changes
-                table[name]["last_fifth_loss_change"] = [
-                    last_fifth_loss_change(r.get("loss_curve", [])) for r in runs.values()]
-                table[name]["flat"] = all(c is not None and abs(c) <= FLAT_POINTS
-                                          for c in changes)
+            changes = [last_fifth_change(r["curve"]) for r in runs.values()]
+            table[name]["last_fifth_change"] = changes
+            table[name]["last_fifth_loss_change"] = [
+                last_fifth_loss_change(r.get("loss_curve", [])) for r in runs.values()]
+            table[name]["flat"] = all(c is not None and abs(c) <= FLAT_POINTS for c in changes)
         summary[task] = {
             "table": table,
             "differences": {k: {n: iv.to_dict() for n, iv in d.items()}
@@ -170,7 +168,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
     """The report as Markdown: the paper's layout (rows: methods, columns: tasks)."""
     tasks = list(summary)
     lines = [f"# Label efficiency (`{preset_name}`)", "",
-             f"Command: `{command}`. Preset: {json.dumps(preset['scale'])}; "
+             f"Command: `{command}`. Preset: {json.dumps(preset['scale'])}"
+             + (f", per task {json.dumps(preset['epochs_of'])}" if preset.get("epochs_of")
+                else "") + "; "
              f"{preset['seeds']} seeds per cell ({preset['paired_seeds']} for the strategy cells "
              "of synthetic->kitti64). Target val mIoU %, mean ± half-width of the 95% "
              "Student-t interval over seeds (n seeds), and in brackets % of Target-only "
@@ -192,14 +192,20 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
         for name in ("Source-only", "Target-only"):
             cell = s["table"].get(name)
             if cell:
-                changes = ", ".join("-" if c is None else f"{c:+.1f}"
-                                    for c in cell["last_fifth_change"])
                 losses = ", ".join("-" if c is None else f"{c:+.1f}%"
                                    for c in cell["last_fifth_loss_change"])
                 flat = "flat" if cell["flat"] else "NOT flat"
                 lines.append(f"- {name}: last fifth of the epochs vs the fifth before: val "
-                             f"mIoU {changes} points per seed ({flat}, threshold "
+                             f"mIoU {_changes(cell)} points per seed ({flat}, threshold "
                              f"{FLAT_POINTS} point); training loss {losses}")
+        active = sorted((n for n in s["table"] if n not in ("Source-only", "Target-only")),
+                        key=_row_order)
+        if active:
+            lines.append("- active cells, val mIoU over the last fifth of their epochs vs the "
+                         "fifth before (points per seed; NOT flat beyond "
+                         f"{FLAT_POINTS}): " + "; ".join(
+                             f"{n} {_changes(s['table'][n])}"
+                             + ("" if s["table"][n]["flat"] else " (NOT flat)") for n in active))
         reals = [(n, c["real_scan"]) for n, c in s["table"].items() if c.get("real_scan")]
         if reals:
             lines.append("- real SemanticKITTI scan mIoU %: " + "; ".join(
@@ -223,6 +229,10 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                 f"{v} {_interval(d)}{' *' if d['excludes_zero'] else ''}"
                 for v, d in variants.items()))
     return "\n".join(lines) + "\n"
+
+
+def _changes(cell: dict) -> str:
+    return ", ".join("-" if c is None else f"{c:+.1f}" for c in cell["last_fifth_change"])
 
 
 def _interval(d: dict) -> str:

@@ -43,6 +43,13 @@ def test_the_plan_pairs_seeds_and_trains_source_models_first():
     assert Cell("ASFDA-vcd", budget=2).slug == "asfda-vcd_b2"
 
 
+def test_a_task_can_train_its_baselines_longer():
+    cpu = PRESETS["cpu"]
+    assert cpu.scale_of("synthetic->poss40").source_epochs == 90
+    assert cpu.scale_of("synthetic->kitti64") == cpu.scale
+    assert cpu.scale_of("synthetic->poss40").active_epochs == cpu.scale.active_epochs
+
+
 def test_the_recipe_is_the_official_configs_less_the_scale():
     recipe = official_recipe("synthetic->kitti64", "asfda")
     assert recipe["outputs"] == "k+1" and recipe["loss_on"] == "voxels"
@@ -65,7 +72,8 @@ def test_paired_differences_and_shares_seed_by_seed():
     rows = [result(t, "Target-only", s, v, curve=[0.1] * 5 + [0.3] * 5)
             for s, v in enumerate([0.30, 0.40, 0.50])]
     rows += [result(t, "ASFDA-vcd", s, v, real=0.05) for s, v in enumerate([0.27, 0.37, 0.46])]
-    rows += [result(t, "ASFDA-random", s, v) for s, v in enumerate([0.24, 0.35, 0.43])]
+    rows += [result(t, "ASFDA-random", s, v, curve=[0.1] * 8 + [v] * 2)
+             for s, v in enumerate([0.24, 0.35, 0.43])]
     rows += [result(t, "Source-only", 0, 0.1, curve=[0.1, 0.2, 0.3, 0.4, 0.5])]
     rows[-1]["loss_curve"] = [2.0, 1.5, 1.2, 1.0, 0.9]
     summary = summarize(rows, ())[t]
@@ -83,6 +91,7 @@ def test_paired_differences_and_shares_seed_by_seed():
     assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
     assert "Source-only: last fifth" in text and "NOT flat" in text
     assert "training loss -10.0%" in text
+    assert "ASFDA-random +14.0, +25.0, +33.0 (NOT flat)" in text  # active cells' ends too
 
 
 def test_the_budget_curve_comes_from_separate_runs():
