@@ -83,12 +83,12 @@ PRESETS = {
     # the 0.25 m selection voxel 2.5 training voxels wide at about 24k voxels a scan.
     # Source-only 60 epochs: at 40 it still rose 1.1 points over its last fifth, at 60 it is
     # flat. Target-only 90: at 60 it still rose 1.5 points over its last fifth
-    # (synthetic->kitti64, seed 0). synthetic->poss40's Source-only (13 classes) still rose
-    # 1.4 points over the last fifth of 60 epochs: 90 there.
+    # (synthetic->kitti64, seed 0). On synthetic->poss40 (13 classes) both rose more: Source-only
+    # 1.4 points over the last fifth of 60 epochs, Target-only 2.7 over that of 90 (80.4%).
     "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=60, target_epochs=90, batch_size=2,
                         lr=None, finetune_lr=None, sequences=4, range_max=15.0,
                         **_scaled(17)),
-                  epochs_of={"synthetic->poss40": {"source_epochs": 90}}),
+                  epochs_of={"synthetic->poss40": {"source_epochs": 90, "target_epochs": 150}}),
     "tiny": Preset(Scale(4, 6, 0.25, 0.3, source_epochs=2, target_epochs=3, batch_size=1,
                          lr=None, finetune_lr=None, sequences=2, range_max=15.0,
                          **_scaled(5)), seeds=2, paired_seeds=2),

@@ -46,6 +46,7 @@ def test_the_plan_pairs_seeds_and_trains_source_models_first():
 def test_a_task_can_train_its_baselines_longer():
     cpu = PRESETS["cpu"]
     assert cpu.scale_of("synthetic->poss40").source_epochs == 90
+    assert cpu.scale_of("synthetic->poss40").target_epochs == 150
     assert cpu.scale_of("synthetic->kitti64") == cpu.scale
     assert cpu.scale_of("synthetic->poss40").active_epochs == cpu.scale.active_epochs
 
