@@ -2,6 +2,8 @@
 made-up results, the select-modes table, the spconv baseline, the GPU check."""
 
 
+import json
+
 import pytest
 
 from benchmarks.label_efficiency import (
@@ -163,3 +165,39 @@ def test_the_gpu_check_stops_at_once_without_a_gpu(tmp_path):
                                                                 "OUT": str(tmp_path)})
     assert result.returncode == 3 and "no NVIDIA GPU here" in result.stderr
     assert not any(tmp_path.iterdir())  # nothing half-written
+
+
+def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypatch, capsys):
+    from benchmarks import label_efficiency
+
+    results = tmp_path / "results"
+    argv = ["label_efficiency", "--preset", "tiny", "--tasks", "synthetic-kitti64", "--seeds",
+            "0", "--cells", "Source-only", "ASFDA-vcd", "--threads", "1",
+            "--work", str(tmp_path / "work"), "--results", str(results),
+            "--real-data", str(tmp_path / "no-real-data")]
+
+    def invoke(*extra):
+        monkeypatch.setattr("sys.argv", argv + list(extra))
+        label_efficiency.main()
+        return capsys.readouterr().out
+
+    assert "out of time" in invoke("--minutes", "0")  # stops after Source-only's first epoch
+    assert not list(results.rglob("seed0.json"))
+    source_run = tmp_path / "work" / "synthetic-kitti64" / "seed0" / "runs" / "source-only"
+    first_epoch = (source_run / "metrics.jsonl").read_text().splitlines()
+    assert len(first_epoch) == 1
+    invoke()
+    # resumed: its first epoch's line (with its timing) kept, not trained again
+    assert (source_run / "metrics.jsonl").read_text().splitlines()[0] == first_epoch[0]
+    source = json.loads((results / "synthetic-kitti64/source-only/seed0.json").read_text())
+    active = json.loads((results / "synthetic-kitti64/asfda-vcd/seed0.json").read_text())
+    tiny = PRESETS["tiny"].scale
+    assert len(source["curve"]) == source["epochs"] == tiny.source_epochs
+    assert active["epochs"] == tiny.active_epochs and active["labelled"]["voxels_per_scan"] == 5
+    assert active["config"]["model"]["init"].endswith("source-only/last.pt")
+    assert active["real_scan_miou"] is None and active["scans"]["target_train"] > 0
+    report = json.loads(results.with_suffix(".json").read_text())
+    assert "ASFDA-vcd" in report["tasks"]["synthetic->kitti64"]["table"]
+    before = {p: p.stat().st_mtime_ns for p in results.rglob("seed0.json")}
+    assert "2 runs planned, 2 done" in invoke()
+    assert {p: p.stat().st_mtime_ns for p in results.rglob("seed0.json")} == before
