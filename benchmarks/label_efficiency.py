@@ -224,11 +224,18 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
     data = make_task_data(seed_work / "data", task, scale, seed)
     runs = seed_work / "runs"
     cfg = cell_run(cell, task, data, runs, scale, seed, device)
-    if cfg.model.init and not Path(cfg.model.init).is_file():
-        # the Source-only model of this seed (its result file may be there from an earlier
-        # machine; the run is seeded, so training it again gives the same model)
-        train(cell_run(source_cell(cell), task, data, runs, scale, seed, device), deadline)
-    lines = train(cfg, deadline)
+    spent = seed_work / "seconds" / f"{cell.slug}.txt"  # earlier invocations' time on it
+    earlier = float(spent.read_text()) if spent.is_file() else 0.0
+    try:
+        if cfg.model.init and not Path(cfg.model.init).is_file():
+            # the Source-only model of this seed (its result file may be there from an
+            # earlier machine; the run is seeded, so training it again gives the same model)
+            train(cell_run(source_cell(cell), task, data, runs, scale, seed, device), deadline)
+        lines = train(cfg, deadline)
+    except OutOfTimeError:
+        spent.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(spent, str(earlier + time.perf_counter() - start))
+        raise
     real = _real_target(real_data, task, seed_work / "real_u")
     result = {
         "task": task, "cell": cell.name, "base": cell.base, "budget": cell.budget,
@@ -238,6 +245,7 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
         "real_scan_miou": None if real is None else final_miou(cfg, real, "train"),
         "labelled": next((line["round"] for line in reversed(lines) if "round" in line), None),
         "epochs": len(lines), "threads": sorted({line.get("threads") for line in lines} - {None}),
+        "seconds": earlier + time.perf_counter() - start,
         "seconds_this_invocation": time.perf_counter() - start,
         "scans": scan_counts(data), "config": cfg.to_dict(), "machine": platform.machine(),
         "date": time.strftime("%Y-%m-%d"),

@@ -71,6 +71,12 @@ def last_fifth_loss_change(curve: list[float | None]) -> float | None:
     return None if means is None or not means[0] else 100 * (means[1] - means[0]) / means[0]
 
 
+def run_seconds(row: dict) -> float:
+    """A run's wall time over all its invocations (results before that was kept: the last
+    invocation's)."""
+    return row.get("seconds", row.get("seconds_this_invocation", 0.0))
+
+
 def differences(cells: dict[str, dict[int, dict]]) -> dict[str, dict[str, Interval]]:
     """setting -> ``VCD - Strategy`` -> the paired interval (points), where both cells ran."""
     out: dict = {}
@@ -131,6 +137,8 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                 last_fifth_loss_change(r.get("loss_curve", [])) for r in runs.values()]
             table[name]["flat"] = all(c is not None and abs(c) <= FLAT_POINTS for c in changes)
         summary[task] = {
+            "wall": {"runs": sum(len(r) for r in cells.values()),
+                     "seconds": sum(run_seconds(r) for c in cells.values() for r in c.values())},
             "table": table,
             "differences": {k: {n: iv.to_dict() for n, iv in d.items()}
                             for k, d in differences(cells).items()},
@@ -174,7 +182,8 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
              f"{preset['seeds']} seeds per cell ({preset['paired_seeds']} for the strategy cells "
              "of synthetic->kitti64). Target val mIoU %, mean ± half-width of the 95% "
              "Student-t interval over seeds (n seeds), and in brackets % of Target-only "
-             "(seed by seed). Cells not run yet are '-'.", "",
+             "(seed by seed). Cells not run yet are '-'. "
+             f"{_wall_time(summary)}", "",
              "| | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
     names = sorted({n for t in tasks for n in summary[t]["table"]}, key=_row_order)
     for name in names:
@@ -229,6 +238,13 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                 f"{v} {_interval(d)}{' *' if d['excludes_zero'] else ''}"
                 for v, d in variants.items()))
     return "\n".join(lines) + "\n"
+
+
+def _wall_time(summary: dict) -> str:
+    """The finished cells' count and training time, summed over tasks."""
+    done = [t["wall"] for t in summary.values()]
+    runs, hours = sum(d["runs"] for d in done), sum(d["seconds"] for d in done) / 3600
+    return f"{runs} runs finished, {hours:.1f} h of training in all (one process each)."
 
 
 def _changes(cell: dict) -> str:

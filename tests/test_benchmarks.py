@@ -193,11 +193,13 @@ def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypat
     active = json.loads((results / "synthetic-kitti64/asfda-vcd/seed0.json").read_text())
     tiny = PRESETS["tiny"].scale
     assert len(source["curve"]) == source["epochs"] == tiny.source_epochs
+    assert source["seconds"] > source["seconds_this_invocation"]  # both invocations counted
     assert active["epochs"] == tiny.active_epochs and active["labelled"]["voxels_per_scan"] == 5
     assert active["config"]["model"]["init"].endswith("source-only/last.pt")
     assert active["real_scan_miou"] is None and active["scans"]["target_train"] > 0
     report = json.loads(results.with_suffix(".json").read_text())
     assert "ASFDA-vcd" in report["tasks"]["synthetic->kitti64"]["table"]
+    assert "2 runs finished" in results.with_suffix(".md").read_text()
     before = {p: p.stat().st_mtime_ns for p in results.rglob("seed0.json")}
     assert "2 runs planned, 2 done" in invoke()
     assert {p: p.stat().st_mtime_ns for p in results.rglob("seed0.json")} == before
