@@ -144,8 +144,9 @@ def test_same_arguments_give_identical_bytes_with_any_workers(tmp_path):
     assert a[scan] != c[scan]
 
 
-def test_interrupted_run_resumes_to_the_same_files(tmp_path):
-    simulate(tmp_path / "full", "poss40", 4, sequences=2)
+@pytest.mark.parametrize("sensor", ["poss40", "nuscenes32"])
+def test_interrupted_run_resumes_to_the_same_files(tmp_path, sensor):
+    simulate(tmp_path / "full", sensor, 4, sequences=2)
 
     def stop_after_two():
         stop_after_two.calls += 1
@@ -154,8 +155,8 @@ def test_interrupted_run_resumes_to_the_same_files(tmp_path):
 
     stop_after_two.calls = 0
     with pytest.raises(KeyboardInterrupt):
-        simulate(tmp_path / "part", "poss40", 4, sequences=2, on_scan=stop_after_two)
-    summary = simulate(tmp_path / "part", "poss40", 4, sequences=2)
+        simulate(tmp_path / "part", sensor, 4, sequences=2, on_scan=stop_after_two)
+    summary = simulate(tmp_path / "part", sensor, 4, sequences=2)
     assert summary.resumed == 2
     assert _digest(tmp_path / "part") == _digest(tmp_path / "full")
 

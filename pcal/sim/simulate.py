@@ -133,8 +133,11 @@ def run_job(args: tuple[Path, str, int, float | None, Job]) -> tuple[np.ndarray,
     domain = get_domain(sensor)
     label_file = _label_file(out, domain, seed, job)
     if label_file.is_file():  # written by an earlier, interrupted run
-        raw = np.fromfile(label_file, np.uint8 if domain.dataset == "nuscenes" else np.uint32)
-        return np.bincount(raw & 0xFFFF, minlength=_RAW_BINS), True
+        if domain.dataset == "nuscenes":
+            raw = np.fromfile(label_file, np.uint8)
+        else:  # the low 16 bits: the semantic id (the high ones carry the instance)
+            raw = np.fromfile(label_file, np.uint32) & 0xFFFF
+        return np.bincount(raw, minlength=_RAW_BINS), True
     scan, parts = simulate_scan(domain, seed, job.sequence, job.index, range_max)
     raw = native_labels(domain.dataset, scan, parts)
     _write(out, domain, seed, job, scan, raw)
