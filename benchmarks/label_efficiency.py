@@ -27,7 +27,7 @@ import platform
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import yaml
@@ -58,17 +58,11 @@ CONFIGS = ROOT / "configs" / "minkunet"
 @dataclass(frozen=True)
 class Preset:
     """A scale and how many seeds: ``seeds`` for every cell, ``paired_seeds`` for the
-    Random / Entropy / Margin / VCD cells of synthetic -> kitti64; ``epochs_of`` changes the
-    supervised epochs of a task whose baseline needs more to converge."""
+    Random / Entropy / Margin / VCD cells of synthetic -> kitti64."""
 
     scale: Scale
     seeds: int = 3
     paired_seeds: int = 5
-    epochs_of: dict[str, dict[str, int]] = field(default_factory=dict)
-
-    def scale_of(self, task: str) -> Scale:
-        """The scale of ``task``'s cells."""
-        return replace(self.scale, **self.epochs_of.get(task, {}))
 
 
 def _scaled(epochs: int) -> dict:
@@ -82,13 +76,11 @@ PRESETS = {
     # 48 train + 16 val target scans (4 sequences of 16), out to 15 m: a 0.1 m grid keeps
     # the 0.25 m selection voxel 2.5 training voxels wide at about 24k voxels a scan.
     # Source-only 60 epochs: at 40 it still rose 1.1 points over its last fifth, at 60 it is
-    # flat. Target-only 90: at 60 it still rose 1.5 points over its last fifth
-    # (synthetic->kitti64, seed 0). On synthetic->poss40 (13 classes) both rose more: Source-only
-    # 1.4 points over the last fifth of 60 epochs, Target-only 2.7 over that of 90 (80.4%).
-    "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=60, target_epochs=90, batch_size=2,
+    # flat. Target-only 150: at 60 and at 90 it still rose over its last fifth
+    # (synthetic->kitti64, seed 0: 36.2% and 43.0%, +2.9 points across the last fifth at 90).
+    "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=60, target_epochs=150, batch_size=2,
                         lr=None, finetune_lr=None, sequences=4, range_max=15.0,
-                        **_scaled(17)),
-                  epochs_of={"synthetic->poss40": {"source_epochs": 90, "target_epochs": 150}}),
+                        **_scaled(17))),
     "tiny": Preset(Scale(4, 6, 0.25, 0.3, source_epochs=2, target_epochs=3, batch_size=1,
                          lr=None, finetune_lr=None, sequences=2, range_max=15.0,
                          **_scaled(5)), seeds=2, paired_seeds=2),
@@ -219,7 +211,7 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
             device: str, real_data: Path | None, deadline: float) -> dict:
     """Train (or finish) one cell of one seed, evaluate it, write its result file."""
     start = time.perf_counter()
-    scale = preset.scale_of(task)
+    scale = preset.scale
     seed_work = work / task_slug(task) / f"seed{seed}"
     data = make_task_data(seed_work / "data", task, scale, seed)
     runs = seed_work / "runs"

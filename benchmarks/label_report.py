@@ -1,7 +1,7 @@
 """The label-efficiency report from its result files: the paper's table (val mIoU with 95%
 intervals over seeds and % of Target-only), paired differences VCD - Random / Entropy / Margin
 per setting, the budget curve from separate runs, the ablations, and whether the supervised
-baselines' curves are flat at the end; as JSON, Markdown and PNG plots.
+cells' curves are flat at the end; as JSON, Markdown and PNG plots.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from pcal.stats import Interval, mean_interval, paired_difference
 
 SETTINGS = ("AL", "ASFDA", "ADA")
 BASELINES = ("random", "entropy", "margin")
-#: A val curve is flat where its mean val mIoU over the last fifth of the epochs is
-#: within this many mIoU points of the fifth before.
+#: A val curve is flat at the end (no longer climbing) where the least-squares line through
+#: its last fifth of epochs rises by at most this many mIoU points across that fifth.
 FLAT_POINTS = 1.0
 
 
@@ -47,6 +47,17 @@ def share_of_target(cell: dict[int, float], target: dict[int, float]) -> Interva
     """% of Target-only, seed by seed (both cells of the same seed), as an interval."""
     seeds = [s for s in cell if target.get(s)]
     return mean_interval([100 * cell[s] / target[s] for s in seeds]) if seeds else None
+
+
+def last_fifth_rise(curve: list[float | None]) -> float | None:
+    """How many val mIoU points the least-squares line through the last fifth of the
+    epochs rises from its first epoch to its last (None: under 10 epochs)."""
+    values = [v for v in curve if v is not None]
+    fifth = len(values) // 5
+    if fifth < 2:
+        return None
+    slope, _ = statistics.linear_regression(range(fifth), values[-fifth:])
+    return 100 * slope * (fifth - 1)
 
 
 def last_fifths(curve: list[float | None]) -> tuple[float, float] | None:
@@ -131,11 +142,13 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                 "of_target_only": _iv(share_of_target(values, target)),
                 "real_scan": _pct(mean_interval(list(real.values()))) if real else None,
             }
-            changes = [last_fifth_change(r["curve"]) for r in runs.values()]
-            table[name]["last_fifth_change"] = changes
+            rises = [last_fifth_rise(r["curve"]) for r in runs.values()]
+            table[name]["last_fifth_rise"] = rises
+            table[name]["flat"] = all(c is not None and c <= FLAT_POINTS for c in rises)
+            table[name]["last_fifth_change"] = [last_fifth_change(r["curve"])
+                                                for r in runs.values()]
             table[name]["last_fifth_loss_change"] = [
                 last_fifth_loss_change(r.get("loss_curve", [])) for r in runs.values()]
-            table[name]["flat"] = all(c is not None and abs(c) <= FLAT_POINTS for c in changes)
         summary[task] = {
             "wall": {"runs": sum(len(r) for r in cells.values()),
                      "seconds": sum(run_seconds(r) for c in cells.values() for r in c.values())},
@@ -204,16 +217,17 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                 losses = ", ".join("-" if c is None else f"{c:+.1f}%"
                                    for c in cell["last_fifth_loss_change"])
                 flat = "flat" if cell["flat"] else "NOT flat"
-                lines.append(f"- {name}: last fifth of the epochs vs the fifth before: val "
-                             f"mIoU {_changes(cell)} points per seed ({flat}, threshold "
-                             f"{FLAT_POINTS} point); training loss {losses}")
+                lines.append(f"- {name}: val mIoU across the last fifth of the epochs (its "
+                             f"least-squares line) {_points(cell['last_fifth_rise'])} points "
+                             f"per seed ({flat} at the end, threshold {FLAT_POINTS} point); "
+                             "mean over the last fifth vs the fifth before "
+                             f"{_points(cell['last_fifth_change'])}; training loss {losses}")
         active = sorted((n for n in s["table"] if n not in ("Source-only", "Target-only")),
                         key=_row_order)
         if active:
-            lines.append("- active cells, val mIoU over the last fifth of their epochs vs the "
-                         "fifth before (points per seed; NOT flat beyond "
-                         f"{FLAT_POINTS}): " + "; ".join(
-                             f"{n} {_changes(s['table'][n])}"
+            lines.append("- active cells, val mIoU across the last fifth of their epochs "
+                         f"(points per seed; NOT flat beyond {FLAT_POINTS}): " + "; ".join(
+                             f"{n} {_points(s['table'][n]['last_fifth_rise'])}"
                              + ("" if s["table"][n]["flat"] else " (NOT flat)") for n in active))
         reals = [(n, c["real_scan"]) for n, c in s["table"].items() if c.get("real_scan")]
         if reals:
@@ -247,8 +261,8 @@ def _wall_time(summary: dict) -> str:
     return f"{runs} runs finished, {hours:.1f} h of training in all (one process each)."
 
 
-def _changes(cell: dict) -> str:
-    return ", ".join("-" if c is None else f"{c:+.1f}" for c in cell["last_fifth_change"])
+def _points(changes: list[float | None]) -> str:
+    return ", ".join("-" if c is None else f"{c:+.1f}" for c in changes)
 
 
 def _interval(d: dict) -> str:

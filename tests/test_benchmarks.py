@@ -45,14 +45,6 @@ def test_the_plan_pairs_seeds_and_trains_source_models_first():
     assert Cell("ASFDA-vcd", budget=2).slug == "asfda-vcd_b2"
 
 
-def test_a_task_can_train_its_baselines_longer():
-    cpu = PRESETS["cpu"]
-    assert cpu.scale_of("synthetic->poss40").source_epochs == 90
-    assert cpu.scale_of("synthetic->poss40").target_epochs == 150
-    assert cpu.scale_of("synthetic->kitti64") == cpu.scale
-    assert cpu.scale_of("synthetic->poss40").active_epochs == cpu.scale.active_epochs
-
-
 def test_the_recipe_is_the_official_configs_less_the_scale():
     recipe = official_recipe("synthetic->kitti64", "asfda")
     assert recipe["outputs"] == "k+1" and recipe["loss_on"] == "voxels"
@@ -72,10 +64,10 @@ def result(task, cell, seed, miou, curve=None, real=None):
 
 def test_paired_differences_and_shares_seed_by_seed():
     t = "synthetic->kitti64"
-    rows = [result(t, "Target-only", s, v, curve=[0.1] * 5 + [0.3] * 5)
+    rows = [result(t, "Target-only", s, v, curve=[0.1] * 5 + [0.3] * 3 + [0.35, 0.3])
             for s, v in enumerate([0.30, 0.40, 0.50])]
     rows += [result(t, "ASFDA-vcd", s, v, real=0.05) for s, v in enumerate([0.27, 0.37, 0.46])]
-    rows += [result(t, "ASFDA-random", s, v, curve=[0.1] * 8 + [v] * 2)
+    rows += [result(t, "ASFDA-random", s, v, curve=[0.1] * 9 + [v])
              for s, v in enumerate([0.24, 0.35, 0.43])]
     rows += [result(t, "Source-only", 0, 0.1, curve=[0.1, 0.2, 0.3, 0.4, 0.5])]
     rows[-1]["loss_curve"] = [2.0, 1.5, 1.2, 1.0, 0.9]
@@ -87,12 +79,12 @@ def test_paired_differences_and_shares_seed_by_seed():
     diff = summary["differences"]["ASFDA"]["VCD - Random"]
     assert diff["mean"] == pytest.approx(2.667, abs=1e-3) and diff["excludes_zero"]
     assert "VCD - Entropy" not in summary["differences"]["ASFDA"]  # never ran
-    assert summary["table"]["Target-only"]["flat"]
+    assert summary["table"]["Target-only"]["flat"]  # falling at the end: no longer climbing
     assert not summary["table"]["Source-only"]["flat"]  # still climbing at the end
     text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
     assert "| ASFDA-vcd | 36.7 ± 23.6 (n=3) [92 ± 3%] |" in text
     assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
-    assert "Source-only: last fifth" in text and "NOT flat" in text
+    assert "Source-only: val mIoU across the last fifth" in text and "NOT flat" in text
     assert "training loss -10.0%" in text
     assert "ASFDA-random +14.0, +25.0, +33.0 (NOT flat)" in text  # active cells' ends too
 
@@ -114,6 +106,15 @@ def test_the_budget_curve_comes_from_separate_runs():
     summary = summarize(rows, ())[t]
     assert list(summary["budget_curves"]) == ["ASFDA-vcd"]
     assert "ASFDA-vcd b1" not in summary["table"]
+
+
+def test_last_fifth_rise_is_the_fitted_line_across_the_last_fifth():
+    from benchmarks.label_report import last_fifth_rise
+
+    assert last_fifth_rise([0.0] * 20 + [0.30, 0.31, 0.32, 0.33, 0.34]) == pytest.approx(4.0)
+    noisy = [0.0] * 16 + [0.39, 0.40, 0.38, 0.39]  # noise, no trend worth a point
+    assert abs(last_fifth_rise(noisy)) < 1.0
+    assert last_fifth_rise([0.1] * 9) is None  # no fifth of two epochs
 
 
 def test_last_fifth_change():
