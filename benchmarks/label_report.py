@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pcal.experiments import BUDGET
+from pcal.experiments import BUDGET, SIMULATED_TASKS
 from pcal.fileio import atomic_write_text
 from pcal.stats import Interval, mean_interval, paired_difference
 
@@ -31,9 +31,10 @@ def load(results: Path) -> list[dict]:
 
 
 def by_cell(rows: list[dict]) -> dict[str, dict[str, dict[int, dict]]]:
-    """task -> cell name -> seed -> result."""
+    """task (in the paper's order) -> cell name -> seed -> result."""
+    tasks = list(SIMULATED_TASKS)
     table: dict = defaultdict(lambda: defaultdict(dict))
-    for row in rows:
+    for row in sorted(rows, key=lambda r: tasks.index(r["task"])):
         table[row["task"]][row["cell"]][row["seed"]] = row
     return table
 

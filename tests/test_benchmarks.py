@@ -71,6 +71,8 @@ def test_paired_differences_and_shares_seed_by_seed():
              for s, v in enumerate([0.24, 0.35, 0.43])]
     rows += [result(t, "Source-only", 0, 0.1, curve=[0.1, 0.2, 0.3, 0.4, 0.5])]
     rows[-1]["loss_curve"] = [2.0, 1.5, 1.2, 1.0, 0.9]
+    rows.insert(0, result("synthetic->poss40", "Target-only", 0, 0.5))
+    assert list(summarize(rows, ())) == [t, "synthetic->poss40"]  # the paper's order
     summary = summarize(rows, ())[t]
     vcd = summary["table"]["ASFDA-vcd"]
     assert vcd["miou"]["mean"] == pytest.approx(36.667, abs=1e-3) and vcd["miou"]["n"] == 3
