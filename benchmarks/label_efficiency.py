@@ -229,16 +229,17 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
         atomic_write_text(spent, str(earlier + time.perf_counter() - start))
         raise
     real = _real_target(real_data, task, seed_work / "real_u")
+    real_miou = None if real is None else final_miou(cfg, real, "train")
+    seconds = time.perf_counter() - start
     result = {
         "task": task, "cell": cell.name, "base": cell.base, "budget": cell.budget,
         "variant": cell.variant, "seed": seed, "val_miou": lines[-1]["val_miou"],
         "curve": [line.get("val_miou") for line in lines],
         "loss_curve": [line.get("loss") for line in lines],
-        "real_scan_miou": None if real is None else final_miou(cfg, real, "train"),
+        "real_scan_miou": real_miou,
         "labelled": next((line["round"] for line in reversed(lines) if "round" in line), None),
         "epochs": len(lines), "threads": sorted({line.get("threads") for line in lines} - {None}),
-        "seconds": earlier + time.perf_counter() - start,
-        "seconds_this_invocation": time.perf_counter() - start,
+        "seconds": earlier + seconds, "seconds_this_invocation": seconds,
         "scans": scan_counts(data), "config": cfg.to_dict(), "machine": platform.machine(),
         "date": time.strftime("%Y-%m-%d"),
     }

@@ -190,9 +190,7 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
     """The report as Markdown: the paper's layout (rows: methods, columns: tasks)."""
     tasks = list(summary)
     lines = [f"# Label efficiency (`{preset_name}`)", "",
-             f"Command: `{command}`. Preset: {json.dumps(preset['scale'])}"
-             + (f", per task {json.dumps(preset['epochs_of'])}" if preset.get("epochs_of")
-                else "") + "; "
+             f"Command: `{command}`. Preset: {json.dumps(preset['scale'])}; "
              f"{preset['seeds']} seeds per cell ({preset['paired_seeds']} for the strategy cells "
              "of synthetic->kitti64). Target val mIoU %, mean ± half-width of the 95% "
              "Student-t interval over seeds (n seeds), and in brackets % of Target-only "
