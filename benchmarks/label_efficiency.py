@@ -32,7 +32,7 @@ from pathlib import Path
 
 import yaml
 
-from benchmarks.common import REAL_DATA
+from benchmarks.common import REAL_DATA, cpu_name
 from pcal import threads
 from pcal.experiments import (
     BUDGET,
@@ -44,6 +44,7 @@ from pcal.experiments import (
     final_miou,
     get_task,
     make_task_data,
+    metrics_of,
     run_cell,
 )
 from pcal.fileio import atomic_write_text
@@ -219,9 +220,10 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
     spent = seed_work / "seconds" / f"{cell.slug}.txt"  # earlier invocations' time on it
     earlier = float(spent.read_text()) if spent.is_file() else 0.0
     try:
-        if cfg.model.init and not Path(cfg.model.init).is_file():
-            # the Source-only model of this seed (its result file may be there from an
-            # earlier machine; the run is seeded, so training it again gives the same model)
+        if cfg.model.init:
+            # the Source-only model of this seed, finished (or trained again) where its run
+            # stopped or its checkpoint is missing: its result file may be another
+            # machine's, whose CPU rounds differently (the result records what it started from)
             train(cell_run(source_cell(cell), task, data, runs, scale, seed, device), deadline)
         lines = train(cfg, deadline)
     except OutOfTimeError:
@@ -240,7 +242,8 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
         "labelled": next((line["round"] for line in reversed(lines) if "round" in line), None),
         "epochs": len(lines), "threads": sorted({line.get("threads") for line in lines} - {None}),
         "seconds": earlier + seconds, "seconds_this_invocation": seconds,
-        "scans": scan_counts(data), "config": cfg.to_dict(), "machine": platform.machine(),
+        "start_model": start_model(cfg), "scans": scan_counts(data), "config": cfg.to_dict(),
+        "machine": platform.machine(), "cpu": cpu_name(),
         "date": time.strftime("%Y-%m-%d"),
     }
     path = result_path(results, task, cell, seed)
@@ -257,6 +260,16 @@ def train(cfg: TrainConfig, deadline: float) -> list[dict]:
             raise OutOfTimeError(cfg.out)
 
     return run_cell(cfg, Path(cfg.out).name, on_epoch=check)
+
+
+def start_model(cfg: TrainConfig) -> dict | None:
+    """What an ASFDA / ADA cell started from: its Source-only run's epochs and last val mIoU
+    (a Source-only trained again on another CPU is a slightly different model; the report
+    checks it against the recorded one)."""
+    if not cfg.model.init:
+        return None
+    lines = metrics_of(Path(cfg.model.init).parent)
+    return {"val_miou": lines[-1]["val_miou"], "epochs": len(lines)}
 
 
 def scan_counts(data: TaskData) -> dict:

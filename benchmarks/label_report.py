@@ -127,6 +127,26 @@ def ablations(cells: dict[str, dict[int, dict]], bases: tuple[str, ...],
     return out
 
 
+def start_models(cells: dict[str, dict[int, dict]]) -> dict[int, dict]:
+    """seed -> the recorded Source-only's val mIoU % and, for each ASFDA / ADA cell of the
+    seed, that of the model it started from (None: not recorded, a result from before that
+    was kept); they differ where the Source-only was trained again on another CPU."""
+    source = miou_of(cells.get("Source-only", {}))
+    out: dict = {}
+    for name, runs in sorted(cells.items(), key=lambda x: _row_order(x[0])):
+        for seed, r in runs.items():
+            if name.startswith(("ASFDA-", "ADA-")):
+                start = r.get("start_model")
+                entry = out.setdefault(seed, {"recorded": _opt_pct(source.get(seed)),
+                                              "cells": {}})
+                entry["cells"][name] = _opt_pct(start and start["val_miou"])
+    return dict(sorted(out.items()))
+
+
+def _opt_pct(value: float | None) -> float | None:
+    return None if value is None else 100 * value
+
+
 def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
     """Everything the report shows, per task, from the result rows."""
     summary = {}
@@ -162,6 +182,7 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
             "ablations": {k: {n: iv.to_dict() for n, iv in d.items()}
                           for k, d in ablations(cells, ("AL-vcd", "ASFDA-vcd"),
                                                 variants).items()},
+            "start_models": start_models(cells),
             "curves": {name: {s: r["curve"] for s, r in cells[name].items()}
                        for name in ("Source-only", "Target-only") if name in cells},
         }
@@ -228,6 +249,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                          f"(points per seed; NOT flat beyond {FLAT_POINTS}): " + "; ".join(
                              f"{n} {_points(s['table'][n]['last_fifth_rise'])}"
                              + ("" if s["table"][n]["flat"] else " (NOT flat)") for n in active))
+        for seed, start in s["start_models"].items():
+            lines.append(f"- seed {seed}'s ASFDA / ADA start models, Source-only val %: "
+                         + _start_models(start))
         reals = [(n, c["real_scan"]) for n, c in s["table"].items() if c.get("real_scan")]
         if reals:
             lines.append("- real SemanticKITTI scan mIoU %: " + "; ".join(
@@ -258,6 +282,20 @@ def _wall_time(summary: dict) -> str:
     done = [t["wall"] for t in summary.values()]
     runs, hours = sum(d["runs"] for d in done), sum(d["seconds"] for d in done) / 3600
     return f"{runs} runs finished, {hours:.1f} h of training in all (one process each)."
+
+
+def _start_models(start: dict) -> str:
+    """'recorded 25.5; the recorded model: A, B; not recorded: C; 25.1 (trained again): D'."""
+    groups: dict = defaultdict(list)
+    for name, value in start["cells"].items():
+        if value is None:
+            groups["not recorded"].append(name)
+        elif start["recorded"] is not None and abs(value - start["recorded"]) < 1e-9:
+            groups["the recorded model"].append(name)
+        else:
+            groups[f"{value:.1f} (trained again)"].append(name)
+    recorded = "-" if start["recorded"] is None else f"{start['recorded']:.1f}"
+    return f"recorded {recorded}; " + "; ".join(f"{k}: {', '.join(v)}" for k, v in groups.items())
 
 
 def _points(changes: list[float | None]) -> str:

@@ -177,8 +177,6 @@ def run_cell(cfg: TrainConfig, title: str, stage: Stage = no_progress,
              on_epoch: Callable[[dict], None] | None = None) -> list[dict]:
     """Train one run (or finish it, where an earlier run in its folder stopped), calling
     ``on_epoch(metrics)`` after each epoch; returns its metrics lines."""
-    out = Path(cfg.out)
-
     def epoch_done(metrics: dict) -> None:
         advance()
         if on_epoch is not None:
@@ -186,6 +184,11 @@ def run_cell(cfg: TrainConfig, title: str, stage: Stage = no_progress,
 
     with stage(f"training {title}", cfg.num_epochs) as advance:
         fit(cfg, resume=True, on_epoch=epoch_done)
+    return metrics_of(Path(cfg.out))
+
+
+def metrics_of(out: Path) -> list[dict]:
+    """The metrics lines (one per epoch) of the run in ``out``."""
     return [json.loads(line) for line in (out / METRICS_NAME).read_text().splitlines()]
 
 

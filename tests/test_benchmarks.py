@@ -3,6 +3,7 @@ made-up results, the select-modes table, the spconv baseline, the GPU check."""
 
 
 import json
+import shutil
 
 import pytest
 
@@ -71,6 +72,8 @@ def test_paired_differences_and_shares_seed_by_seed():
              for s, v in enumerate([0.24, 0.35, 0.43])]
     rows += [result(t, "Source-only", 0, 0.1, curve=[0.1, 0.2, 0.3, 0.4, 0.5])]
     rows[-1]["loss_curve"] = [2.0, 1.5, 1.2, 1.0, 0.9]
+    rows[3]["start_model"] = {"val_miou": 0.1, "epochs": 5}  # ASFDA-vcd 0: the recorded one
+    rows[6]["start_model"] = {"val_miou": 0.12, "epochs": 5}  # ASFDA-random 0: another
     rows.insert(0, result("synthetic->poss40", "Target-only", 0, 0.5))
     assert list(summarize(rows, ())) == [t, "synthetic->poss40"]  # the paper's order
     summary = summarize(rows, ())[t]
@@ -89,6 +92,12 @@ def test_paired_differences_and_shares_seed_by_seed():
     assert "Source-only: val mIoU across the last fifth" in text and "NOT flat" in text
     assert "training loss -10.0%" in text
     assert "ASFDA-random +14.0, +25.0, +33.0 (NOT flat)" in text  # active cells' ends too
+    assert summary["start_models"][0] == {"recorded": 10.0, "cells": {
+        "ASFDA-random": 12.0, "ASFDA-vcd": 10.0}}
+    assert ("seed 0's ASFDA / ADA start models, Source-only val %: recorded 10.0; 12.0 (trained "
+            "again): ASFDA-random; the recorded model: ASFDA-vcd") in text
+    assert "seed 1's ASFDA / ADA start models, Source-only val %: recorded -; not recorded: " \
+           "ASFDA-random, ASFDA-vcd" in text
 
 
 def test_the_budget_curve_comes_from_separate_runs():
@@ -206,3 +215,15 @@ def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypat
     before = {p: p.stat().st_mtime_ns for p in results.rglob("seed0.json")}
     assert "2 runs planned, 2 done" in invoke()
     assert {p: p.stat().st_mtime_ns for p in results.rglob("seed0.json")} == before
+
+    # on a new machine (no work folder), ASFDA's Source-only model is trained again, and
+    # finished first where the invocation stopped inside it
+    shutil.rmtree(tmp_path / "work")
+    (results / "synthetic-kitti64/asfda-vcd/seed0.json").unlink()
+    assert "out of time" in invoke("--minutes", "0")
+    assert len((source_run / "metrics.jsonl").read_text().splitlines()) == 1
+    invoke()
+    again = json.loads((results / "synthetic-kitti64/asfda-vcd/seed0.json").read_text())
+    retrained = json.loads((source_run / "metrics.jsonl").read_text().splitlines()[-1])
+    assert again["start_model"] == {"val_miou": retrained["val_miou"],
+                                    "epochs": tiny.source_epochs}
