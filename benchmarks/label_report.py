@@ -90,16 +90,49 @@ def run_seconds(row: dict) -> float:
 
 
 def differences(cells: dict[str, dict[int, dict]]) -> dict[str, dict[str, Interval]]:
-    """setting -> ``VCD - Strategy`` -> the paired interval (points), where both cells ran."""
+    """setting -> ``VCD - Strategy`` -> the paired interval (points), where both cells ran
+    from the same start model (:func:`paired`)."""
     out: dict = {}
     for setting in SETTINGS:
-        vcd = miou_of(cells.get(f"{setting}-vcd", {}))
         for other in BASELINES:
-            base = miou_of(cells.get(f"{setting}-{other}", {}))
-            if set(vcd) & set(base):
-                out.setdefault(setting, {})[f"VCD - {other.capitalize()}"] = paired_difference(
-                    {s: 100 * v for s, v in vcd.items()}, {s: 100 * v for s, v in base.items()})
+            diff = paired(cells, f"{setting}-vcd", f"{setting}-{other}")
+            if diff is not None:
+                out.setdefault(setting, {})[f"VCD - {other.capitalize()}"] = diff
     return out
+
+
+def paired(cells: dict[str, dict[int, dict]], a: str, b: str) -> Interval | None:
+    """``a - b`` (val mIoU points) seed by seed over the seeds where both ran and, where both
+    start from the same Source-only run, from the same model (:func:`start_of`); None where
+    no seed is left."""
+    runs_a, runs_b = cells.get(a, {}), cells.get(b, {})
+    seeds = [s for s in set(miou_of(runs_a)) & set(miou_of(runs_b))
+             if same_start(start_of(runs_a[s], cells), start_of(runs_b[s], cells))]
+    if not seeds:
+        return None
+    return paired_difference({s: 100 * runs_a[s]["val_miou"] for s in seeds},
+                             {s: 100 * runs_b[s]["val_miou"] for s in seeds})
+
+
+def start_of(row: dict, cells: dict[str, dict[int, dict]]) -> tuple[str, float | None] | None:
+    """The Source-only run an ASFDA / ADA run started from (its folder name) and that model's
+    val mIoU (results from before that was kept: the recorded run's, the model they were
+    trained from); None for a run from scratch."""
+    init = row.get("config", {}).get("model", {}).get("init")
+    if not init:
+        return None
+    source = Path(init).parent.name
+    if row.get("start_model"):
+        return source, row["start_model"]["val_miou"]
+    recorded = next((runs for name, runs in cells.items()
+                     if name.lower().replace(" ", "_") == source), {})
+    return source, recorded.get(row["seed"], {}).get("val_miou")
+
+
+def same_start(a: tuple | None, b: tuple | None) -> bool:
+    """Whether two runs may be paired: not both trained from one Source-only run's model
+    when that run was trained again in between (another CPU gives another model)."""
+    return a is None or b is None or a[0] != b[0] or a[1] == b[1]
 
 
 def budget_curve(cells: dict[str, dict[int, dict]], base: str,
@@ -116,30 +149,31 @@ def budget_curve(cells: dict[str, dict[int, dict]], base: str,
 
 def ablations(cells: dict[str, dict[int, dict]], bases: tuple[str, ...],
               variants: tuple[str, ...]) -> dict[str, dict[str, Interval]]:
-    """base cell -> ``variant - official`` paired interval (points), where both ran."""
+    """base cell -> ``variant - official`` paired interval (points), where both ran
+    (:func:`paired`)."""
     out: dict = {}
     for base in bases:
-        official = {s: 100 * v for s, v in miou_of(cells.get(base, {})).items()}
         for variant in variants:
-            runs = {s: 100 * v for s, v in miou_of(cells.get(f"{base} {variant}", {})).items()}
-            if set(runs) & set(official):
-                out.setdefault(base, {})[variant] = paired_difference(runs, official)
+            diff = paired(cells, f"{base} {variant}", base)
+            if diff is not None:
+                out.setdefault(base, {})[variant] = diff
     return out
 
 
-def start_models(cells: dict[str, dict[int, dict]]) -> dict[int, dict]:
-    """seed -> the recorded Source-only's val mIoU % and, for each ASFDA / ADA cell of the
-    seed, that of the model it started from (None: not recorded, a result from before that
-    was kept); they differ where the Source-only was trained again on another CPU."""
-    source = miou_of(cells.get("Source-only", {}))
+def start_models(cells: dict[str, dict[int, dict]]) -> dict[int, dict[str, dict]]:
+    """seed -> Source-only run (folder name) -> its recorded val mIoU % and, for each ASFDA /
+    ADA cell of the seed that started from it, that of the model it started from (None: not
+    recorded, a result from before that was kept); they differ where the Source-only was
+    trained again on another CPU."""
     out: dict = {}
     for name, runs in sorted(cells.items(), key=lambda x: _row_order(x[0])):
         for seed, r in runs.items():
-            if name.startswith(("ASFDA-", "ADA-")):
-                start = r.get("start_model")
-                entry = out.setdefault(seed, {"recorded": _opt_pct(source.get(seed)),
-                                              "cells": {}})
-                entry["cells"][name] = _opt_pct(start and start["val_miou"])
+            start = start_of(r, cells)
+            if start is not None:
+                recorded = start_of({**r, "start_model": None}, cells)[1]
+                entry = out.setdefault(seed, {}).setdefault(
+                    start[0], {"recorded": _opt_pct(recorded), "cells": {}})
+                entry["cells"][name] = _opt_pct(r.get("start_model") and start[1])
     return dict(sorted(out.items()))
 
 
@@ -249,9 +283,10 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                          f"(points per seed; NOT flat beyond {FLAT_POINTS}): " + "; ".join(
                              f"{n} {_points(s['table'][n]['last_fifth_rise'])}"
                              + ("" if s["table"][n]["flat"] else " (NOT flat)") for n in active))
-        for seed, start in s["start_models"].items():
-            lines.append(f"- seed {seed}'s ASFDA / ADA start models, Source-only val %: "
-                         + _start_models(start))
+        for seed, sources in s["start_models"].items():
+            for source, start in sources.items():
+                lines.append(f"- seed {seed}'s ASFDA / ADA start models ({source}), val %: "
+                             + _start_models(start))
         reals = [(n, c["real_scan"]) for n, c in s["table"].items() if c.get("real_scan")]
         if reals:
             lines.append("- real SemanticKITTI scan mIoU %: " + "; ".join(

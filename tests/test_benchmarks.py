@@ -15,6 +15,7 @@ from benchmarks.label_efficiency import (
     plan,
 )
 from benchmarks.label_report import (
+    ablations,
     budget_curve,
     differences,
     last_fifth_change,
@@ -59,8 +60,9 @@ def test_the_recipe_is_the_official_configs_less_the_scale():
 
 
 def result(task, cell, seed, miou, curve=None, real=None):
+    init = "runs/source-only/last.pt" if cell.startswith(("ASFDA-", "ADA-")) else None
     return {"task": task, "cell": cell, "seed": seed, "val_miou": miou,
-            "curve": curve or [miou], "real_scan_miou": real}
+            "curve": curve or [miou], "real_scan_miou": real, "config": {"model": {"init": init}}}
 
 
 def test_paired_differences_and_shares_seed_by_seed():
@@ -72,8 +74,9 @@ def test_paired_differences_and_shares_seed_by_seed():
              for s, v in enumerate([0.24, 0.35, 0.43])]
     rows += [result(t, "Source-only", 0, 0.1, curve=[0.1, 0.2, 0.3, 0.4, 0.5])]
     rows[-1]["loss_curve"] = [2.0, 1.5, 1.2, 1.0, 0.9]
-    rows[3]["start_model"] = {"val_miou": 0.1, "epochs": 5}  # ASFDA-vcd 0: the recorded one
-    rows[6]["start_model"] = {"val_miou": 0.12, "epochs": 5}  # ASFDA-random 0: another
+    for row in rows[3], rows[6]:  # seed 0's ASFDA-vcd and -random: a Source-only trained again
+        row["start_model"] = {"val_miou": 0.12, "epochs": 5}
+    rows.append(result(t, "ASFDA-margin", 0, 0.2))  # from the recorded one (not recorded)
     rows.insert(0, result("synthetic->poss40", "Target-only", 0, 0.5))
     assert list(summarize(rows, ())) == [t, "synthetic->poss40"]  # the paper's order
     summary = summarize(rows, ())[t]
@@ -84,6 +87,7 @@ def test_paired_differences_and_shares_seed_by_seed():
     diff = summary["differences"]["ASFDA"]["VCD - Random"]
     assert diff["mean"] == pytest.approx(2.667, abs=1e-3) and diff["excludes_zero"]
     assert "VCD - Entropy" not in summary["differences"]["ASFDA"]  # never ran
+    assert "VCD - Margin" not in summary["differences"]["ASFDA"]  # from another model
     assert summary["table"]["Target-only"]["flat"]  # falling at the end: no longer climbing
     assert not summary["table"]["Source-only"]["flat"]  # still climbing at the end
     text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
@@ -92,12 +96,12 @@ def test_paired_differences_and_shares_seed_by_seed():
     assert "Source-only: val mIoU across the last fifth" in text and "NOT flat" in text
     assert "training loss -10.0%" in text
     assert "ASFDA-random +14.0, +25.0, +33.0 (NOT flat)" in text  # active cells' ends too
-    assert summary["start_models"][0] == {"recorded": 10.0, "cells": {
-        "ASFDA-random": 12.0, "ASFDA-vcd": 10.0}}
-    assert ("seed 0's ASFDA / ADA start models, Source-only val %: recorded 10.0; 12.0 (trained "
-            "again): ASFDA-random; the recorded model: ASFDA-vcd") in text
-    assert "seed 1's ASFDA / ADA start models, Source-only val %: recorded -; not recorded: " \
-           "ASFDA-random, ASFDA-vcd" in text
+    assert summary["start_models"][0] == {"source-only": {"recorded": 10.0, "cells": {
+        "ASFDA-random": 12.0, "ASFDA-margin": None, "ASFDA-vcd": 12.0}}}
+    assert ("seed 0's ASFDA / ADA start models (source-only), val %: recorded 10.0; 12.0 "
+            "(trained again): ASFDA-random, ASFDA-vcd; not recorded: ASFDA-margin") in text
+    assert ("seed 1's ASFDA / ADA start models (source-only), val %: recorded -; not "
+            "recorded: ASFDA-random, ASFDA-vcd") in text
 
 
 def test_the_budget_curve_comes_from_separate_runs():
@@ -117,6 +121,24 @@ def test_the_budget_curve_comes_from_separate_runs():
     summary = summarize(rows, ())[t]
     assert list(summary["budget_curves"]) == ["ASFDA-vcd"]
     assert "ASFDA-vcd b1" not in summary["table"]
+
+
+def test_ablations_pair_only_runs_from_the_same_start_model():
+    t = "synthetic->kitti64"
+    rows = [result(t, "Source-only", s, 0.1) for s in range(3)]
+    rows += [result(t, "ASFDA-vcd", s, 0.30 + s / 100) for s in range(3)]
+    rows += [result(t, "ASFDA-vcd no-cap", s, 0.32 + s / 100) for s in range(3)]
+    rows[-3]["start_model"] = {"val_miou": 0.12, "epochs": 5}  # seed 0: trained again
+    rows += [result(t, "ASFDA-vcd pcal-recipe", s, 0.25 + s / 50) for s in range(3)]
+    for row in rows[-3:]:  # from its own Source-only: paired with the official by design
+        row["config"]["model"]["init"] = "runs/source-only_pcal-recipe/last.pt"
+        row["start_model"] = {"val_miou": 0.3, "epochs": 5}
+    cells = {}
+    for r in rows:
+        cells.setdefault(r["cell"], {})[r["seed"]] = r
+    found = ablations(cells, ("ASFDA-vcd",), ("no-cap", "pcal-recipe"))["ASFDA-vcd"]
+    assert found["no-cap"].n == 2 and found["no-cap"].mean == pytest.approx(2.0)
+    assert found["pcal-recipe"].n == 3 and found["pcal-recipe"].mean == pytest.approx(-4.0)
 
 
 def test_last_fifth_rise_is_the_fitted_line_across_the_last_fifth():
