@@ -254,9 +254,9 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
 
 def train(cfg: TrainConfig, deadline: float) -> list[dict]:
     """Run (or resume) ``cfg``; raise :class:`OutOfTimeError` at the first epoch end past
-    ``deadline`` (a ``time.perf_counter()`` value)."""
-    def check(_metrics: dict) -> None:
-        if time.perf_counter() > deadline:
+    ``deadline`` (a ``time.perf_counter()`` value) before the last."""
+    def check(metrics: dict) -> None:
+        if time.perf_counter() > deadline and metrics["epoch"] < cfg.num_epochs:
             raise OutOfTimeError(cfg.out)
 
     return run_cell(cfg, Path(cfg.out).name, on_epoch=check)

@@ -220,6 +220,9 @@ def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypat
     source_run = tmp_path / "work" / "synthetic-kitti64" / "seed0" / "runs" / "source-only"
     first_epoch = (source_run / "metrics.jsonl").read_text().splitlines()
     assert len(first_epoch) == 1
+    # out of time again, yet its last epoch ends the run: written, not left for next time
+    assert "out of time" in invoke("--minutes", "0")  # in ASFDA-vcd's first epoch
+    assert [p.parent.name for p in results.rglob("seed0.json")] == ["source-only"]
     invoke()
     # resumed: its first epoch's line (with its timing) kept, not trained again
     assert (source_run / "metrics.jsonl").read_text().splitlines()[0] == first_epoch[0]
