@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.label_efficiency import Cell
 from pcal.experiments import BUDGET, SIMULATED_TASKS
 from pcal.fileio import atomic_write_text
 from pcal.stats import Interval, mean_interval, paired_difference
@@ -122,11 +123,14 @@ def start_of(row: dict, cells: dict[str, dict[int, dict]]) -> tuple[str, float |
     if not init:
         return None
     source = Path(init).parent.name
-    if row.get("start_model"):
-        return source, row["start_model"]["val_miou"]
-    recorded = next((runs for name, runs in cells.items()
-                     if name.lower().replace(" ", "_") == source), {})
-    return source, recorded.get(row["seed"], {}).get("val_miou")
+    given = row.get("start_model")
+    return source, given["val_miou"] if given else recorded_miou(cells, source, row["seed"])
+
+
+def recorded_miou(cells: dict[str, dict[int, dict]], source: str, seed: int) -> float | None:
+    """The recorded val mIoU of the Source-only cell whose run folder is ``source``."""
+    runs = next((runs for name, runs in cells.items() if Cell(name).slug == source), {})
+    return runs.get(seed, {}).get("val_miou")
 
 
 def same_start(a: tuple | None, b: tuple | None) -> bool:
@@ -170,9 +174,8 @@ def start_models(cells: dict[str, dict[int, dict]]) -> dict[int, dict[str, dict]
         for seed, r in runs.items():
             start = start_of(r, cells)
             if start is not None:
-                recorded = start_of({**r, "start_model": None}, cells)[1]
-                entry = out.setdefault(seed, {}).setdefault(
-                    start[0], {"recorded": _opt_pct(recorded), "cells": {}})
+                entry = out.setdefault(seed, {}).setdefault(start[0], {
+                    "recorded": _opt_pct(recorded_miou(cells, start[0], seed)), "cells": {}})
                 entry["cells"][name] = _opt_pct(r.get("start_model") and start[1])
     return dict(sorted(out.items()))
 
@@ -325,7 +328,7 @@ def _start_models(start: dict) -> str:
     for name, value in start["cells"].items():
         if value is None:
             groups["not recorded"].append(name)
-        elif start["recorded"] is not None and abs(value - start["recorded"]) < 1e-9:
+        elif value == start["recorded"]:  # the same model: the same figure, bit for bit
             groups["the recorded model"].append(name)
         else:
             groups[f"{value:.1f} (trained again)"].append(name)
