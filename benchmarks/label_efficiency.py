@@ -26,9 +26,10 @@ import json
 import platform
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import yaml
 
@@ -54,6 +55,7 @@ from pcal.train.config import TrainConfig
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 CONFIGS = ROOT / "configs" / "minkunet"
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -217,22 +219,18 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
     data = make_task_data(seed_work / "data", task, scale, seed)
     runs = seed_work / "runs"
     cfg = cell_run(cell, task, data, runs, scale, seed, device)
-    spent = seed_work / "seconds" / f"{cell.slug}.txt"  # earlier invocations' time on it
-    earlier = float(spent.read_text()) if spent.is_file() else 0.0
-    try:
-        if cfg.model.init:
-            # the Source-only model of this seed, finished (or trained again) where its run
-            # stopped or its checkpoint is missing: its result file may be another
-            # machine's, whose CPU rounds differently (the result records what it started from)
-            train(cell_run(source_cell(cell), task, data, runs, scale, seed, device), deadline)
-        lines = train(cfg, deadline)
-    except OutOfTimeError:
-        spent.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(spent, str(earlier + time.perf_counter() - start))
-        raise
+    spent = seed_work / "seconds"  # earlier invocations' time on a run they did not finish
+    source_seconds = 0.0
+    if cfg.model.init:
+        # the Source-only model of this seed, finished (or trained again) where its run
+        # stopped or its checkpoint is missing: its result file may be another
+        # machine's, whose CPU rounds differently (the result records what it started from)
+        source_cfg = cell_run(source_cell(cell), task, data, runs, scale, seed, device)
+        _, source_seconds = timed(spent / f"{cell.slug}-start-model.txt",
+                                  lambda: train(source_cfg, deadline))
+    lines, seconds = timed(spent / f"{cell.slug}.txt", lambda: train(cfg, deadline))
     real = _real_target(real_data, task, seed_work / "real_u")
     real_miou = None if real is None else final_miou(cfg, real, "train")
-    seconds = time.perf_counter() - start
     result = {
         "task": task, "cell": cell.name, "base": cell.base, "budget": cell.budget,
         "variant": cell.variant, "seed": seed, "val_miou": lines[-1]["val_miou"],
@@ -241,15 +239,30 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
         "real_scan_miou": real_miou,
         "labelled": next((line["round"] for line in reversed(lines) if "round" in line), None),
         "epochs": len(lines), "threads": sorted({line.get("threads") for line in lines} - {None}),
-        "seconds": earlier + seconds, "seconds_this_invocation": seconds,
-        "start_model": start_model(cfg), "scans": scan_counts(data), "config": cfg.to_dict(),
-        "machine": platform.machine(), "cpu": cpu_name(),
+        "seconds": seconds, "seconds_this_invocation": time.perf_counter() - start,
+        "start_model": start_model(cfg, source_seconds), "scans": scan_counts(data),
+        "config": cfg.to_dict(), "machine": platform.machine(), "cpu": cpu_name(),
         "date": time.strftime("%Y-%m-%d"),
     }
     path = result_path(results, task, cell, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(result, indent=1))
     return result
+
+
+def timed(spent: Path, work: Callable[[], T]) -> tuple[T, float]:
+    """``work()`` and the seconds it took, counting the earlier invocations that ran out of
+    time in it (kept in ``spent`` until it finishes)."""
+    earlier = float(spent.read_text()) if spent.is_file() else 0.0
+    start = time.perf_counter()
+    try:
+        value = work()
+    except OutOfTimeError:
+        spent.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(spent, str(earlier + time.perf_counter() - start))
+        raise
+    spent.unlink(missing_ok=True)
+    return value, earlier + time.perf_counter() - start
 
 
 def train(cfg: TrainConfig, deadline: float) -> list[dict]:
@@ -262,14 +275,15 @@ def train(cfg: TrainConfig, deadline: float) -> list[dict]:
     return run_cell(cfg, Path(cfg.out).name, on_epoch=check)
 
 
-def start_model(cfg: TrainConfig) -> dict | None:
+def start_model(cfg: TrainConfig, seconds: float) -> dict | None:
     """What an ASFDA / ADA cell started from: its Source-only run's epochs and last val mIoU
     (a Source-only trained again on another CPU is a slightly different model; the report
-    checks it against the recorded one)."""
+    checks it against the recorded one), and the ``seconds`` this cell spent training it
+    (0 where it was there already)."""
     if not cfg.model.init:
         return None
     lines = metrics_of(Path(cfg.model.init).parent)
-    return {"val_miou": lines[-1]["val_miou"], "epochs": len(lines)}
+    return {"val_miou": lines[-1]["val_miou"], "epochs": len(lines), "seconds": seconds}
 
 
 def scan_counts(data: TaskData) -> dict:

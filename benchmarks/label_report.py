@@ -85,9 +85,10 @@ def last_fifth_loss_change(curve: list[float | None]) -> float | None:
 
 
 def run_seconds(row: dict) -> float:
-    """A run's wall time over all its invocations (results before that was kept: the last
-    invocation's)."""
-    return row.get("seconds", row.get("seconds_this_invocation", 0.0))
+    """A run's wall time over all its invocations, with the Source-only model an ASFDA / ADA
+    cell trained again first (results before that was kept: the last invocation's)."""
+    own = row.get("seconds", row.get("seconds_this_invocation", 0.0))
+    return own + (row.get("start_model") or {}).get("seconds", 0.0)
 
 
 def differences(cells: dict[str, dict[int, dict]]) -> dict[str, dict[str, Interval]]:

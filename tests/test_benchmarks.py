@@ -250,5 +250,8 @@ def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypat
     invoke()
     again = json.loads((results / "synthetic-kitti64/asfda-vcd/seed0.json").read_text())
     retrained = json.loads((source_run / "metrics.jsonl").read_text().splitlines()[-1])
-    assert again["start_model"] == {"val_miou": retrained["val_miou"],
-                                    "epochs": tiny.source_epochs}
+    assert {k: again["start_model"][k] for k in ("val_miou", "epochs")} == {
+        "val_miou": retrained["val_miou"], "epochs": tiny.source_epochs}
+    # the retraining's time, over both invocations, is the start model's, not the cell's own
+    assert again["start_model"]["seconds"] > active["start_model"]["seconds"]
+    assert not list((tmp_path / "work").rglob("seconds/*.txt"))  # nothing left once finished
