@@ -7,6 +7,7 @@ import functools
 import sys
 import warnings
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -41,6 +42,12 @@ def reports_errors(command: Callable) -> Callable:
             raise fail(f"{e.filename}: {os_reason(e)}" if e.filename else os_reason(e)) from None
 
     return wrapper
+
+
+#: ``--data``, ``--scan`` and ``--store`` as most commands take them.
+DATA = Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")]
+SCAN = Annotated[str, typer.Option(help="Scan id SS/NNNNNN. E.g. --scan 00/000000.")]
+STORE = Annotated[Path, typer.Option(help="Label store folder. E.g. --store labels.")]
 
 
 #: ``--point-cap`` of pcal select and pcal train.

@@ -8,7 +8,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from cli.common import console, listed, reports_errors
+from cli.common import DATA, SCAN, console, listed, reports_errors
 from pcal.datasets import kitti
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
@@ -62,8 +62,8 @@ def _render(panels, out, view, size, point_size, extent) -> None:
                                     "--checkpoint runs/asfda/best.pt --title ASFDA --out err.png")
 @reports_errors
 def render_errors_cmd(
-    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
-    scan: Annotated[str, typer.Option(help="Scan id SS/NNNNNN. E.g. --scan 08/000000.")],
+    data: DATA,
+    scan: SCAN,
     out: Annotated[Path, typer.Option(help="PNG to write. E.g. --out errors.png.")],
     checkpoint: Annotated[list[Path] | None, typer.Option(help="A model to predict with (one "
                                                           "panel each). E.g. --checkpoint "
@@ -111,8 +111,8 @@ def panel_title(path: Path) -> str:
                                   "--out sel.png")
 @reports_errors
 def render_scan_cmd(
-    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
-    scan: Annotated[str, typer.Option(help="Scan id SS/NNNNNN. E.g. --scan 00/000000.")],
+    data: DATA,
+    scan: SCAN,
     out: Annotated[Path, typer.Option(help="PNG to write. E.g. --out scan.png.")],
     color_by: Annotated[str, typer.Option(help=f"{listed(COLOR_BY)}. E.g. --color-by gt.")
                         ] = "gt",
@@ -228,7 +228,7 @@ def _predicted_classes(scan: np.ndarray, checkpoint: Path | None, pred: Path | N
                                        "--title ASFDA --log --out freq.png")
 @reports_errors
 def render_frequency_cmd(
-    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
+    data: DATA,
     store: Annotated[list[Path], typer.Option(help="Label store(s), one bar group each. E.g. "
                                               "--store runs/al/labels.")],
     out: Annotated[Path, typer.Option(help="PNG to write. E.g. --out freq.png.")],

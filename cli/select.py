@@ -10,7 +10,16 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from cli.common import POINT_CAP, console, counted, counting_progress, listed, reports_errors
+from cli.common import (
+    DATA,
+    POINT_CAP,
+    STORE,
+    console,
+    counted,
+    counting_progress,
+    listed,
+    reports_errors,
+)
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.fileio import atomic_write_text
@@ -105,8 +114,8 @@ def select_cmd(
                                 "--checkpoint runs/src/best.pt")
 @reports_errors
 def annotate_cmd(
-    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
-    store: Annotated[Path, typer.Option(help="Label store folder. E.g. --store labels.")],
+    data: DATA,
+    store: STORE,
     oracle: Annotated[bool, typer.Option("--oracle", help="Label the open queries from the "
                                          "ground truth (the simulated annotator).")] = False,
     import_dir: Annotated[Path | None, typer.Option("--import", help="Or take a human "
@@ -178,8 +187,8 @@ def _serve(dataset: UnifiedDataset, store: LabelStore, host: str, port: int,
                                      "labels/ --out queries/")
 @reports_errors
 def export_cmd(
-    data: Annotated[Path, typer.Option(help="Converted dataset. E.g. --data kitti_u.")],
-    store: Annotated[Path, typer.Option(help="Label store folder. E.g. --store labels.")],
+    data: DATA,
+    store: STORE,
     out: Annotated[Path, typer.Option(help="Folder for SS/NNNNNN.json and .ply. E.g. "
                                       "--out queries.")],
 ) -> None:
@@ -200,7 +209,7 @@ def export_cmd(
 @app.command("store-info", epilog="Example: pcal store-info --store labels --json store.json")
 @reports_errors
 def store_info_cmd(
-    store: Annotated[Path, typer.Option(help="Label store folder. E.g. --store labels.")],
+    store: STORE,
     json_out: Annotated[Path | None, typer.Option("--json", help="Also write the index as "
                                                   "JSON here. E.g. --json store.json.")
                         ] = None,
