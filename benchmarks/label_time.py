@@ -57,10 +57,12 @@ def prepare(work: Path, checkpoint: Path, strategy: str = "vcd"
             side="target")
     dataset = UnifiedDataset(work / "u")
     predictor = Predictor.load(checkpoint, "cpu", dataset.manifest.class_names)
+    (scan_id,) = dataset.scan_ids("train")  # the one real scan
+    scan = dataset.load(scan_id)
+    probabilities = predictor.probabilities(scan)  # the model runs once: selection and pre-fill
     store = LabelStore(work / "labels")
-    rounds.select_round(dataset, store, strategy, predictor.probabilities, per_round=5)
-    scan = dataset.load(dataset.scan_ids("train")[0])
-    predicted = predictor.labels(scan)
+    rounds.select_round(dataset, store, strategy, lambda _: probabilities, per_round=5)
+    predicted = probabilities.argmax(1) + 1
     queries = store.reload().query_points(scan)
     voxels = []
     for q in range(len(queries)):
