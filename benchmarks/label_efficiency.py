@@ -24,7 +24,6 @@ import argparse
 import functools
 import json
 import platform
-import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -327,7 +326,7 @@ def main() -> None:
     runs = [(t, c, s) for t, c, s in plan(preset, tasks)
             if (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
-    command = "python -m benchmarks.label_efficiency " + " ".join(sys.argv[1:])
+    command = f"python -m benchmarks.label_efficiency --preset {args.preset}"  # the whole report
     if not args.report:
         todo = list(pending(runs, results))
         print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "

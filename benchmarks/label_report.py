@@ -249,7 +249,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
     """The report as Markdown: the paper's layout (rows: methods, columns: tasks)."""
     tasks = list(summary)
     lines = [f"# Label efficiency (`{preset_name}`)", "",
-             f"Command: `{command}`. Preset: {json.dumps(preset['scale'])}; "
+             f"Command: `{command}` (it skips the runs already done; `--tasks`, `--cells`, "
+             "`--seeds` and `--minutes` run a part; each result file names its threads and "
+             f"machine). Preset: {json.dumps(preset['scale'])}; "
              f"{preset['seeds']} seeds per cell ({preset['paired_seeds']} for the strategy cells "
              "of synthetic->kitti64). Target val mIoU %, mean ± half-width of the 95% "
              "Student-t interval over seeds (n seeds), and in brackets % of Target-only "
