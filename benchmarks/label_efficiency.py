@@ -326,7 +326,6 @@ def main() -> None:
     runs = [(t, c, s) for t, c, s in plan(preset, tasks)
             if (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
-    command = f"python -m benchmarks.label_efficiency --preset {args.preset}"  # the whole report
     if not args.report:
         todo = list(pending(runs, results))
         print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
@@ -343,8 +342,8 @@ def main() -> None:
                 break
             print(f"  val mIoU {100 * r['val_miou']:.1f}% "
                   f"({r['seconds_this_invocation']:.0f} s)", flush=True)
-            write_report(results, args.preset, asdict(preset), command)
-    write_report(results, args.preset, asdict(preset), command)
+            write_report(results, args.preset, asdict(preset))
+    write_report(results, args.preset, asdict(preset))
 
 
 if __name__ == "__main__":

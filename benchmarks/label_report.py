@@ -422,10 +422,11 @@ def plot_budget(curves: dict[str, dict], title: str, path: Path) -> None:
     plotter.close()
 
 
-def write_report(results: Path, preset_name: str, preset: dict, command: str,
+def write_report(results: Path, preset_name: str, preset: dict,
                  variants: tuple[str, ...] = ("eval-mode", "no-cap", "pcal-recipe")) -> dict:
     """Summarize the result files under ``results`` into ``results.json``, ``.md`` and
     ``.png`` beside them; returns the summary."""
+    command = f"python -m benchmarks.label_efficiency --preset {preset_name}"  # the whole run
     rows = load(results)
     summary = summarize(rows, variants)
     stem = results.parent / results.name
