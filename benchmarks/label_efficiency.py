@@ -326,25 +326,25 @@ def main() -> None:
     runs = [(t, c, s) for t, c, s in plan(preset, tasks)
             if (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
-    if not args.report:
-        todo = list(pending(runs, results))
-        print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
-              f"{threads.use(args.threads)}", flush=True)
-        deadline = time.perf_counter() + 60 * args.minutes
-        work = args.work or RESULTS / "tmp" / args.preset
-        for task, cell, seed in todo:
-            print(f"{task} {cell.name} seed {seed} ...", flush=True)
-            try:
-                r = run_one(task, cell, seed, preset, work, results, args.device,
-                            args.real_data, deadline)
-            except OutOfTimeError as stop:
-                print(f"out of time ({args.minutes:.0f} min) in {stop}: run again to resume")
-                break
-            print(f"  val mIoU {100 * r['val_miou']:.1f}% "
-                  f"({r['seconds_this_invocation']:.0f} s)", flush=True)
-            write_report(results, args.preset, asdict(preset))
-    write_report(results, args.preset, asdict(preset))
-
+    if args.report:
+        write_report(results, args.preset, asdict(preset))
+        return
+    todo = list(pending(runs, results))
+    print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
+          f"{threads.use(args.threads)}", flush=True)
+    deadline = time.perf_counter() + 60 * args.minutes
+    work = args.work or RESULTS / "tmp" / args.preset
+    for task, cell, seed in todo:
+        print(f"{task} {cell.name} seed {seed} ...", flush=True)
+        try:
+            r = run_one(task, cell, seed, preset, work, results, args.device,
+                        args.real_data, deadline)
+        except OutOfTimeError as stop:
+            print(f"out of time ({args.minutes:.0f} min) in {stop}: run again to resume")
+            break
+        print(f"  val mIoU {100 * r['val_miou']:.1f}% "
+              f"({r['seconds_this_invocation']:.0f} s)", flush=True)
+        write_report(results, args.preset, asdict(preset))
 
 if __name__ == "__main__":
     main()
