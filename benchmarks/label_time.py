@@ -35,7 +35,7 @@ from pcal.select import rounds
 from pcal.select.store import LabelStore
 from pcal.select.strategies import STRATEGIES
 from pcal.serve.page import class_key
-from pcal.train.predictor import Predictor
+from pcal.train.predictor import Predictor, predicted_ids
 from tests.browser import (
     VIEWPORT,
     chromium,
@@ -62,7 +62,7 @@ def prepare(work: Path, checkpoint: Path, strategy: str = "vcd"
     probabilities = predictor.probabilities(scan)  # the model runs once: selection and pre-fill
     store = LabelStore(work / "labels")
     rounds.select_round(dataset, store, strategy, lambda _: probabilities, per_round=5)
-    predicted = probabilities.argmax(1) + 1
+    predicted = predicted_ids(probabilities)
     queries = store.reload().query_points(scan)
     voxels = []
     for q in range(len(queries)):

@@ -10,7 +10,7 @@ from pcal.train.checkpoint import LAST, Task
 from pcal.train.config import TrainConfig
 from pcal.train.evaluation import evaluate_checkpoint, evaluate_split
 from pcal.train.loop import fit
-from pcal.train.predictor import Predictor, resolve_device
+from pcal.train.predictor import Predictor, predicted_ids, resolve_device
 from tests.helpers import small_dataset
 
 
@@ -45,6 +45,14 @@ def test_logits_probabilities_and_labels_agree_for_a_scan_and_raw_points(run):
     assert np.array_equal(labels, logits.argmax(1).numpy() + 1)
     assert labels.min() >= 1 and labels.max() <= 19
     assert np.array_equal(predictor.raw_labels(scan), predictor.task.raw_ids[labels])
+    assert np.array_equal(predicted_ids(probs), labels)  # probabilities rank as the logits
+
+
+def test_predicted_ids_are_the_best_column_plus_one_for_tensors_and_arrays():
+    scores = np.array([[0.1, 0.7, 0.2], [0.9, 0.05, 0.05], [0.2, 0.3, 0.5]], np.float32)
+    assert predicted_ids(scores).tolist() == [2, 1, 3]
+    assert predicted_ids(torch.from_numpy(scores)).tolist() == [2, 1, 3]
+    assert predicted_ids(scores).dtype == np.int64
 
 
 def test_load_refuses_other_classes_and_an_absent_device(run):

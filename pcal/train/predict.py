@@ -20,7 +20,7 @@ from pcal.datasets import kitti
 from pcal.datasets.pointfile import SUFFIXES, read_point_file
 from pcal.errors import BadFileError, OptionError
 from pcal.fileio import atomic_path
-from pcal.train.predictor import Predictor
+from pcal.train.predictor import Predictor, predicted_ids
 
 #: What ``pcal predict`` writes beside ``KEY.label`` with ``--save-probs``.
 PROBS_SUFFIX = ".probs.npy"
@@ -90,7 +90,7 @@ def predict_files(checkpoint_path: str | Path, inputs: list[tuple[Path, str]], o
     written = []
     for path, key in inputs:
         logits = predictor.logits(read_point_file(path))
-        pred = (logits.argmax(1).cpu().numpy() + 1).astype(np.uint32)
+        pred = predicted_ids(logits).astype(np.uint32)
         label_path = out / f"{key}.label"
         kitti.write_labels(label_path, predictor.task.raw_ids[pred] if native else pred)
         written.append(label_path)

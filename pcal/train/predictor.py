@@ -41,6 +41,12 @@ def class_logits(outputs: torch.Tensor, num_classes: int) -> torch.Tensor:
     return (outputs[:, 1:] if outputs.shape[1] == num_classes + 1 else outputs).float()
 
 
+def predicted_ids(scores: torch.Tensor | np.ndarray) -> np.ndarray:
+    """(N,) int64 unified ids of the best class of (N, C) logits or probabilities of classes
+    1..C (column c is id c + 1), as numpy on the CPU."""
+    return torch.as_tensor(scores).argmax(1).cpu().numpy() + 1
+
+
 class Predictor:
     """``model`` (predicting ``task``'s classes 1..C) on its training grid ``voxel_size``.
 
@@ -84,7 +90,7 @@ class Predictor:
 
     def labels(self, scan: Scan | np.ndarray) -> np.ndarray:
         """(N,) int64 predicted unified ids 1..C."""
-        return self.logits(scan).argmax(1).cpu().numpy() + 1
+        return predicted_ids(self.logits(scan))
 
     def raw_labels(self, scan: Scan | np.ndarray) -> np.ndarray:
         """(N,) uint32 predicted raw ids of the dataset the model was trained on."""
