@@ -382,8 +382,10 @@ def plot(summary: dict, path: Path) -> None:
         plotter.subplot(1, i)
         chart = pv.Chart2D()
         rows = [(f"{st} {k}", d) for st, ds in s["differences"].items() for k, d in ds.items()]
+        ends = [0.0]  # the zero line stays inside the axis, as do the intervals' ends
         for y, (_label, d) in enumerate(rows):
             low, high = (d["low"], d["high"]) if not math.isnan(d["low"]) else (d["mean"],) * 2
+            ends += [low, high]
             chart.line([low, high], [y, y], color="tab:red" if d["excludes_zero"] else "gray",
                        width=3)
             chart.scatter([d["mean"]], [y], color="black", size=8)
@@ -391,6 +393,8 @@ def plot(summary: dict, path: Path) -> None:
             chart.line([0, 0], [-0.5, len(rows) - 0.5], color="black", width=1, style="--")
             chart.y_axis.tick_locations = list(range(len(rows)))
             chart.y_axis.tick_labels = [label for label, _ in rows]
+            pad = 0.1 * (max(ends) - min(ends) or 1.0)
+            chart.x_range = [min(ends) - pad, max(ends) + pad]
         chart.title = "paired differences, points (red: 95% interval excludes 0)"
         chart.y_axis.label = ""
         chart.x_axis.label = "VCD - other, val mIoU points"
