@@ -346,5 +346,6 @@ def main() -> None:
               f"({r['seconds_this_invocation']:.0f} s)", flush=True)
         write_report(results, args.preset, asdict(preset))
 
+
 if __name__ == "__main__":
     main()
