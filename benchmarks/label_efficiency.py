@@ -10,7 +10,8 @@ are compared pairwise. Each finished (task, cell, seed) is written to
 ``results/label_efficiency_PRESET/TASK/CELL/seedN.json`` and skipped by a rerun; a run that
 reaches ``--minutes`` stops after its current epoch and the next invocation resumes it from
 its checkpoint in ``--work``. ``--report`` only rebuilds the tables and plots
-(``benchmarks/label_report.py``) from the result files.
+(``benchmarks/label_report.py``) from the result files; ``--pending`` lists the runs still to
+do, with the epochs the work folder holds of each.
 
     python -m benchmarks.label_efficiency --preset cpu              # this 2-core machine
     python -m benchmarks.label_efficiency --preset cpu --tasks synthetic-kitti64 --cells Target-only
@@ -50,6 +51,7 @@ from pcal.experiments import (
 from pcal.fileio import atomic_write_text
 from pcal.train.checkpoint import LAST
 from pcal.train.config import TrainConfig
+from pcal.train.loop import METRICS_NAME
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -299,6 +301,22 @@ def pending(runs: list[tuple[str, Cell, int]], results: Path) -> Iterator[tuple[
     return ((t, c, s) for t, c, s in runs if not result_path(results, t, c, s).is_file())
 
 
+def epochs_started(work: Path, task: str, cell: Cell, seed: int) -> int:
+    """The epochs of a run that ``work`` holds (0 where it has not started there)."""
+    run = work / task_slug(task) / f"seed{seed}" / "runs" / cell.slug
+    return len(metrics_of(run)) if (run / METRICS_NAME).is_file() else 0
+
+
+def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) -> None:
+    """List the runs still to do, in the order an invocation runs them."""
+    todo = list(pending(runs, results))
+    print(f"{len(todo)} of {len(runs)} runs to do")
+    for task, cell, seed in todo:
+        started = epochs_started(work, task, cell, seed)
+        print(f"  {task} {cell.name} seed {seed}"
+              + (f" ({started} epochs in the work folder)" if started else ""))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
@@ -317,6 +335,8 @@ def main() -> None:
     parser.add_argument("--results", type=Path, help="the result files (default: "
                         "results/label_efficiency_PRESET)")
     parser.add_argument("--report", action="store_true", help="only rebuild the report")
+    parser.add_argument("--pending", action="store_true",
+                        help="only list the runs still to do")
     args = parser.parse_args()
     from benchmarks.label_report import write_report
 
@@ -326,14 +346,17 @@ def main() -> None:
     runs = [(t, c, s) for t, c, s in plan(preset, tasks)
             if (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
+    work = args.work or RESULTS / "tmp" / args.preset
     if args.report:
         write_report(results, args.preset, asdict(preset))
+        return
+    if args.pending:
+        print_pending(runs, results, work)
         return
     todo = list(pending(runs, results))
     print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
           f"{threads.use(args.threads)}", flush=True)
     deadline = time.perf_counter() + 60 * args.minutes
-    work = args.work or RESULTS / "tmp" / args.preset
     for task, cell, seed in todo:
         print(f"{task} {cell.name} seed {seed} ...", flush=True)
         try:

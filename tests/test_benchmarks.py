@@ -13,6 +13,8 @@ from benchmarks.label_efficiency import (
     official_recipe,
     pcal_recipe,
     plan,
+    print_pending,
+    result_path,
 )
 from benchmarks.label_report import (
     ablations,
@@ -45,6 +47,22 @@ def test_the_plan_pairs_seeds_and_trains_source_models_first():
                      "ASFDA-vcd eval-mode", "AL-vcd no-cap", "ASFDA-vcd no-cap",
                      "AL-vcd pcal-recipe", "ASFDA-vcd pcal-recipe", "Source-only pcal-recipe"}
     assert Cell("ASFDA-vcd", budget=2).slug == "asfda-vcd_b2"
+
+
+def test_pending_lists_the_runs_without_a_result_and_the_epochs_begun(tmp_path, capsys):
+    task = "nuscenes32->kitti64"
+    runs = [(task, Cell(name), 0) for name in ("Source-only", "AL-vcd", "Target-only")]
+    results, work = tmp_path / "results", tmp_path / "work"
+    done = result_path(results, *runs[0])
+    done.parent.mkdir(parents=True)
+    done.write_text("{}")
+    begun = work / "nuscenes32-kitti64" / "seed0" / "runs" / "target-only" / "metrics.jsonl"
+    begun.parent.mkdir(parents=True)
+    begun.write_text("".join(json.dumps({"epoch": e}) + "\n" for e in (1, 2, 3)))
+    print_pending(runs, results, work)
+    assert capsys.readouterr().out.splitlines() == [
+        "2 of 3 runs to do", f"  {task} AL-vcd seed 0",
+        f"  {task} Target-only seed 0 (3 epochs in the work folder)"]
 
 
 def test_the_recipe_is_the_official_configs_less_the_scale():
