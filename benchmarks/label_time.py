@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import signal
 import statistics
 import tempfile
 import time
@@ -43,6 +44,7 @@ from tests.browser import (
     drag_rectangle,
     open_page,
     start_server,
+    stop_server,
     wait_for_text,
 )
 
@@ -102,8 +104,7 @@ def label_once(browser, data: Path, store: Path, voxels: list[dict], checkpoint:
     finally:
         if page is not None:
             page.close()  # an open page keeps drawing (in software here), taking a core
-        server.terminate()
-        server.communicate(timeout=30)
+        stop_server(server, signal.SIGTERM)
     saved = [v["truth"] if k == "Enter" else np.full(v["points"], v["majority"])
              for k, v in zip(keys, voxels)]
     right = sum(int((s == v["truth"]).sum()) for s, v in zip(saved, voxels))

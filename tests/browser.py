@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -48,8 +49,8 @@ def start_server(data, store, *extra: str) -> tuple[subprocess.Popen, str]:
                "annotate", "--data", str(data), "--store", str(store), "--serve",
                "--port", str(free_port()), *extra]
     server = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True, env={**os.environ,
-                                                                        "COLUMNS": "200"})
+                              stderr=subprocess.STDOUT, text=True,
+                              env={**os.environ, "COLUMNS": "200", "PYTHONFAULTHANDLER": "1"})
     lines = []
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
@@ -62,6 +63,20 @@ def start_server(data, store, *extra: str) -> tuple[subprocess.Popen, str]:
             break
     server.kill()
     raise AssertionError("the server did not start:\n" + "".join(lines))
+
+
+def stop_server(server: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 60) -> str:
+    """Send ``sig`` to a :func:`start_server` process and return its output once it exits; one
+    still running after ``timeout`` seconds is aborted, and the error shows where each of its
+    threads was (Python's fault handler, on for it)."""
+    server.send_signal(sig)
+    try:
+        return server.communicate(timeout=timeout)[0]
+    except subprocess.TimeoutExpired:
+        server.send_signal(signal.SIGABRT)
+        output = server.communicate(timeout=30)[0]
+        raise AssertionError(f"the server did not stop in {timeout:.0f} s of signal {sig}; "
+                             f"its output and threads:\n{output}") from None
 
 
 def open_page(browser, address: str):

@@ -24,6 +24,7 @@ from tests.browser import (
     drag_rectangle,
     open_page,
     start_server,
+    stop_server,
     wait_for_text,
 )
 from tests.helpers import REPO
@@ -123,8 +124,7 @@ def test_keyboard_rectangle_and_brush_labels_reach_the_store_and_survive_a_reloa
         page.keyboard.press("ArrowLeft")
         wait_for_text(page, fr"motorcycle {len(points[0])}$")
     finally:
-        server.send_signal(signal.SIGINT)
-        output = server.communicate(timeout=30)[0]
+        output = stop_server(server)
     assert server.returncode == 0, output
     assert "Saved 3 of 5 voxels" in output
     record = record_of(dataset, store)
@@ -151,8 +151,7 @@ def test_a_killed_server_leaves_the_store_intact(browser, sample, run_cli):
         page.keyboard.press("4")
         page.keyboard.press("6")  # and killed while these are on their way
     finally:
-        server.kill()
-        server.communicate(timeout=30)
+        stop_server(server, signal.SIGKILL)
     points = query_points(dataset, store)
     record = record_of(dataset, store)  # reads and checks: not torn
     assert np.all(record.labels[points[0]] == 3)
@@ -197,8 +196,7 @@ def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, tmp_p
         assert store.reload().open_round() is None  # annotated while the page is still open
         assert store.totals["annotated_voxels"] == 4
     finally:
-        server.send_signal(signal.SIGINT)
-        server.communicate(timeout=30)
+        stop_server(server)
     for scan_id, class_id in (("00/000000", 1), ("00/000001", 2)):
         record = store.load_scan(scan_id, dataset.load(scan_id).num_points)
         assert set(record.labels[record.labelled].tolist()) == {class_id}
