@@ -44,8 +44,10 @@ def free_port() -> int:
 
 def start_server(data, store, *extra: str) -> tuple[subprocess.Popen, str]:
     """``pcal annotate --data DATA --store STORE --serve EXTRA`` in its own process; returns it
-    and the page's address."""
-    command = [sys.executable, "-c", "from cli.main import app; app()", "--threads", "1",
+    and the page's address. SIGINT stops it as Ctrl-C would, even where the suite was started in
+    the background (a shell starts those with SIGINT ignored, and a child inherits that)."""
+    command = [sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, "
+               "signal.default_int_handler); from cli.main import app; app()", "--threads", "1",
                "annotate", "--data", str(data), "--store", str(store), "--serve",
                "--port", str(free_port()), *extra]
     server = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE,
