@@ -44,8 +44,8 @@ def free_port() -> int:
 
 def start_server(data, store, *extra: str) -> tuple[subprocess.Popen, str]:
     """``pcal annotate --data DATA --store STORE --serve EXTRA`` in its own process; returns it
-    and the page's address. SIGINT stops it as Ctrl-C would, even where the suite was started in
-    the background (a shell starts those with SIGINT ignored, and a child inherits that)."""
+    and the page's address. SIGINT stops it as Ctrl-C would, even where a script started the
+    suite with ``&`` (such a shell starts it with SIGINT ignored, and a child inherits that)."""
     command = [sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, "
                "signal.default_int_handler); from cli.main import app; app()", "--threads", "1",
                "annotate", "--data", str(data), "--store", str(store), "--serve",
@@ -74,11 +74,11 @@ def stop_server(server: subprocess.Popen, sig: int = signal.SIGINT, timeout: flo
     server.send_signal(sig)
     try:
         return server.communicate(timeout=timeout)[0]
-    except subprocess.TimeoutExpired:
+    except subprocess.TimeoutExpired as late:
         server.send_signal(signal.SIGABRT)
         output = server.communicate(timeout=30)[0]
         raise AssertionError(f"the server did not stop in {timeout:.0f} s of signal {sig}; "
-                             f"its output and threads:\n{output}") from None
+                             f"its output and threads:\n{output}") from late
 
 
 def open_page(browser, address: str):
