@@ -207,6 +207,11 @@ class OutOfTimeError(Exception):
     """The invocation reached its time limit; the run in progress resumes next time."""
 
 
+def seed_folder(work: Path, task: str, seed: int) -> Path:
+    """Where ``work`` keeps one seed of a task: its data, runs, and time files."""
+    return work / task_slug(task) / f"seed{seed}"
+
+
 def result_path(results: Path, task: str, cell: Cell, seed: int) -> Path:
     return results / task_slug(task) / cell.slug / f"seed{seed}.json"
 
@@ -216,7 +221,7 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
     """Train (or finish) one cell of one seed, evaluate it, write its result file."""
     start = time.perf_counter()
     scale = preset.scale
-    seed_work = work / task_slug(task) / f"seed{seed}"
+    seed_work = seed_folder(work, task, seed)
     data = make_task_data(seed_work / "data", task, scale, seed)
     runs = seed_work / "runs"
     cfg = cell_run(cell, task, data, runs, scale, seed, device)
@@ -303,7 +308,7 @@ def pending(runs: list[tuple[str, Cell, int]], results: Path) -> Iterator[tuple[
 
 def epochs_started(work: Path, task: str, cell: Cell, seed: int) -> int:
     """The epochs of a run that ``work`` holds (0 where it has not started there)."""
-    run = work / task_slug(task) / f"seed{seed}" / "runs" / cell.slug
+    run = seed_folder(work, task, seed) / "runs" / cell.slug
     return len(metrics_of(run)) if (run / METRICS_NAME).is_file() else 0
 
 

@@ -67,7 +67,7 @@ def start_server(data, store, *extra: str) -> tuple[subprocess.Popen, str]:
     raise AssertionError("the server did not start:\n" + "".join(lines))
 
 
-def stop_server(server: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 60) -> str:
+def stop_server(server: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 30) -> str:
     """Send ``sig`` to a :func:`start_server` process and return its output once it exits; one
     still running after ``timeout`` seconds is aborted, and the error shows where each of its
     threads was (Python's fault handler, on for it)."""
