@@ -24,7 +24,9 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import platform
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -356,7 +358,11 @@ def main() -> None:
         write_report(results, args.preset, asdict(preset))
         return
     if args.pending:
-        print_pending(runs, results, work)
+        try:
+            print_pending(runs, results, work)
+            sys.stdout.flush()
+        except BrokenPipeError:  # the reader stopped early (``--pending | head``)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return
     todo = list(pending(runs, results))
     print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "

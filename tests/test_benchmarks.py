@@ -4,6 +4,8 @@ made-up results, the select-modes table, the spconv baseline, the GPU check."""
 
 import json
 import shutil
+import subprocess
+import sys
 
 import pytest
 
@@ -63,6 +65,18 @@ def test_pending_lists_the_runs_without_a_result_and_the_epochs_begun(tmp_path, 
     assert capsys.readouterr().out.splitlines() == [
         "2 of 3 runs to do", f"  {task} AL-vcd seed 0",
         f"  {task} Target-only seed 0 (3 epochs in the work folder)"]
+
+
+def test_pending_into_a_reader_that_stops_early_ends_quietly(tmp_path):
+    # The read end closes before the script writes (its imports take a second), as `| head`
+    # does after its lines: the listing must end without a BrokenPipeError traceback.
+    listing = subprocess.Popen(
+        [sys.executable, "-m", "benchmarks.label_efficiency", "--pending",
+         "--results", str(tmp_path / "results"), "--work", str(tmp_path / "work")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    listing.stdout.close()
+    assert listing.wait(timeout=120) == 0
+    assert listing.stderr.read() == b""
 
 
 def test_the_recipe_is_the_official_configs_less_the_scale():
