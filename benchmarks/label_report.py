@@ -20,6 +20,7 @@ from pcal.fileio import atomic_write_text
 from pcal.stats import Interval, mean_interval, paired_difference
 
 SETTINGS = ("AL", "ASFDA", "ADA")
+SUPERVISED = ("Source-only", "Target-only")
 BASELINES = ("random", "entropy", "margin")
 #: A val curve is flat at the end (no longer climbing) where the least-squares line through
 #: its last fifth of epochs rises by at most this many mIoU points across that fifth.
@@ -84,11 +85,29 @@ def last_fifth_loss_change(curve: list[float | None]) -> float | None:
     return None if means is None or not means[0] else 100 * (means[1] - means[0]) / means[0]
 
 
+def own_seconds(row: dict) -> float | None:
+    """A run's wall time over all its invocations (results written before that was kept:
+    the last invocation's; None where a result has neither)."""
+    return row.get("seconds", row.get("seconds_this_invocation"))
+
+
 def run_seconds(row: dict) -> float:
-    """A run's wall time over all its invocations, with the Source-only model an ASFDA / ADA
-    cell trained again first (results before that was kept: the last invocation's)."""
-    own = row.get("seconds", row.get("seconds_this_invocation", 0.0))
-    return own + (row.get("start_model") or {}).get("seconds", 0.0)
+    """:func:`own_seconds` and the Source-only model an ASFDA / ADA cell trained again first."""
+    return (own_seconds(row) or 0.0) + (row.get("start_model") or {}).get("seconds", 0.0)
+
+
+def run_minutes(cells: dict[str, dict[int, dict]]) -> dict[str, dict]:
+    """Kind of run (Source-only, Target-only, AL, ASFDA, ADA) -> the median of its runs' own
+    wall minutes (:func:`own_seconds`) and how many runs have one, over the main table's
+    cells."""
+    minutes: dict = defaultdict(list)
+    for name, runs in cells.items():
+        if " " not in name:
+            kind = name if name.endswith("-only") else name.split("-")[0]
+            minutes[kind] += [own_seconds(r) / 60 for r in runs.values()
+                              if own_seconds(r) is not None]
+    return {kind: {"median": statistics.median(minutes[kind]), "runs": len(minutes[kind])}
+            for kind in (*SUPERVISED, *SETTINGS) if minutes.get(kind)}
 
 
 def differences(cells: dict[str, dict[int, dict]]) -> dict[str, dict[str, Interval]]:
@@ -211,6 +230,7 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
         summary[task] = {
             "wall": {"runs": sum(len(r) for r in cells.values()),
                      "seconds": sum(run_seconds(r) for c in cells.values() for r in c.values())},
+            "minutes_per_run": run_minutes(cells),
             "table": table,
             "differences": {k: {n: iv.to_dict() for n, iv in d.items()}
                             for k, d in differences(cells).items()},
@@ -222,7 +242,7 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                                                 variants).items()},
             "start_models": start_models(cells),
             "curves": {name: {s: r["curve"] for s, r in cells[name].items()}
-                       for name in ("Source-only", "Target-only") if name in cells},
+                       for name in SUPERVISED if name in cells},
         }
     return summary
 
@@ -268,10 +288,11 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                          f"{fmt(cell['miou'])} (n={cell['miou']['n']})"
                          + (f" [{fmt(share, 0)}%]" if share and name != "Target-only" else ""))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", *_minutes_table(summary)]
     for task in tasks:
         s = summary[task]
         lines += ["", f"## {task}", ""]
-        for name in ("Source-only", "Target-only"):
+        for name in SUPERVISED:
             cell = s["table"].get(name)
             if cell:
                 losses = ", ".join("-" if c is None else f"{c:+.1f}%"
@@ -282,7 +303,7 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                              f"per seed ({flat} at the end, threshold {FLAT_POINTS} point); "
                              "mean over the last fifth vs the fifth before "
                              f"{_points(cell['last_fifth_change'])}; training loss {losses}")
-        active = sorted((n for n in s["table"] if n not in ("Source-only", "Target-only")),
+        active = sorted((n for n in s["table"] if n not in SUPERVISED),
                         key=_row_order)
         if active:
             lines.append("- active cells, val mIoU across the last fifth of their epochs "
@@ -323,6 +344,23 @@ def _wall_time(summary: dict) -> str:
     done = [t["wall"] for t in summary.values()]
     runs, hours = sum(d["runs"] for d in done), sum(d["seconds"] for d in done) / 3600
     return f"{runs} runs finished, {hours:.1f} h of training in all (one process each)."
+
+
+def _minutes_table(summary: dict) -> list[str]:
+    """Median wall minutes per run of each kind, per task, as Markdown lines."""
+    tasks = list(summary)
+    note = ("Wall minutes per run, median (runs): a run's own training over all its "
+            "invocations, at the threads its result file names, alone or beside another "
+            "invocation (a few of the earliest results count only their later invocations: "
+            "benchmarks/README.md names them).")
+    lines = [note, "",
+             "| | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
+    for kind in (*SUPERVISED, *SETTINGS):
+        row = [summary[t]["minutes_per_run"].get(kind) for t in tasks]
+        if any(row):
+            lines.append(f"| {kind} | " + " | ".join(
+                "-" if m is None else f"{m['median']:.0f} ({m['runs']})" for m in row) + " |")
+    return lines
 
 
 def _start_models(start: dict) -> str:

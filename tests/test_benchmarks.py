@@ -109,6 +109,9 @@ def test_paired_differences_and_shares_seed_by_seed():
     for row in rows[3], rows[6]:  # seed 0's ASFDA-vcd and -random: a Source-only trained again
         row["start_model"] = {"val_miou": 0.12, "epochs": 5}
     rows.append(result(t, "ASFDA-margin", 0, 0.2))  # from the recorded one (not recorded)
+    for row, seconds in zip(rows[3:6], (600, 660, 900)):  # ASFDA-vcd's three runs
+        row["seconds"] = seconds
+    rows[6]["seconds_this_invocation"] = 1200  # a result from before `seconds` was kept
     rows.insert(0, result("synthetic->poss40", "Target-only", 0, 0.5))
     assert list(summarize(rows, ())) == [t, "synthetic->poss40"]  # the paper's order
     summary = summarize(rows, ())[t]
@@ -127,6 +130,9 @@ def test_paired_differences_and_shares_seed_by_seed():
     assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
     assert "Source-only: val mIoU across the last fifth" in text and "NOT flat" in text
     assert "training loss -10.0%" in text
+    assert summary["minutes_per_run"]["ASFDA"] == {"median": 13.0, "runs": 4}  # 3 unknown
+    assert "Target-only" not in summary["minutes_per_run"]
+    assert "|---|---|\n| ASFDA | 13 (4) |\n\n" in text  # kinds with no time left out
     assert "ASFDA-random +14.0, +25.0, +33.0 (NOT flat)" in text  # active cells' ends too
     assert summary["start_models"][0] == {"source-only": {"recorded": 10.0, "cells": {
         "ASFDA-random": 12.0, "ASFDA-margin": None, "ASFDA-vcd": 12.0}}}
