@@ -104,8 +104,8 @@ def run_minutes(cells: dict[str, dict[int, dict]]) -> dict[str, dict]:
     for name, runs in cells.items():
         if " " not in name:
             kind = name if name.endswith("-only") else name.split("-")[0]
-            minutes[kind] += [own_seconds(r) / 60 for r in runs.values()
-                              if own_seconds(r) is not None]
+            seconds = (own_seconds(r) for r in runs.values())
+            minutes[kind] += [t / 60 for t in seconds if t is not None]
     return {kind: {"median": statistics.median(minutes[kind]), "runs": len(minutes[kind])}
             for kind in (*SUPERVISED, *SETTINGS) if minutes.get(kind)}
 
@@ -351,8 +351,8 @@ def _minutes_table(summary: dict) -> list[str]:
     tasks = list(summary)
     note = ("Wall minutes per run, median (runs): a run's own training over all its "
             "invocations, at the threads its result file names, alone or beside another "
-            "invocation (a few of the earliest results count only their later invocations: "
-            "benchmarks/README.md names them).")
+            "invocation (a few results miss some of their invocations: benchmarks/README.md "
+            "names them).")
     lines = [note, "",
              "| | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
     for kind in (*SUPERVISED, *SETTINGS):
