@@ -26,6 +26,7 @@ import functools
 import json
 import os
 import platform
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -259,13 +260,13 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
 
 
 def timed(spent: Path, work: Callable[[], T]) -> tuple[T, float]:
-    """``work()`` and the seconds it took, counting the earlier invocations that ran out of
-    time in it (kept in ``spent`` until it finishes)."""
+    """``work()`` and the seconds it took, counting the earlier invocations that stopped in it
+    (out of time, interrupted, killed or failed: kept in ``spent`` until it finishes)."""
     earlier = float(spent.read_text()) if spent.is_file() else 0.0
     start = time.perf_counter()
     try:
         value = work()
-    except OutOfTimeError:
+    except BaseException:  # the run resumes from its checkpoint next time
         spent.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(spent, str(earlier + time.perf_counter() - start))
         raise
@@ -324,6 +325,11 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) 
               + (f" ({started} epochs in the work folder)" if started else ""))
 
 
+def unwind_on_sigterm() -> None:
+    """Let a kill (SIGTERM) stop the invocation as Ctrl-C does, so ``timed`` keeps the time."""
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
@@ -368,6 +374,7 @@ def main() -> None:
     print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
           f"{threads.use(args.threads)}", flush=True)
     deadline = time.perf_counter() + 60 * args.minutes
+    unwind_on_sigterm()
     for task, cell, seed in todo:
         print(f"{task} {cell.name} seed {seed} ...", flush=True)
         try:
@@ -376,6 +383,9 @@ def main() -> None:
         except OutOfTimeError as stop:
             print(f"out of time ({args.minutes:.0f} min) in {stop}: run again to resume")
             break
+        except KeyboardInterrupt:
+            print(f"stopped in {task} {cell.name} seed {seed}: run again to resume")
+            raise SystemExit(130) from None
         print(f"  val mIoU {100 * r['val_miou']:.1f}% "
               f"({r['seconds_this_invocation']:.0f} s)", flush=True)
         write_report(results, args.preset, asdict(preset))

@@ -3,9 +3,12 @@ made-up results, the select-modes table, the spconv baseline, the GPU check."""
 
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -17,6 +20,8 @@ from benchmarks.label_efficiency import (
     plan,
     print_pending,
     result_path,
+    timed,
+    unwind_on_sigterm,
 )
 from benchmarks.label_report import (
     ablations,
@@ -293,3 +298,23 @@ def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypat
     # the retraining's time, over both invocations, is the start model's, not the cell's own
     assert again["start_model"]["seconds"] > active["start_model"]["seconds"]
     assert not list((tmp_path / "work").rglob("seconds/*.txt"))  # nothing left once finished
+
+
+def test_a_killed_run_keeps_the_time_it_spent(tmp_path):
+    spent = tmp_path / "seconds" / "al-vcd.txt"
+
+    def killed():
+        time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler's KeyboardInterrupt cuts this short
+
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        unwind_on_sigterm()
+        with pytest.raises(KeyboardInterrupt):
+            timed(spent, killed)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert 0.05 <= float(spent.read_text()) < 5
+    value, seconds = timed(spent, lambda: "finished")  # the next invocation's
+    assert value == "finished" and seconds >= 0.05 and not spent.exists()
