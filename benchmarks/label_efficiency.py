@@ -22,6 +22,7 @@ do, with the epochs the work folder holds of each.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import os
@@ -325,9 +326,15 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) 
               + (f" ({started} epochs in the work folder)" if started else ""))
 
 
-def unwind_on_sigterm() -> None:
-    """Let a kill (SIGTERM) stop the invocation as Ctrl-C does, so ``timed`` keeps the time."""
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+@contextlib.contextmanager
+def unwind_on_sigterm() -> Iterator[None]:
+    """Inside it, a kill (SIGTERM) stops the invocation as Ctrl-C does, so ``timed`` keeps the
+    time; the previous handler is back afterwards."""
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def main() -> None:
@@ -374,21 +381,21 @@ def main() -> None:
     print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
           f"{threads.use(args.threads)}", flush=True)
     deadline = time.perf_counter() + 60 * args.minutes
-    unwind_on_sigterm()
-    for task, cell, seed in todo:
-        print(f"{task} {cell.name} seed {seed} ...", flush=True)
-        try:
-            r = run_one(task, cell, seed, preset, work, results, args.device,
-                        args.real_data, deadline)
-        except OutOfTimeError as stop:
-            print(f"out of time ({args.minutes:.0f} min) in {stop}: run again to resume")
-            break
-        except KeyboardInterrupt:
-            print(f"stopped in {task} {cell.name} seed {seed}: run again to resume")
-            raise SystemExit(130) from None
-        print(f"  val mIoU {100 * r['val_miou']:.1f}% "
-              f"({r['seconds_this_invocation']:.0f} s)", flush=True)
-        write_report(results, args.preset, asdict(preset))
+    with unwind_on_sigterm():
+        for task, cell, seed in todo:
+            print(f"{task} {cell.name} seed {seed} ...", flush=True)
+            try:
+                r = run_one(task, cell, seed, preset, work, results, args.device,
+                            args.real_data, deadline)
+            except OutOfTimeError as stop:
+                print(f"out of time ({args.minutes:.0f} min) in {stop}: run again to resume")
+                break
+            except KeyboardInterrupt:
+                print(f"stopped in {task} {cell.name} seed {seed}: run again to resume")
+                raise SystemExit(130) from None
+            print(f"  val mIoU {100 * r['val_miou']:.1f}% "
+                  f"({r['seconds_this_invocation']:.0f} s)", flush=True)
+            write_report(results, args.preset, asdict(preset))
 
 
 if __name__ == "__main__":

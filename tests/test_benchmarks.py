@@ -309,12 +309,9 @@ def test_a_killed_run_keeps_the_time_it_spent(tmp_path):
         time.sleep(5)  # the handler's KeyboardInterrupt cuts this short
 
     previous = signal.getsignal(signal.SIGTERM)
-    try:
-        unwind_on_sigterm()
-        with pytest.raises(KeyboardInterrupt):
-            timed(spent, killed)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    with unwind_on_sigterm(), pytest.raises(KeyboardInterrupt):
+        timed(spent, killed)
+    assert signal.getsignal(signal.SIGTERM) is previous
     assert 0.05 <= float(spent.read_text()) < 5
     value, seconds = timed(spent, lambda: "finished")  # the next invocation's
     assert value == "finished" and seconds >= 0.05 and not spent.exists()
