@@ -22,7 +22,6 @@ do, with the epochs the work folder holds of each.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
 import json
 import os
@@ -53,6 +52,7 @@ from pcal.experiments import (
     run_cell,
 )
 from pcal.fileio import atomic_write_text
+from pcal.signals import on_sigterm
 from pcal.train.checkpoint import LAST
 from pcal.train.config import TrainConfig
 from pcal.train.loop import METRICS_NAME
@@ -326,24 +326,14 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) 
               + (f" ({started} epochs in the work folder)" if started else ""))
 
 
-@contextlib.contextmanager
-def unwind_on_sigterm() -> Iterator[None]:
-    """Inside it, a kill (SIGTERM) stops the invocation as Ctrl-C does, so ``timed`` keeps the
-    time; the previous handler is back afterwards."""
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     parser.add_argument("--tasks", nargs="+", choices=[task_slug(t) for t in SIMULATED_TASKS],
                         help="default: all four")
     parser.add_argument("--cells", nargs="+", help="cell names to run (e.g. Target-only "
-                        "'ASFDA-vcd b1' 'AL-vcd eval-mode'); default: all")
+                        "'ASFDA-vcd b1' 'AL-vcd eval-mode'), in the plan's order whatever "
+                        "the order given (--pending shows it); default: all")
     parser.add_argument("--seeds", type=int, nargs="+", help="default: the preset's")
     parser.add_argument("--minutes", type=float, default=150.0,
                         help="stop after the epoch that passes this much time")
@@ -363,6 +353,10 @@ def main() -> None:
     preset = PRESETS[args.preset]
     results = args.results or RESULTS / f"label_efficiency_{args.preset}"
     tasks = [t for t in SIMULATED_TASKS if args.tasks is None or task_slug(t) in args.tasks]
+    known = {c.name for _, c, _ in plan(preset, SIMULATED_TASKS)}
+    if unknown := [name for name in args.cells or [] if name not in known]:
+        parser.error(f"--cells: no cell named {', '.join(map(repr, unknown))} "
+                     f"(cells: {', '.join(sorted(known))})")
     runs = [(t, c, s) for t, c, s in plan(preset, tasks)
             if (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
@@ -381,7 +375,7 @@ def main() -> None:
     print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
           f"{threads.use(args.threads)}", flush=True)
     deadline = time.perf_counter() + 60 * args.minutes
-    with unwind_on_sigterm():
+    with on_sigterm(signal.default_int_handler):  # a kill unwinds as Ctrl-C does
         for task, cell, seed in todo:
             print(f"{task} {cell.name} seed {seed} ...", flush=True)
             try:

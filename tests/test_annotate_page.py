@@ -196,7 +196,8 @@ def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, tmp_p
         assert store.reload().open_round() is None  # annotated while the page is still open
         assert store.totals["annotated_voxels"] == 4
     finally:
-        stop_server(server)
+        output = stop_server(server, signal.SIGTERM)  # `kill PID` ends it as Ctrl-C does
+    assert server.returncode == 0, output
     for scan_id, class_id in (("00/000000", 1), ("00/000001", 2)):
         record = store.load_scan(scan_id, dataset.load(scan_id).num_points)
         assert set(record.labels[record.labelled].tolist()) == {class_id}

@@ -21,7 +21,6 @@ from benchmarks.label_efficiency import (
     print_pending,
     result_path,
     timed,
-    unwind_on_sigterm,
 )
 from benchmarks.label_report import (
     ablations,
@@ -31,6 +30,7 @@ from benchmarks.label_report import (
     markdown,
     summarize,
 )
+from pcal.signals import on_sigterm
 
 TASKS = ["synthetic->kitti64", "synthetic->poss40", "kitti64->nuscenes32",
          "nuscenes32->kitti64"]
@@ -82,6 +82,19 @@ def test_pending_into_a_reader_that_stops_early_ends_quietly(tmp_path):
     listing.stdout.close()
     assert listing.wait(timeout=120) == 0
     assert listing.stderr.read() == b""
+
+
+def test_a_cell_name_that_is_not_in_the_plan_is_refused(tmp_path, monkeypatch, capsys):
+    from benchmarks import label_efficiency
+
+    monkeypatch.setattr("sys.argv", ["label_efficiency", "--cells", "Target-only", "ADA-Margin",
+                                     "--pending", "--results", str(tmp_path / "results")])
+    with pytest.raises(SystemExit) as refused:
+        label_efficiency.main()
+    assert refused.value.code == 2
+    error = capsys.readouterr().err.splitlines()[-1]
+    assert "--cells: no cell named 'ADA-Margin'" in error and "ADA-margin" in error
+    assert not (tmp_path / "results").exists()
 
 
 def test_the_recipe_is_the_official_configs_less_the_scale():
@@ -309,7 +322,7 @@ def test_a_killed_run_keeps_the_time_it_spent(tmp_path):
         time.sleep(5)  # the handler's KeyboardInterrupt cuts this short
 
     previous = signal.getsignal(signal.SIGTERM)
-    with unwind_on_sigterm(), pytest.raises(KeyboardInterrupt):
+    with on_sigterm(signal.default_int_handler), pytest.raises(KeyboardInterrupt):
         timed(spent, killed)
     assert signal.getsignal(signal.SIGTERM) is previous
     assert 0.05 <= float(spent.read_text()) < 5

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import signal
+import contextlib
 import socket
 import threading
 from collections.abc import Callable
@@ -14,6 +14,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError, os_reason
 from pcal.select.labelling import LabellingSession
 from pcal.select.store import LabelStore
+from pcal.signals import on_sigterm
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -66,14 +67,6 @@ def check_address(host: str, port: int) -> None:
 
 def _wait(stop: threading.Event) -> None:
     """Block until ``stop`` is set or the process gets SIGINT / SIGTERM."""
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    try:
+    with on_sigterm(lambda *_: stop.set()), contextlib.suppress(KeyboardInterrupt):
         while not stop.wait(0.5):
             pass
-    except KeyboardInterrupt:
-        pass
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
