@@ -352,13 +352,14 @@ def main() -> None:
 
     preset = PRESETS[args.preset]
     results = args.results or RESULTS / f"label_efficiency_{args.preset}"
-    tasks = [t for t in SIMULATED_TASKS if args.tasks is None or task_slug(t) in args.tasks]
-    known = {c.name for _, c, _ in plan(preset, SIMULATED_TASKS)}
+    every_run = plan(preset, SIMULATED_TASKS)
+    known = {c.name for _, c, _ in every_run}
     if unknown := [name for name in args.cells or [] if name not in known]:
         parser.error(f"--cells: no cell named {', '.join(map(repr, unknown))} "
                      f"(cells: {', '.join(sorted(known))})")
-    runs = [(t, c, s) for t, c, s in plan(preset, tasks)
-            if (args.cells is None or c.name in args.cells)
+    runs = [(t, c, s) for t, c, s in every_run
+            if (args.tasks is None or task_slug(t) in args.tasks)
+            and (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
     work = args.work or RESULTS / "tmp" / args.preset
     if args.report:
