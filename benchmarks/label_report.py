@@ -7,7 +7,6 @@ cells' curves are flat at the end; as JSON, Markdown and PNG plots.
 from __future__ import annotations
 
 import json
-import math
 import statistics
 from collections import defaultdict
 from pathlib import Path
@@ -260,7 +259,7 @@ def fmt(iv: dict | None, digits: int = 1) -> str:
     """'mean ± half-width' ('mean' alone for one seed)."""
     if iv is None:
         return "-"
-    if math.isnan(iv["low"]):
+    if iv["low"] is None:
         return f"{iv['mean']:.{digits}f}"
     return f"{iv['mean']:.{digits}f} ± {(iv['high'] - iv['low']) / 2:.{digits}f}"
 
@@ -382,7 +381,7 @@ def _points(changes: list[float | None]) -> str:
 
 
 def _interval(d: dict) -> str:
-    if math.isnan(d["low"]):
+    if d["low"] is None:
         return f"{d['mean']:+.1f} (n=1)"
     return f"{d['mean']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}] (n={d['n']})"
 
@@ -422,7 +421,7 @@ def plot(summary: dict, path: Path) -> None:
         rows = [(f"{st} {k}", d) for st, ds in s["differences"].items() for k, d in ds.items()]
         ends = [0.0]  # the zero line stays inside the axis, as do the intervals' ends
         for y, (_label, d) in enumerate(rows):
-            low, high = (d["low"], d["high"]) if not math.isnan(d["low"]) else (d["mean"],) * 2
+            low, high = (d["low"], d["high"]) if d["low"] is not None else (d["mean"],) * 2
             ends += [low, high]
             chart.line([low, high], [y, y], color="tab:red" if d["excludes_zero"] else "gray",
                        width=3)
@@ -453,7 +452,7 @@ def plot_budget(curves: dict[str, dict], title: str, path: Path) -> None:
         x = np.array([int(b) for b in budgets], dtype=float)
         chart.line(x, [curve[b]["mean"] for b in budgets], color=color, width=2.5, label=base)
         for xb, b in zip(x, budgets):
-            if not math.isnan(curve[b]["low"]):
+            if curve[b]["low"] is not None:
                 chart.line([xb, xb], [curve[b]["low"], curve[b]["high"]], color=color, width=1.5)
     chart.title = f"{title}: budget curve, separate runs (bars: 95% interval over seeds)"
     chart.x_axis.label, chart.y_axis.label = "voxels per scan", "target val mIoU %"
@@ -474,7 +473,7 @@ def write_report(results: Path, preset_name: str, preset: dict,
     stem = results.parent / results.name
     atomic_write_text(stem.with_suffix(".json"), json.dumps(
         {"preset": preset_name, "settings": preset, "command": command,
-         "runs": len(rows), "tasks": summary}, indent=1))
+         "runs": len(rows), "tasks": summary}, indent=1, allow_nan=False))
     atomic_write_text(stem.with_suffix(".md"), markdown(summary, preset_name, preset, command))
     if summary:
         plot(summary, stem.with_suffix(".png"))

@@ -31,7 +31,9 @@ class Interval:
         return self.low > 0 or self.high < 0
 
     def to_dict(self) -> dict:
-        return {"mean": self.mean, "low": self.low, "high": self.high, "n": self.n,
+        """Plain data for JSON: bounds are ``None`` (not NaN, which JSON lacks) where n < 2."""
+        low, high = (None, None) if math.isnan(self.low) else (self.low, self.high)
+        return {"mean": self.mean, "low": low, "high": high, "n": self.n,
                 "level": self.level, "excludes_zero": self.excludes_zero}
 
 

@@ -257,6 +257,10 @@ def test_the_gpu_check_stops_at_once_without_a_gpu(tmp_path):
     assert not any(tmp_path.iterdir())  # nothing half-written
 
 
+def strict_json(constant: str):
+    raise AssertionError(f"{constant} is not JSON")
+
+
 def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypatch, capsys):
     from benchmarks import label_efficiency
 
@@ -290,8 +294,9 @@ def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypat
     assert active["epochs"] == tiny.active_epochs and active["labelled"]["voxels_per_scan"] == 5
     assert active["config"]["model"]["init"].endswith("source-only/last.pt")
     assert active["real_scan_miou"] is None and active["scans"]["target_train"] > 0
-    report = json.loads(results.with_suffix(".json").read_text())
+    report = json.loads(results.with_suffix(".json").read_text(), parse_constant=strict_json)
     assert "ASFDA-vcd" in report["tasks"]["synthetic->kitti64"]["table"]
+    assert report["tasks"]["synthetic->kitti64"]["table"]["ASFDA-vcd"]["miou"]["low"] is None
     assert "2 runs finished" in results.with_suffix(".md").read_text()
     before = {p: p.stat().st_mtime_ns for p in results.rglob("seed0.json")}
     assert "2 runs planned, 2 done" in invoke()

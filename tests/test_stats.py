@@ -37,6 +37,7 @@ def test_mean_interval_of_three_seeds():
 def test_one_value_has_no_interval():
     iv = mean_interval([0.3])
     assert iv.mean == 0.3 and math.isnan(iv.low) and math.isnan(iv.high)
+    assert iv.to_dict()["low"] is None and iv.to_dict()["high"] is None  # JSON has no NaN
     assert not iv.excludes_zero
     with pytest.raises(ValueError):
         mean_interval([])
