@@ -326,6 +326,14 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) 
               + (f" ({started} epochs in the work folder)" if started else ""))
 
 
+def refuse_unplanned(parser: argparse.ArgumentParser, option: str, given: list | None,
+                     planned: set) -> None:
+    """Exit 2 naming what ``option`` gave that the chosen tasks' plan lacks."""
+    if missing := [v for v in given or [] if v not in planned]:
+        parser.error(f"{option}: the chosen tasks plan no {', '.join(map(repr, missing))} "
+                     f"(they plan: {', '.join(map(str, sorted(planned)))})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
@@ -352,14 +360,12 @@ def main() -> None:
 
     preset = PRESETS[args.preset]
     results = args.results or RESULTS / f"label_efficiency_{args.preset}"
-    every_run = plan(preset, SIMULATED_TASKS)
-    known = {c.name for _, c, _ in every_run}
-    if unknown := [name for name in args.cells or [] if name not in known]:
-        parser.error(f"--cells: no cell named {', '.join(map(repr, unknown))} "
-                     f"(cells: {', '.join(sorted(known))})")
-    runs = [(t, c, s) for t, c, s in every_run
-            if (args.tasks is None or task_slug(t) in args.tasks)
-            and (args.cells is None or c.name in args.cells)
+    chosen = [(t, c, s) for t, c, s in plan(preset, SIMULATED_TASKS)
+              if args.tasks is None or task_slug(t) in args.tasks]
+    refuse_unplanned(parser, "--cells", args.cells, {c.name for _, c, _ in chosen})
+    refuse_unplanned(parser, "--seeds", args.seeds, {s for _, _, s in chosen})
+    runs = [(t, c, s) for t, c, s in chosen
+            if (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
     work = args.work or RESULTS / "tmp" / args.preset
     if args.report:
