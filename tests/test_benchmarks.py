@@ -84,34 +84,26 @@ def test_pending_into_a_reader_that_stops_early_ends_quietly(tmp_path):
     assert listing.stderr.read() == b""
 
 
-def test_a_cell_name_that_is_not_in_the_plan_is_refused(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize(("chosen", "refusal", "planned"), [
+    (["--cells", "Target-only", "ADA-Margin"], "--cells: the chosen tasks plan no 'ADA-Margin'",
+     "ADA-margin"),  # a name that no task plans
+    (["--tasks", "synthetic-poss40", "--cells", "AL-entropy"],
+     "--cells: the chosen tasks plan no 'AL-entropy'", "AL-vcd"),  # it runs Random and VCD
+    (["--tasks", "synthetic-poss40", "--seeds", "5"], "--seeds: the chosen tasks plan no 5",
+     "0, 1, 2"),  # its seeds are the preset's first three
+])
+def test_what_the_chosen_tasks_do_not_plan_is_refused(chosen, refusal, planned, tmp_path,
+                                                       monkeypatch, capsys):
     from benchmarks import label_efficiency
 
-    monkeypatch.setattr("sys.argv", ["label_efficiency", "--cells", "Target-only", "ADA-Margin",
-                                     "--pending", "--results", str(tmp_path / "results")])
+    monkeypatch.setattr("sys.argv", ["label_efficiency", *chosen, "--pending",
+                                     "--results", str(tmp_path / "results")])
     with pytest.raises(SystemExit) as refused:
         label_efficiency.main()
     assert refused.value.code == 2
     error = capsys.readouterr().err.splitlines()[-1]
-    assert "--cells: the chosen tasks plan no 'ADA-Margin'" in error and "ADA-margin" in error
+    assert refusal in error and planned in error
     assert not (tmp_path / "results").exists()
-
-
-@pytest.mark.parametrize(("option", "value", "planned"), [
-    ("--cells", "AL-entropy", "AL-vcd"),  # synthetic->poss40 runs Random and VCD only
-    ("--seeds", "5", "0, 1, 2"),  # its seeds are the preset's first three
-])
-def test_what_the_chosen_tasks_do_not_plan_is_refused(option, value, planned, monkeypatch,
-                                                       capsys):
-    from benchmarks import label_efficiency
-
-    monkeypatch.setattr("sys.argv", ["label_efficiency", "--tasks", "synthetic-poss40",
-                                     option, value, "--pending"])
-    with pytest.raises(SystemExit) as refused:
-        label_efficiency.main()
-    error = capsys.readouterr().err.splitlines()[-1]
-    assert refused.value.code == 2 and f"{option}: the chosen tasks plan no " in error
-    assert planned in error
 
 
 def test_the_recipe_is_the_official_configs_less_the_scale():
