@@ -51,15 +51,24 @@ def share_of_target(cell: dict[int, float], target: dict[int, float]) -> Interva
     return mean_interval([100 * cell[s] / target[s] for s in seeds]) if seeds else None
 
 
-def last_fifth_rise(curve: list[float | None]) -> float | None:
-    """How many val mIoU points the least-squares line through the last fifth of the
-    epochs rises from its first epoch to its last (None: under 10 epochs)."""
+def last_fifth_trend(curve: list[float | None]) -> tuple[float, float | None] | None:
+    """How many val mIoU points the least-squares line through the last fifth of the epochs
+    rises from its first epoch to its last, and that rise's standard error (from the scatter
+    about the line: how much rise epoch-to-epoch noise alone makes; None where two epochs
+    leave no scatter to measure); None under 10 epochs."""
     values = [v for v in curve if v is not None]
     fifth = len(values) // 5
     if fifth < 2:
         return None
-    slope, _ = statistics.linear_regression(range(fifth), values[-fifth:])
-    return 100 * slope * (fifth - 1)
+    x = np.arange(fifth, dtype=np.float64) - (fifth - 1) / 2
+    y = 100 * np.asarray(values[-fifth:], dtype=np.float64)
+    slope = float(x @ (y - y.mean()) / (x @ x))
+    rise = slope * (fifth - 1)
+    if fifth == 2:
+        return rise, None
+    residuals = y - y.mean() - slope * x
+    scatter = float(residuals @ residuals) / (fifth - 2)
+    return rise, (scatter / float(x @ x)) ** 0.5 * (fifth - 1)
 
 
 def last_fifths(curve: list[float | None]) -> tuple[float, float] | None:
@@ -219,8 +228,10 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                 "of_target_only": _iv(share_of_target(values, target)),
                 "real_scan": _pct(mean_interval(list(real.values()))) if real else None,
             }
-            rises = [last_fifth_rise(r["curve"]) for r in runs.values()]
+            trends = [last_fifth_trend(r["curve"]) for r in runs.values()]
+            rises = [None if t is None else t[0] for t in trends]
             table[name]["last_fifth_rise"] = rises
+            table[name]["last_fifth_rise_error"] = [None if t is None else t[1] for t in trends]
             table[name]["flat"] = all(c is not None and c <= FLAT_POINTS for c in rises)
             table[name]["last_fifth_change"] = [last_fifth_change(r["curve"])
                                                 for r in runs.values()]
@@ -298,8 +309,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                                    for c in cell["last_fifth_loss_change"])
                 flat = "flat" if cell["flat"] else "NOT flat"
                 lines.append(f"- {name}: val mIoU across the last fifth of the epochs (its "
-                             f"least-squares line) {_points(cell['last_fifth_rise'])} points "
-                             f"per seed ({flat} at the end, threshold {FLAT_POINTS} point); "
+                             "least-squares line, ± its standard error) "
+                             f"{_rises(cell)} points per seed ({flat} at the end, threshold "
+                             f"{FLAT_POINTS} point); "
                              "mean over the last fifth vs the fifth before "
                              f"{_points(cell['last_fifth_change'])}; training loss {losses}")
         active = sorted((n for n in s["table"] if n not in SUPERVISED),
@@ -374,6 +386,11 @@ def _start_models(start: dict) -> str:
             groups[f"{value:.1f} (trained again)"].append(name)
     recorded = "-" if start["recorded"] is None else f"{start['recorded']:.1f}"
     return f"recorded {recorded}; " + "; ".join(f"{k}: {', '.join(v)}" for k, v in groups.items())
+
+
+def _rises(cell: dict) -> str:
+    return ", ".join("-" if r is None else f"{r:+.1f}" + ("" if e is None else f" ± {e:.1f}")
+                     for r, e in zip(cell["last_fifth_rise"], cell["last_fifth_rise_error"]))
 
 
 def _points(changes: list[float | None]) -> str:

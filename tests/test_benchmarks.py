@@ -3,6 +3,7 @@ made-up results, the select-modes table, the spconv baseline, the GPU check."""
 
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -156,6 +157,7 @@ def test_paired_differences_and_shares_seed_by_seed():
     assert "| ASFDA-vcd | 36.7 ± 23.6 (n=3) [92 ± 3%] |" in text
     assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
     assert "Source-only: val mIoU across the last fifth" in text and "NOT flat" in text
+    assert "standard error) -5.0, -5.0, -5.0 points per seed (flat" in text  # two epochs: no error
     assert "training loss -10.0%" in text
     assert summary["minutes_per_run"]["ASFDA"] == {"median": 13.0, "runs": 4}  # 3 unknown
     assert "Target-only" not in summary["minutes_per_run"]
@@ -206,13 +208,18 @@ def test_ablations_pair_only_runs_from_the_same_start_model():
     assert found["pcal-recipe"].n == 3 and found["pcal-recipe"].mean == pytest.approx(-4.0)
 
 
-def test_last_fifth_rise_is_the_fitted_line_across_the_last_fifth():
-    from benchmarks.label_report import last_fifth_rise
+def test_last_fifth_trend_is_the_fitted_line_across_the_last_fifth_and_its_error():
+    from benchmarks.label_report import last_fifth_trend
 
-    assert last_fifth_rise([0.0] * 20 + [0.30, 0.31, 0.32, 0.33, 0.34]) == pytest.approx(4.0)
+    rise, error = last_fifth_trend([0.0] * 20 + [0.30, 0.31, 0.32, 0.33, 0.34])
+    assert rise == pytest.approx(4.0) and error == pytest.approx(0.0, abs=1e-9)  # on its line
     noisy = [0.0] * 16 + [0.39, 0.40, 0.38, 0.39]  # noise, no trend worth a point
-    assert abs(last_fifth_rise(noisy)) < 1.0
-    assert last_fifth_rise([0.1] * 9) is None  # no fifth of two epochs
+    rise, error = last_fifth_trend(noisy)
+    assert abs(rise) < 1.0
+    # by hand: slope -0.2 points an epoch, residuals -0.3, +0.9, -0.9, +0.3 about the line
+    assert rise == pytest.approx(-0.6) and error == pytest.approx(3 * math.sqrt(1.8 / 2 / 5))
+    assert last_fifth_trend([0.1] * 8 + [0.2, 0.3]) == (pytest.approx(10.0), None)  # no scatter
+    assert last_fifth_trend([0.1] * 9) is None  # no fifth of two epochs
 
 
 def test_last_fifth_change():
