@@ -11,7 +11,8 @@ are compared pairwise. Each finished (task, cell, seed) is written to
 reaches ``--minutes`` stops after its current epoch and the next invocation resumes it from
 its checkpoint in ``--work``. ``--report`` only rebuilds the tables and plots
 (``benchmarks/label_report.py``) from the result files; ``--pending`` lists the runs still to
-do, with the epochs the work folder holds of each.
+do, with the epochs the work folder holds of each and the median wall minutes of the finished
+runs of its kind on its task.
 
     python -m benchmarks.label_efficiency --preset cpu              # this 2-core machine
     python -m benchmarks.label_efficiency --preset cpu --tasks synthetic-kitti64 --cells Target-only
@@ -317,13 +318,22 @@ def epochs_started(work: Path, task: str, cell: Cell, seed: int) -> int:
 
 
 def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) -> None:
-    """List the runs still to do, in the order an invocation runs them."""
+    """List the runs still to do, in the order an invocation runs them, each with the
+    median wall minutes of the finished runs of its kind on its task (where there are any)."""
+    from benchmarks.label_report import by_cell, load, run_kind, run_minutes
+
     todo = list(pending(runs, results))
-    print(f"{len(todo)} of {len(runs)} runs to do")
-    for task, cell, seed in todo:
+    medians = {task: run_minutes(cells) for task, cells in by_cell(load(results)).items()}
+    expected = [medians.get(t, {}).get(run_kind(c.name), {}).get("median") for t, c, _ in todo]
+    known = [m for m in expected if m is not None]
+    print(f"{len(todo)} of {len(runs)} runs to do"
+          + (f"; {len(known)} of them about {sum(known) / 60:.1f} h of wall time, by the "
+             "median finished run of their kind on their task" if known else ""))
+    for (task, cell, seed), minutes in zip(todo, expected):
         started = epochs_started(work, task, cell, seed)
-        print(f"  {task} {cell.name} seed {seed}"
-              + (f" ({started} epochs in the work folder)" if started else ""))
+        notes = [*([f"runs of its kind: about {minutes:.0f} min"] if minutes is not None else []),
+                 *([f"{started} epochs in the work folder"] if started else [])]
+        print(f"  {task} {cell.name} seed {seed}" + (f" ({'; '.join(notes)})" if notes else ""))
 
 
 def refuse_unplanned(parser: argparse.ArgumentParser, option: str, given: list | None,
@@ -354,7 +364,8 @@ def main() -> None:
                         "results/label_efficiency_PRESET)")
     parser.add_argument("--report", action="store_true", help="only rebuild the report")
     parser.add_argument("--pending", action="store_true",
-                        help="only list the runs still to do")
+                        help="only list the runs still to do (and how long runs of each "
+                        "kind took)")
     args = parser.parse_args()
     from benchmarks.label_report import write_report
 

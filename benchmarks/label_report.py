@@ -104,16 +104,20 @@ def run_seconds(row: dict) -> float:
     return (own_seconds(row) or 0.0) + (row.get("start_model") or {}).get("seconds", 0.0)
 
 
+def run_kind(name: str) -> str:
+    """The kind of run a cell is (Source-only, Target-only, AL, ASFDA, ADA), by its name."""
+    base = name.split(" ")[0]
+    return base if base.endswith("-only") else base.split("-")[0]
+
+
 def run_minutes(cells: dict[str, dict[int, dict]]) -> dict[str, dict]:
-    """Kind of run (Source-only, Target-only, AL, ASFDA, ADA) -> the median of its runs' own
-    wall minutes (:func:`own_seconds`) and how many runs have one, over the main table's
-    cells."""
+    """Kind of run (:func:`run_kind`) -> the median of its runs' own wall minutes
+    (:func:`own_seconds`) and how many runs have one, over the main table's cells."""
     minutes: dict = defaultdict(list)
     for name, runs in cells.items():
         if " " not in name:
-            kind = name if name.endswith("-only") else name.split("-")[0]
             seconds = (own_seconds(r) for r in runs.values())
-            minutes[kind] += [t / 60 for t in seconds if t is not None]
+            minutes[run_kind(name)] += [t / 60 for t in seconds if t is not None]
     return {kind: {"median": statistics.median(minutes[kind]), "runs": len(minutes[kind])}
             for kind in (*SUPERVISED, *SETTINGS) if minutes.get(kind)}
 

@@ -57,20 +57,23 @@ def test_the_plan_pairs_seeds_and_trains_source_models_first():
     assert Cell("ASFDA-vcd", budget=2).slug == "asfda-vcd_b2"
 
 
-def test_pending_lists_the_runs_without_a_result_and_the_epochs_begun(tmp_path, capsys):
+def test_pending_lists_the_runs_without_a_result_their_minutes_and_epochs_begun(tmp_path, capsys):
     task = "nuscenes32->kitti64"
-    runs = [(task, Cell(name), 0) for name in ("Source-only", "AL-vcd", "Target-only")]
+    runs = [(task, Cell(name), 0) for name in ("AL-random", "AL-vcd", "Target-only")]
     results, work = tmp_path / "results", tmp_path / "work"
-    done = result_path(results, *runs[0])
-    done.parent.mkdir(parents=True)
-    done.write_text("{}")
+    for seed, seconds in ((0, 600), (1, 900), (2, 960)):  # AL-random's finished seeds
+        done = result_path(results, task, Cell("AL-random"), seed)
+        done.parent.mkdir(parents=True, exist_ok=True)
+        done.write_text(json.dumps({**result(task, "AL-random", seed, 0.2), "seconds": seconds}))
     begun = work / "nuscenes32-kitti64" / "seed0" / "runs" / "target-only" / "metrics.jsonl"
     begun.parent.mkdir(parents=True)
     begun.write_text("".join(json.dumps({"epoch": e}) + "\n" for e in (1, 2, 3)))
     print_pending(runs, results, work)
     assert capsys.readouterr().out.splitlines() == [
-        "2 of 3 runs to do", f"  {task} AL-vcd seed 0",
-        f"  {task} Target-only seed 0 (3 epochs in the work folder)"]
+        "2 of 3 runs to do; 1 of them about 0.2 h of wall time, by the median finished run of "
+        "their kind on their task",
+        f"  {task} AL-vcd seed 0 (runs of its kind: about 15 min)",  # AL-random's median
+        f"  {task} Target-only seed 0 (3 epochs in the work folder)"]  # none of its kind done
 
 
 def test_pending_into_a_reader_that_stops_early_ends_quietly(tmp_path):
