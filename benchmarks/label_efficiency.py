@@ -378,6 +378,10 @@ def main() -> None:
     runs = [(t, c, s) for t, c, s in chosen
             if (args.cells is None or c.name in args.cells)
             and (args.seeds is None or s in args.seeds)]
+    if not runs:  # each cell and each seed given is planned, but not one cell at one seed
+        at = sorted({s for _, c, s in chosen if c.name in args.cells})
+        parser.error(f"--seeds: the chosen tasks plan the cells given at seeds "
+                     f"{', '.join(map(str, at))} only")
     work = args.work or RESULTS / "tmp" / args.preset
     if args.report:
         write_report(results, args.preset, asdict(preset))

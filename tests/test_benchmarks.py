@@ -95,6 +95,9 @@ def test_pending_into_a_reader_that_stops_early_ends_quietly(tmp_path):
      "--cells: the chosen tasks plan no 'AL-entropy'", "AL-vcd"),  # it runs Random and VCD
     (["--tasks", "synthetic-poss40", "--seeds", "5"], "--seeds: the chosen tasks plan no 5",
      "0, 1, 2"),  # its seeds are the preset's first three
+    (["--tasks", "synthetic-kitti64", "--seeds", "3", "--cells", "ASFDA-vcd b1"],
+     "--seeds: the chosen tasks plan the cells given at seeds", "0, 1, 2 only"),  # the budget
+    # curve's seeds, not the paired ones: each option is planned, not the two together
 ])
 def test_what_the_chosen_tasks_do_not_plan_is_refused(chosen, refusal, planned, tmp_path,
                                                        monkeypatch, capsys):
