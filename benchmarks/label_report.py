@@ -174,13 +174,13 @@ def same_start(a: tuple | None, b: tuple | None) -> bool:
 def budget_curve(cells: dict[str, dict[int, dict]], base: str,
                  budgets: tuple[int, ...] = (1, 2, 3, BUDGET)) -> dict[int, Interval]:
     """budget -> val mIoU % interval over seeds, from the separate runs ``BASE bN`` (and the
-    main cell ``BASE`` at the full budget)."""
-    out = {}
-    for b in budgets:
-        runs = miou_of(cells.get(base if b == BUDGET else f"{base} b{b}", {}))
-        if runs:
-            out[b] = mean_interval([100 * v for v in runs.values()])
-    return out
+    main cell ``BASE`` at the full budget), over the seeds that ran every budget that has run
+    (so that each point averages the same seeds while the runs are incomplete)."""
+    runs = {b: miou_of(cells.get(base if b == BUDGET else f"{base} b{b}", {})) for b in budgets}
+    runs = {b: r for b, r in runs.items() if r}
+    seeds = set.intersection(*(set(r) for r in runs.values())) if runs else set()
+    return {b: mean_interval([100 * r[s] for s in sorted(seeds)]) for b, r in runs.items()
+            if seeds}
 
 
 def ablations(cells: dict[str, dict[int, dict]], bases: tuple[str, ...],
@@ -345,8 +345,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
             lines.append("\n`*`: the 95% interval excludes 0.")
         for base, curve in s["budget_curves"].items():
             points = sorted(curve.items(), key=lambda x: int(x[0]))
-            lines.append(f"- budget curve {base}: " + ", ".join(
-                f"{b} voxel{'s' * (int(b) > 1)} {fmt(iv)}" for b, iv in points))
+            lines.append(f"- budget curve {base}, over the seeds that ran every budget so far "
+                         f"(n={points[0][1]['n']}): " + ", ".join(
+                             f"{b} voxel{'s' * (int(b) > 1)} {fmt(iv)}" for b, iv in points))
         for base, variants in s["ablations"].items():
             lines.append(f"- ablations of {base} (variant - official, points): " + ", ".join(
                 f"{v} {_interval(d)}{' *' if d['excludes_zero'] else ''}"
@@ -471,12 +472,18 @@ def plot_budget(curves: dict[str, dict], title: str, path: Path) -> None:
     for (base, curve), color in zip(curves.items(), ("tab:red", "gray")):
         budgets = sorted(curve, key=int)
         x = np.array([int(b) for b in budgets], dtype=float)
-        chart.line(x, [curve[b]["mean"] for b in budgets], color=color, width=2.5, label=base)
+        y = [curve[b]["mean"] for b in budgets]
+        chart.line(x, y, color=color, width=2.5, label=base)
+        chart.scatter(x, y, color=color, size=9, style="o")
         for xb, b in zip(x, budgets):
             if curve[b]["low"] is not None:
                 chart.line([xb, xb], [curve[b]["low"], curve[b]["high"]], color=color, width=1.5)
     chart.title = f"{title}: budget curve, separate runs (bars: 95% interval over seeds)"
     chart.x_axis.label, chart.y_axis.label = "voxels per scan", "target val mIoU %"
+    ends = [v for c in curves.values() for iv in c.values()
+            for v in (iv["mean"], iv["low"], iv["high"]) if v is not None]
+    chart.x_range = [0.5, 5.5]  # room for the end points' bars
+    chart.y_range = [max(0.0, min(ends) - 2), max(ends) + 4]  # and above them for the legend
     chart.x_axis.tick_locations = [1, 2, 3, 4, 5]
     chart.x_axis.tick_labels = ["1", "2", "3", "4", "5"]
     plotter.add_chart(chart)

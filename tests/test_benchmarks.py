@@ -187,9 +187,11 @@ def test_the_budget_curve_comes_from_separate_runs():
         cells.setdefault(r["cell"], {})[r["seed"]] = r
     curve = budget_curve(cells, "ASFDA-vcd")
     assert sorted(curve) == [1, 3, 5]  # budget 2 never ran
-    assert curve[1].mean == pytest.approx(11.0) and curve[1].n == 3
+    assert {b: iv.n for b, iv in curve.items()} == {1: 2, 3: 2, 5: 2}  # the seeds of budget 3
+    assert curve[1].mean == pytest.approx(10.5)  # seeds 0 and 1, not seed 2's 12.0
     assert curve[3].low == curve[3].high == pytest.approx(20.0)  # two equal seeds
     assert curve[5].mean == pytest.approx(30.0)
+    assert budget_curve(cells, "ASFDA-random") == {}
     assert differences(cells) == {}
     summary = summarize(rows, ())[t]
     assert list(summary["budget_curves"]) == ["ASFDA-vcd"]
