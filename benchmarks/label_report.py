@@ -248,9 +248,10 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
             "table": table,
             "differences": {k: {n: iv.to_dict() for n, iv in d.items()}
                             for k, d in differences(cells).items()},
-            "budget_curves": {base: {b: iv.to_dict() for b, iv in budget_curve(cells, base).items()}
+            "budget_curves": {base: {b: iv.to_dict() for b, iv in curve.items()}
                               for base in ("ASFDA-vcd", "ASFDA-random")
-                              if any(f"{base} b" in n for n in cells)},
+                              if any(f"{base} b" in n for n in cells)
+                              and (curve := budget_curve(cells, base))},
             "ablations": {k: {n: iv.to_dict() for n, iv in d.items()}
                           for k, d in ablations(cells, ("AL-vcd", "ASFDA-vcd"),
                                                 variants).items()},
