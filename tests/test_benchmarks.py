@@ -192,16 +192,14 @@ def test_the_budget_curve_comes_from_separate_runs():
     assert curve[3].low == curve[3].high == pytest.approx(20.0)  # two equal seeds
     assert curve[5].mean == pytest.approx(30.0)
     assert budget_curve(cells, "ASFDA-random") == {}
-    rows.append(result(t, "ASFDA-random b1", 0, 0.1))  # no seed ran every budget (b5: none)
-    rows.append(result(t, "ASFDA-random", 1, 0.2))
+    assert differences(cells) == {}
+    rows.append(result(t, "ASFDA-random b1", 0, 0.1))  # seed 0 at 1 voxel, seed 1 at 5:
+    rows.append(result(t, "ASFDA-random", 1, 0.2))  # no seed ran every budget
     summary = summarize(rows, ())[t]
     assert list(summary["budget_curves"]) == ["ASFDA-vcd"]  # no empty curve
+    assert "ASFDA-vcd b1" not in summary["table"]
     text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
     assert "budget curve ASFDA-vcd" in text and "budget curve ASFDA-random" not in text
-    assert differences(cells) == {}
-    summary = summarize(rows, ())[t]
-    assert list(summary["budget_curves"]) == ["ASFDA-vcd"]
-    assert "ASFDA-vcd b1" not in summary["table"]
 
 
 def test_ablations_pair_only_runs_from_the_same_start_model():
