@@ -62,11 +62,12 @@ def last_fifth_trend(curve: list[float | None]) -> tuple[float, float | None] | 
         return None
     x = np.arange(fifth, dtype=np.float64) - (fifth - 1) / 2
     y = 100 * np.asarray(values[-fifth:], dtype=np.float64)
-    slope = float(x @ (y - y.mean()) / (x @ x))
+    y -= y.mean()
+    slope = float(x @ y / (x @ x))
     rise = slope * (fifth - 1)
     if fifth == 2:
         return rise, None
-    residuals = y - y.mean() - slope * x
+    residuals = y - slope * x
     scatter = float(residuals @ residuals) / (fifth - 2)
     return rise, (scatter / float(x @ x)) ** 0.5 * (fifth - 1)
 
