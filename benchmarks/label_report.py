@@ -411,10 +411,9 @@ def _interval(d: dict) -> str:
 
 
 def _row_order(name: str) -> tuple:
-    if name == "Source-only":
-        return (0, "")
-    if name == "Target-only":
-        return (9, "")
+    kind = run_kind(name)
+    if kind.endswith("-only"):  # before the active rows (Source-only) or after them
+        return (0 if kind == "Source-only" else 9, name)
     setting, _, strategy = name.partition("-")
     order = ("random", "entropy", "margin", "vcd")
     return (1 + SETTINGS.index(setting), order.index(strategy) if strategy in order else 9)

@@ -218,6 +218,12 @@ def test_ablations_pair_only_runs_from_the_same_start_model():
     found = ablations(cells, ("ASFDA-vcd",), ("no-cap", "pcal-recipe"))["ASFDA-vcd"]
     assert found["no-cap"].n == 2 and found["no-cap"].mean == pytest.approx(2.0)
     assert found["pcal-recipe"].n == 3 and found["pcal-recipe"].mean == pytest.approx(-4.0)
+    rows += [result(t, "Source-only pcal-recipe", s, 0.3) for s in range(3)]
+    summary = summarize(rows, ("no-cap", "pcal-recipe"))  # its own Source-only has a row order
+    assert summary[t]["ablations"]["ASFDA-vcd"]["pcal-recipe"]["n"] == 3
+    text = markdown(summary, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
+    assert ("ASFDA-vcd (variant - official, points): no-cap +2.0 [+2.0, +2.0] (n=2) *, "
+            "pcal-recipe -4.0 [-6.5, -1.5] (n=3) *") in text
 
 
 def test_last_fifth_trend_is_the_fitted_line_across_the_last_fifth_and_its_error():
