@@ -179,9 +179,10 @@ def budget_curve(cells: dict[str, dict[int, dict]], base: str,
     (so that each point averages the same seeds while the runs are incomplete)."""
     runs = {b: miou_of(cells.get(base if b == BUDGET else f"{base} b{b}", {})) for b in budgets}
     runs = {b: r for b, r in runs.items() if r}
-    seeds = set.intersection(*(set(r) for r in runs.values())) if runs else set()
-    return {b: mean_interval([100 * r[s] for s in sorted(seeds)]) for b, r in runs.items()
-            if seeds}
+    seeds = sorted(set.intersection(*(set(r) for r in runs.values()))) if runs else []
+    if not seeds:
+        return {}
+    return {b: mean_interval([100 * r[s] for s in seeds]) for b, r in runs.items()}
 
 
 def ablations(cells: dict[str, dict[int, dict]], bases: tuple[str, ...],
