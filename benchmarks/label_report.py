@@ -413,11 +413,11 @@ def _interval(d: dict) -> str:
 
 def _row_order(name: str) -> tuple:
     kind = run_kind(name)
-    if kind.endswith("-only"):  # before the active rows (Source-only) or after them
+    if kind in SUPERVISED:  # before the active rows (Source-only) or after them
         return (0 if kind == "Source-only" else 9, name)
-    setting, _, strategy = name.partition("-")
+    strategy = name.partition("-")[2]
     order = ("random", "entropy", "margin", "vcd")
-    return (1 + SETTINGS.index(setting), order.index(strategy) if strategy in order else 9)
+    return (1 + SETTINGS.index(kind), order.index(strategy) if strategy in order else 9)
 
 
 def plot(summary: dict, path: Path) -> None:
