@@ -28,13 +28,18 @@ def median_time(fn: Callable[[], object], runs: int) -> float:
 
 
 def cpu_name(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """The CPU's model name (``AMD EPYC``, ``Intel(R) Xeon(R) ...``), else the architecture:
-    runs on two CPU models round floats differently, so their models differ slightly."""
+    """The CPU's model name with its family and model numbers (``AMD EPYC (family 26, model
+    2)``), else the architecture: runs on two CPU models round floats differently, so their
+    models differ slightly, and one name (``AMD EPYC``) covers several generations."""
     try:
-        for line in cpuinfo.read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and value.strip():
-                return value.strip()
+        text = cpuinfo.read_text()
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        text = ""
+    fields = {}  # the first processor's: every processor repeats the same keys
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or platform.processor() or platform.machine()
+    numbers = [f"{label} {fields[key]}" for key, label in (("cpu family", "family"),
+                                                            ("model", "model")) if fields.get(key)]
+    return f"{name} ({', '.join(numbers)})" if numbers else name

@@ -263,6 +263,17 @@ def test_select_modes_overlap_and_table():
     assert "Mean overlap ASFDA-vcd: 5.3%." in text
 
 
+def test_the_cpu_name_tells_apart_two_generations_of_one_model_name(tmp_path):
+    from benchmarks.common import cpu_name
+
+    cpuinfo = tmp_path / "cpuinfo"
+    block = "processor\t: {n}\ncpu family\t: {family}\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n"
+    cpuinfo.write_text(block.format(n=0, family=26) + "\n" + block.format(n=1, family=25))
+    assert cpu_name(cpuinfo) == "AMD EPYC (family 26, model 2)"
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Some CPU\n")
+    assert cpu_name(cpuinfo) == "Some CPU"
+
+
 def test_the_spconv_baseline_has_pcals_layout():
     from benchmarks import spconv_minkunet
     from pcal.nn import build_network
