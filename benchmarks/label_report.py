@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import statistics
 from collections import defaultdict
+from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -136,16 +137,33 @@ def differences(cells: dict[str, dict[int, dict]]) -> dict[str, dict[str, Interv
 
 
 def paired(cells: dict[str, dict[int, dict]], a: str, b: str) -> Interval | None:
-    """``a - b`` (val mIoU points) seed by seed over the seeds where both ran and, where both
-    start from the same Source-only run, from the same model (:func:`start_of`); None where
-    no seed is left."""
+    """``a - b`` (val mIoU points) seed by seed over the seeds where both ran and the two
+    runs are comparable (:func:`comparable`); None where no seed is left."""
     runs_a, runs_b = cells.get(a, {}), cells.get(b, {})
     seeds = [s for s in set(miou_of(runs_a)) & set(miou_of(runs_b))
-             if same_start(start_of(runs_a[s], cells), start_of(runs_b[s], cells))]
+             if comparable(runs_a[s], runs_b[s], cells)]
     if not seeds:
         return None
     return paired_difference({s: 100 * runs_a[s]["val_miou"] for s in seeds},
                              {s: 100 * runs_b[s]["val_miou"] for s in seeds})
+
+
+def comparable(a: dict, b: dict, cells: dict[str, dict[int, dict]]) -> bool:
+    """Whether two runs of one seed may be paired: they ran on the same CPU (one CPU model
+    against another moves a run by as much as the strategies differ: the result files name
+    it, and two unnamed ones count as one) and, where both start from the same Source-only
+    run, from the same model (:func:`start_of`)."""
+    return (a.get("cpu") == b.get("cpu")
+            and same_start(start_of(a, cells), start_of(b, cells)))
+
+
+def cpus_by_seed(cells: dict[str, dict[int, dict]]) -> dict[int, dict[str, int]]:
+    """seed -> CPU model ('not recorded' for results from before it was kept) -> runs."""
+    out: dict = defaultdict(lambda: defaultdict(int))
+    for runs in cells.values():
+        for seed, r in runs.items():
+            out[seed][r.get("cpu") or "not recorded"] += 1
+    return {seed: dict(out[seed]) for seed in sorted(out)}
 
 
 def start_of(row: dict, cells: dict[str, dict[int, dict]]) -> tuple[str, float | None] | None:
@@ -176,10 +194,13 @@ def budget_curve(cells: dict[str, dict[int, dict]], base: str,
                  budgets: tuple[int, ...] = (1, 2, 3, BUDGET)) -> dict[int, Interval]:
     """budget -> val mIoU % interval over seeds, from the separate runs ``BASE bN`` (and the
     main cell ``BASE`` at the full budget), over the seeds that ran every budget that has run
-    (so that each point averages the same seeds while the runs are incomplete)."""
-    runs = {b: miou_of(cells.get(base if b == BUDGET else f"{base} b{b}", {})) for b in budgets}
-    runs = {b: r for b, r in runs.items() if r}
-    seeds = sorted(set.intersection(*(set(r) for r in runs.values()))) if runs else []
+    with runs comparable to each other (:func:`comparable`), so that each point averages the
+    same seeds while the runs are incomplete."""
+    rows = {b: cells.get(base if b == BUDGET else f"{base} b{b}", {}) for b in budgets}
+    runs = {b: miou_of(r) for b, r in rows.items() if miou_of(r)}
+    seeds = sorted(s for s in set.intersection(*(set(r) for r in runs.values()))
+                   if all(comparable(rows[a][s], rows[b][s], cells)
+                          for a, b in combinations(runs, 2))) if runs else []
     if not seeds:
         return {}
     return {b: mean_interval([100 * r[s] for s in seeds]) for b, r in runs.items()}
@@ -258,6 +279,7 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                           for k, d in ablations(cells, ("AL-vcd", "ASFDA-vcd"),
                                                 variants).items()},
             "start_models": start_models(cells),
+            "cpus": cpus_by_seed(cells),
             "curves": {name: {s: r["curve"] for s, r in cells[name].items()}
                        for name in SUPERVISED if name in cells},
         }
@@ -332,6 +354,10 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
             for source, start in sources.items():
                 lines.append(f"- seed {seed}'s ASFDA / ADA start models ({source}), val %: "
                              + _start_models(start))
+        lines.append("- CPU models that ran each seed (runs; pairs and budget curves join "
+                     "runs of one CPU only): " + "; ".join(
+                         f"seed {seed}: " + ", ".join(f"{cpu} ({n})" for cpu, n in cpus.items())
+                         for seed, cpus in s["cpus"].items()))
         reals = [(n, c["real_scan"]) for n, c in s["table"].items() if c.get("real_scan")]
         if reals:
             lines.append("- real SemanticKITTI scan mIoU %: " + "; ".join(

@@ -226,6 +226,32 @@ def test_ablations_pair_only_runs_from_the_same_start_model():
             "pcal-recipe -4.0 [-6.5, -1.5] (n=3) *") in text
 
 
+def test_pairs_and_budget_curves_join_runs_of_one_cpu_only():
+    t = "synthetic->kitti64"
+    rows = [result(t, "AL-vcd", s, 0.10 + s / 100) for s in range(3)]  # CPU not recorded
+    rows += [result(t, "AL-vcd no-cap", s, 0.12 + s / 100) for s in range(3)]
+    rows += [result(t, "AL-vcd", 3, 0.2), result(t, "AL-vcd no-cap", 3, 0.25)]
+    rows[-1]["cpu"] = rows[-2]["cpu"] = "CPU B"  # seed 3: both on one CPU
+    rows[3]["cpu"] = "CPU B"  # seed 0's no-cap on another CPU than seed 0's official run
+    rows += [result(t, "ASFDA-vcd b1", s, 0.05) for s in range(2)]
+    rows += [result(t, "ASFDA-vcd", s, 0.15 + s / 10) for s in range(2)]
+    rows[-4]["cpu"] = "CPU B"  # seed 0's budget run: the seed leaves the budget curve
+    cells = {}
+    for r in rows:
+        cells.setdefault(r["cell"], {})[r["seed"]] = r
+    found = ablations(cells, ("AL-vcd",), ("no-cap",))["AL-vcd"]["no-cap"]
+    assert found.n == 3 and found.mean == pytest.approx(3.0)  # seeds 1, 2 (+2 each) and 3 (+5)
+    curve = budget_curve(cells, "ASFDA-vcd")
+    assert {b: iv.n for b, iv in curve.items()} == {1: 1, 5: 1}
+    assert curve[5].mean == pytest.approx(25.0)  # seed 1 only
+    summary = summarize(rows, ("no-cap",))[t]
+    assert summary["cpus"] == {0: {"CPU B": 2, "not recorded": 2}, 1: {"not recorded": 4},
+                               2: {"not recorded": 2}, 3: {"CPU B": 2}}
+    text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
+    assert ("runs of one CPU only): seed 0: not recorded (2), CPU B (2); seed 1: not recorded "
+            "(4); seed 2: not recorded (2); seed 3: CPU B (2)") in text
+
+
 def test_last_fifth_trend_is_the_fitted_line_across_the_last_fifth_and_its_error():
     from benchmarks.label_report import last_fifth_trend
 
