@@ -67,11 +67,17 @@ T = TypeVar("T")
 @dataclass(frozen=True)
 class Preset:
     """A scale and how many seeds: ``seeds`` for every cell, ``paired_seeds`` for the
-    Random / Entropy / Margin / VCD cells of synthetic -> kitti64."""
+    Random / Entropy / Margin / VCD cells of synthetic -> kitti64, and ``extra_seeds`` (the
+    first ``seeds`` where None) for its budget curve and ablations."""
 
     scale: Scale
     seeds: int = 3
     paired_seeds: int = 5
+    extra_seeds: tuple[int, ...] | None = None
+
+    @property
+    def extras_at(self) -> tuple[int, ...]:
+        return self.extra_seeds or tuple(range(self.seeds))
 
 
 def _scaled(epochs: int) -> dict:
@@ -87,9 +93,13 @@ PRESETS = {
     # Source-only 60 epochs: at 40 it still rose 1.1 points over its last fifth, at 60 it is
     # flat. Target-only 150: at 60 and at 90 it still rose over its last fifth
     # (synthetic->kitti64, seed 0: 36.2% and 43.0%, +2.9 points across the last fifth at 90).
+    # The budget curve and ablations pair with a seed's official cells, so they run where
+    # those did, on one CPU model: seed 0's official cells ran on a CPU gone by the time its
+    # extras could run (another CPU's rounding moved its AL-VCD by 7.9 points), seed 4's on the
+    # CPU that runs the extras.
     "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=60, target_epochs=150, batch_size=2,
                         lr=None, finetune_lr=None, sequences=4, range_max=15.0,
-                        **_scaled(17))),
+                        **_scaled(17)), extra_seeds=(1, 2, 4)),
     "tiny": Preset(Scale(4, 6, 0.25, 0.3, source_epochs=2, target_epochs=3, batch_size=1,
                          lr=None, finetune_lr=None, sequences=2, range_max=15.0,
                          **_scaled(5)), seeds=2, paired_seeds=2),
@@ -148,15 +158,15 @@ def main_cells(task: str) -> list[Cell]:
 def plan(preset: Preset, tasks: list[str]) -> list[tuple[str, Cell, int]]:
     """Every (task, cell, seed) in the order run: the main cells of every task for the first
     ``seeds`` seeds, then synthetic -> kitti64's further paired seeds, its budget curve and its
-    ablations."""
-    first = range(preset.seeds)
-    runs = [(task, cell, seed) for task in tasks for seed in first for cell in main_cells(task)]
+    ablations (at the preset's ``extras_at`` seeds)."""
+    runs = [(task, cell, seed) for task in tasks for seed in range(preset.seeds)
+            for cell in main_cells(task)]
     if PAIRED_TASK in tasks:
         runs += [(PAIRED_TASK, cell, seed) for seed in range(preset.seeds, preset.paired_seeds)
                  for cell in main_cells(PAIRED_TASK)]
-        runs += [(PAIRED_TASK, Cell(base, budget=b), seed) for seed in first
+        runs += [(PAIRED_TASK, Cell(base, budget=b), seed) for seed in preset.extras_at
                  for b in CURVE_BUDGETS for base in CURVE_CELLS]
-        runs += [(PAIRED_TASK, cell, seed) for seed in first for v in VARIANTS
+        runs += [(PAIRED_TASK, cell, seed) for seed in preset.extras_at for v in VARIANTS
                  for cell in ablation_cells(v)]
     return runs
 

@@ -312,9 +312,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
              "`--seeds` and `--minutes` run a part; each result file names its threads and "
              f"machine). Preset: {json.dumps(preset['scale'])}; "
              f"{preset['seeds']} seeds per cell ({preset['paired_seeds']} for the strategy cells "
-             "of synthetic->kitti64). Target val mIoU %, mean ± half-width of the 95% "
-             "Student-t interval over seeds (n seeds), and in brackets % of Target-only "
-             "(seed by seed). Cells not run yet are '-'. "
+             f"of synthetic->kitti64{_extra_seeds(preset)}). Target val mIoU %, mean ± "
+             "half-width of the 95% Student-t interval over seeds (n seeds), and in brackets "
+             "% of Target-only (seed by seed). Cells not run yet are '-'. "
              f"{_wall_time(summary)}", "",
              "| | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
     names = sorted({n for t in tasks for n in summary[t]["table"]}, key=_row_order)
@@ -382,6 +382,13 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                 f"{v} {_interval(d)}{' *' if d['excludes_zero'] else ''}"
                 for v, d in variants.items()))
     return "\n".join(lines) + "\n"
+
+
+def _extra_seeds(preset: dict) -> str:
+    seeds = preset.get("extra_seeds")
+    if not seeds:
+        return ""
+    return f", its budget curve and ablations at seeds {', '.join(map(str, seeds))}"
 
 
 def _wall_time(summary: dict) -> str:

@@ -54,6 +54,8 @@ def test_the_plan_pairs_seeds_and_trains_source_models_first():
                      "ASFDA-random b2", "ASFDA-random b3", "AL-vcd eval-mode",
                      "ASFDA-vcd eval-mode", "AL-vcd no-cap", "ASFDA-vcd no-cap",
                      "AL-vcd pcal-recipe", "ASFDA-vcd pcal-recipe", "Source-only pcal-recipe"}
+    assert {s for t, c, s in runs if " " in c.name} == {1, 2, 4}  # the extras' seeds
+    assert PRESETS["tiny"].extras_at == (0, 1)  # by default, the first seeds
     assert Cell("ASFDA-vcd", budget=2).slug == "asfda-vcd_b2"
 
 
@@ -96,8 +98,8 @@ def test_pending_into_a_reader_that_stops_early_ends_quietly(tmp_path):
     (["--tasks", "synthetic-poss40", "--seeds", "5"], "--seeds: the chosen tasks plan no 5",
      "0, 1, 2"),  # its seeds are the preset's first three
     (["--tasks", "synthetic-kitti64", "--seeds", "3", "--cells", "ASFDA-vcd b1"],
-     "--seeds: the chosen tasks plan the cells given at seeds", "0, 1, 2 only"),  # the budget
-    # curve's seeds, not the paired ones: each option is planned, not the two together
+     "--seeds: the chosen tasks plan the cells given at seeds", "1, 2, 4 only"),  # the budget
+    # curve's seeds, not all paired ones: each option is planned, not the two together
 ])
 def test_what_the_chosen_tasks_do_not_plan_is_refused(chosen, refusal, planned, tmp_path,
                                                        monkeypatch, capsys):
@@ -247,7 +249,9 @@ def test_pairs_and_budget_curves_join_runs_of_one_cpu_only():
     summary = summarize(rows, ("no-cap",))[t]
     assert summary["cpus"] == {0: {"CPU B": 2, "not recorded": 2}, 1: {"not recorded": 4},
                                2: {"not recorded": 2}, 3: {"CPU B": 2}}
-    text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
+    text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5,
+                                          "extra_seeds": [1, 2, 4]}, "cmd")
+    assert "synthetic->kitti64, its budget curve and ablations at seeds 1, 2, 4)" in text
     assert ("runs of one CPU only): seed 0: not recorded (2), CPU B (2); seed 1: not recorded "
             "(4); seed 2: not recorded (2); seed 3: CPU B (2)") in text
 
