@@ -327,13 +327,39 @@ def epochs_started(work: Path, task: str, cell: Cell, seed: int) -> int:
     return len(metrics_of(run)) if (run / METRICS_NAME).is_file() else 0
 
 
+def partners(task: str, cell: Cell) -> list[Cell]:
+    """The cells whose run of a seed the report pairs a run of ``cell`` with: a variant's
+    official cell, a budget run's other budgets, a strategy's other strategies in its setting
+    (none for Source-only and Target-only)."""
+    if cell.base in ("Source-only", "Target-only"):
+        return []
+    if cell.variant:
+        return [Cell(cell.base)]
+    if cell.budget != BUDGET:
+        return [Cell(cell.base, budget=b) for b in (*CURVE_BUDGETS, BUDGET) if b != cell.budget]
+    setting, _, strategy = cell.base.partition("-")
+    return [Cell(f"{setting}-{other}") for other in STRATEGIES_OF[task] if other != strategy]
+
+
+def other_cpus(cells: dict[str, dict[int, dict]], task: str, cell: Cell, seed: int,
+               here: str) -> list[str]:
+    """The CPU models of the finished runs that a run of ``cell`` at ``seed`` would pair with,
+    where none of them ran on ``here`` (the report pairs runs of one CPU model only)."""
+    cpus = {row.get("cpu") or "not recorded" for p in partners(task, cell)
+            if (row := cells.get(p.name, {}).get(seed))}
+    return [] if here in cpus else sorted(cpus)
+
+
 def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) -> None:
     """List the runs still to do, in the order an invocation runs them, each with the
-    median wall minutes of the finished runs of its kind on its task (where there are any)."""
+    median wall minutes of the finished runs of its kind on its task (where there are any),
+    the epochs the work folder holds, and where the runs it would pair with ran on another
+    CPU model than this one."""
     from benchmarks.label_report import by_cell, load, run_kind, run_minutes
 
     todo = list(pending(runs, results))
-    medians = {task: run_minutes(cells) for task, cells in by_cell(load(results)).items()}
+    finished, here = by_cell(load(results)), cpu_name()
+    medians = {task: run_minutes(cells) for task, cells in finished.items()}
     expected = [medians.get(t, {}).get(run_kind(c.name), {}).get("median") for t, c, _ in todo]
     known = [m for m in expected if m is not None]
     print(f"{len(todo)} of {len(runs)} runs to do"
@@ -341,8 +367,11 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) 
              "median finished run of their kind on their task" if known else ""))
     for (task, cell, seed), minutes in zip(todo, expected):
         started = epochs_started(work, task, cell, seed)
+        elsewhere = other_cpus(finished.get(task, {}), task, cell, seed, here)
         notes = [*([f"runs of its kind: about {minutes:.0f} min"] if minutes is not None else []),
-                 *([f"{started} epochs in the work folder"] if started else [])]
+                 *([f"{started} epochs in the work folder"] if started else []),
+                 *([f"the runs it pairs with ran on {', '.join(elsewhere)}, not this CPU"]
+                   if elsewhere else [])]
         print(f"  {task} {cell.name} seed {seed}" + (f" ({'; '.join(notes)})" if notes else ""))
 
 

@@ -17,6 +17,7 @@ from benchmarks.label_efficiency import (
     PRESETS,
     Cell,
     official_recipe,
+    partners,
     pcal_recipe,
     plan,
     print_pending,
@@ -59,23 +60,41 @@ def test_the_plan_pairs_seeds_and_trains_source_models_first():
     assert Cell("ASFDA-vcd", budget=2).slug == "asfda-vcd_b2"
 
 
-def test_pending_lists_the_runs_without_a_result_their_minutes_and_epochs_begun(tmp_path, capsys):
+def test_a_run_pairs_with_its_official_cell_its_other_budgets_or_its_other_strategies():
+    t = "synthetic->kitti64"
+    assert partners(t, Cell("AL-vcd", variant="no-cap")) == [Cell("AL-vcd")]
+    assert partners(t, Cell("ASFDA-vcd", budget=2)) == [
+        Cell("ASFDA-vcd", budget=1), Cell("ASFDA-vcd", budget=3), Cell("ASFDA-vcd")]
+    assert partners(t, Cell("ASFDA-vcd")) == [
+        Cell("ASFDA-random"), Cell("ASFDA-entropy"), Cell("ASFDA-margin")]
+    assert partners("synthetic->poss40", Cell("ADA-random")) == [Cell("ADA-vcd")]
+    assert partners(t, Cell("Source-only", variant="pcal-recipe")) == []
+    assert partners(t, Cell("Target-only")) == []
+
+
+def test_pending_lists_the_runs_without_a_result_their_minutes_and_epochs_begun(
+        tmp_path, capsys, monkeypatch):
     task = "nuscenes32->kitti64"
     runs = [(task, Cell(name), 0) for name in ("AL-random", "AL-vcd", "Target-only")]
+    runs.append((task, Cell("AL-vcd"), 1))
     results, work = tmp_path / "results", tmp_path / "work"
-    for seed, seconds in ((0, 600), (1, 900), (2, 960)):  # AL-random's finished seeds
-        done = result_path(results, task, Cell("AL-random"), seed)
+    monkeypatch.setattr("benchmarks.label_efficiency.cpu_name", lambda: "CPU A")
+    for seed, seconds, cpu in ((0, 600, "CPU A"), (1, 900, "CPU B"), (2, 960, "CPU A")):
+        done = result_path(results, task, Cell("AL-random"), seed)  # AL-random's finished seeds
         done.parent.mkdir(parents=True, exist_ok=True)
-        done.write_text(json.dumps({**result(task, "AL-random", seed, 0.2), "seconds": seconds}))
+        done.write_text(json.dumps({**result(task, "AL-random", seed, 0.2), "seconds": seconds,
+                                    "cpu": cpu}))
     begun = work / "nuscenes32-kitti64" / "seed0" / "runs" / "target-only" / "metrics.jsonl"
     begun.parent.mkdir(parents=True)
     begun.write_text("".join(json.dumps({"epoch": e}) + "\n" for e in (1, 2, 3)))
     print_pending(runs, results, work)
     assert capsys.readouterr().out.splitlines() == [
-        "2 of 3 runs to do; 1 of them about 0.2 h of wall time, by the median finished run of "
+        "3 of 4 runs to do; 2 of them about 0.5 h of wall time, by the median finished run of "
         "their kind on their task",
         f"  {task} AL-vcd seed 0 (runs of its kind: about 15 min)",  # AL-random's median
-        f"  {task} Target-only seed 0 (3 epochs in the work folder)"]  # none of its kind done
+        f"  {task} Target-only seed 0 (3 epochs in the work folder)",  # none of its kind done
+        f"  {task} AL-vcd seed 1 (runs of its kind: about 15 min; the runs it pairs with ran "
+        "on CPU B, not this CPU)"]  # seed 1's AL-random: another CPU model
 
 
 def test_pending_into_a_reader_that_stops_early_ends_quietly(tmp_path):
