@@ -11,6 +11,7 @@ from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
+from pcal.nn import build_network
 from pcal.nn.models import SPVCNN, VoxelInput
 from pcal.train.checkpoint import Task
 from pcal.train.config import TrainConfig
@@ -115,6 +116,30 @@ def test_spvcnn_and_lovasz_train_a_step(tmp_path):
     batch = collate([ScanDataset(UnifiedDataset(data), ["00/000000"], 0.1)[0]])
     logits = SPVCNN(4, 19, 0.25)(batch.inputs)
     assert logits.shape == (3_000, 19)
+
+
+@pytest.mark.parametrize("model", ["minkunet", "spvcnn"])
+def test_a_training_step_is_the_same_bit_for_bit(tmp_path, model):
+    """The gradients of one batch, twice, on two threads: a coarse grid and the points in
+    random order, so that both threads add into the same voxels at once."""
+    data = small_dataset(tmp_path, 60_000)
+    batch = collate([ScanDataset(UnifiedDataset(data), ["00/000000"], 0.4)[0]])
+    order = torch.randperm(len(batch.labels), generator=torch.Generator().manual_seed(0))
+    x = batch.inputs
+    inputs = VoxelInput(x.coords, x.feats, x.inverse[order], x.point_feats[order])
+    torch.manual_seed(0)
+    net = build_network(model, 4, 19, 0.25)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for _ in range(2):
+            net.zero_grad()
+            segmentation_loss(net(inputs), batch.labels[order]).backward()
+            grads.append([p.grad.clone() for p in net.parameters()])
+    finally:
+        torch.set_num_threads(before)
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
 
 
 def test_losses_ignore_unlabelled_points():

@@ -2,6 +2,11 @@
 
 Both take a :class:`VoxelInput` (voxels at the training grid plus each point's voxel) and return
 C logits per point.
+
+Voxel features reach the points through ``index_select``, never ``feats[index]``: on the CPU
+the backward of advanced indexing adds the gradients of points that share a voxel with
+parallel atomic adds, in an order that varies from run to run (the same seed and threads
+trained to another model), while ``index_select``'s (``index_add_``) adds them in order.
 """
 
 from __future__ import annotations
@@ -97,7 +102,7 @@ class MinkUNet(nn.Module):
         y = encoded[-1]
         for stage, skip in zip(self.up, reversed(encoded[:-1])):
             y = stage(y, skip)
-        return self.classifier(y.feats)[batch.inverse]
+        return self.classifier(y.feats).index_select(0, batch.inverse)
 
 
 def _point_mlp(cin: int, cout: int) -> nn.Sequential:
@@ -137,7 +142,7 @@ class SPVCNN(MinkUNet):
 
     def forward(self, batch: VoxelInput) -> torch.Tensor:
         x = self.stem(SparseTensor(batch.coords, batch.feats))
-        z = [x.feats[batch.inverse]]  # point features from the stem's voxels
+        z = [x.feats.index_select(0, batch.inverse)]  # point features from the stem's voxels
         encoded = [x]
         for stage in self.down:
             encoded.append(stage(encoded[-1]))
@@ -147,7 +152,7 @@ class SPVCNN(MinkUNet):
                 y = stage(y, skip)
             if i in (0, 2, 4):  # after the encoder, the 2nd and the 4th up stage
                 index = self._point_voxels(y, batch.inverse)
-                z.append(y.feats[index] + self.point[i // 2](z[-1]))
+                z.append(y.feats.index_select(0, index) + self.point[i // 2](z[-1]))
                 if i < 4:
                     y = self._to_voxels(y, z[-1], index)
         return self.classifier(torch.cat(z[1:], dim=1))
