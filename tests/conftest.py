@@ -22,6 +22,16 @@ SPEC = REPO.parent / "shared" / "spec" / "class-maps.md"
 
 
 @pytest.fixture
+def torch_threads():
+    """For a test that sets torch's thread count: the count it had, restored after the test."""
+    import torch
+
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
 def real() -> Path:
     """The real sample scans beside the repository; skips where they are absent."""
     if not REAL.is_dir():

@@ -50,13 +50,9 @@ def test_bad_thread_counts_are_refused(value):
         threads.parse(value)
 
 
-def test_use_sets_torch_threads():
-    before = torch.get_num_threads()
-    try:
-        assert threads.use("1") == 1 and torch.get_num_threads() == 1
-        assert threads.parse("auto") is None
-    finally:
-        torch.set_num_threads(before)
+def test_use_sets_torch_threads(torch_threads):
+    assert threads.use("1") == 1 and torch.get_num_threads() == 1
+    assert threads.parse("auto") is None
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux's /proc")
@@ -76,14 +72,10 @@ def test_cli_refuses_a_bad_thread_count_in_one_line():
     assert "--threads: expected auto or a positive number, got '0'" in result.output
 
 
-def test_cli_threads_from_the_environment(monkeypatch):
-    before = torch.get_num_threads()
-    try:
-        monkeypatch.setenv("PCAL_THREADS", "1")
-        result = CliRunner().invoke(app, ["info", "--help"])
-        assert result.exit_code == 0 and torch.get_num_threads() == 1
-    finally:
-        torch.set_num_threads(before)
+def test_cli_threads_from_the_environment(monkeypatch, torch_threads):
+    monkeypatch.setenv("PCAL_THREADS", "1")
+    result = CliRunner().invoke(app, ["info", "--help"])
+    assert result.exit_code == 0 and torch.get_num_threads() == 1
 
 
 def test_physical_cores_count_cores_not_hyperthreads(tmp_path):

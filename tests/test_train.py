@@ -119,7 +119,7 @@ def test_spvcnn_and_lovasz_train_a_step(tmp_path):
 
 
 @pytest.mark.parametrize("model", ["minkunet", "spvcnn"])
-def test_a_training_step_is_the_same_bit_for_bit(tmp_path, model):
+def test_a_training_step_is_the_same_bit_for_bit(tmp_path, model, torch_threads):
     """The gradients of one batch, twice, on two threads: a coarse grid and the points in
     random order, so that both threads add into the same voxels at once."""
     data = small_dataset(tmp_path, 60_000)
@@ -129,16 +129,12 @@ def test_a_training_step_is_the_same_bit_for_bit(tmp_path, model):
     inputs = VoxelInput(x.coords, x.feats, x.inverse[order], x.point_feats[order])
     torch.manual_seed(0)
     net = build_network(model, 4, 19, 0.25)
-    before = torch.get_num_threads()
     torch.set_num_threads(2)
-    try:
-        grads = []
-        for _ in range(2):
-            net.zero_grad()
-            segmentation_loss(net(inputs), batch.labels[order]).backward()
-            grads.append([p.grad.clone() for p in net.parameters()])
-    finally:
-        torch.set_num_threads(before)
+    grads = []
+    for _ in range(2):
+        net.zero_grad()
+        segmentation_loss(net(inputs), batch.labels[order]).backward()
+        grads.append([p.grad.clone() for p in net.parameters()])
     assert all(torch.equal(a, b) for a, b in zip(*grads))
 
 
