@@ -27,6 +27,7 @@ import functools
 import json
 import os
 import platform
+import shutil
 import signal
 import sys
 import time
@@ -56,12 +57,16 @@ from pcal.fileio import atomic_write_text
 from pcal.signals import on_sigterm
 from pcal.train.checkpoint import LAST
 from pcal.train.config import TrainConfig
-from pcal.train.loop import METRICS_NAME
+from pcal.train.loop import CONFIG_NAME, METRICS_NAME
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 CONFIGS = ROOT / "configs" / "minkunet"
 T = TypeVar("T")
+#: What a result keeps of the one it replaces (a run of the cell on a schedule of another
+#: length, before the preset changed).
+REPLACED_KEYS = ("epochs", "val_miou", "real_scan_miou", "curve", "seconds", "threads", "cpu",
+                 "date")
 
 
 @dataclass(frozen=True)
@@ -91,13 +96,17 @@ PRESETS = {
     # 48 train + 16 val target scans (4 sequences of 16), out to 15 m: a 0.1 m grid keeps
     # the 0.25 m selection voxel 2.5 training voxels wide at about 24k voxels a scan.
     # Source-only 60 epochs: at 40 it still rose 1.1 points over its last fifth, at 60 it is
-    # flat. Target-only 150: at 60 and at 90 it still rose over its last fifth
-    # (synthetic->kitti64, seed 0: 36.2% and 43.0%, +2.9 points across the last fifth at 90).
+    # flat. Target-only 200: at 60 and at 90 it still rose over its last fifth
+    # (synthetic->kitti64, seed 0: 36.2% and 43.0%, +2.9 points across the last fifth at 90);
+    # at 150, 4 of its 14 runs still rose more than a point (+1.3 to +1.8 ± 0.3 to 0.7); two
+    # of those trained 200 epochs as pilots gained 2.9 and 0.3 points (results/
+    # label_efficiency_cpu_pilot). The 150-epoch results stay until their 200-epoch reruns
+    # replace them (each new result keeps the old figures under "replaces").
     # The budget curve and ablations pair with a seed's official cells, so they run where
     # those did, on one CPU model: seed 0's official cells ran on a CPU gone by the time its
     # extras could run (another CPU's rounding moved its AL-VCD by 7.9 points), seed 4's on the
     # CPU that runs the extras.
-    "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=60, target_epochs=150, batch_size=2,
+    "cpu": Preset(Scale(64, 64, 0.25, 0.1, source_epochs=60, target_epochs=200, batch_size=2,
                         lr=None, finetune_lr=None, sequences=4, range_max=15.0,
                         **_scaled(17)), extra_seeds=(1, 2, 4)),
     "tiny": Preset(Scale(4, 6, 0.25, 0.3, source_epochs=2, target_epochs=3, batch_size=1,
@@ -231,15 +240,42 @@ def result_path(results: Path, task: str, cell: Cell, seed: int) -> Path:
     return results / task_slug(task) / cell.slug / f"seed{seed}.json"
 
 
+def planned_epochs(cell: Cell, scale: Scale) -> int:
+    """The epochs a run of ``cell`` trains under ``scale``."""
+    supervised = {"Source-only": scale.source_epochs, "Target-only": scale.target_epochs}
+    return supervised.get(cell.base, scale.active_epochs)
+
+
+def superseded(path: Path, cell: Cell, scale: Scale) -> dict | None:
+    """The result file at ``path`` where a schedule of another length made it (the preset's
+    epochs changed since: the cell is to run again), else None."""
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text())
+    return None if result["epochs"] == planned_epochs(cell, scale) else result
+
+
+def start_over_if_resized(cfg: TrainConfig) -> None:
+    """Remove a run folder made for a schedule of another length, so that the run trains from
+    epoch 0 on its own schedule (resuming would go on from the old schedule's end)."""
+    made = Path(cfg.out) / CONFIG_NAME
+    if made.is_file() and json.loads(made.read_text())["schedule"]["epochs"] != cfg.num_epochs:
+        shutil.rmtree(cfg.out)
+
+
 def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, results: Path,
             device: str, real_data: Path | None, deadline: float) -> dict:
-    """Train (or finish) one cell of one seed, evaluate it, write its result file."""
+    """Train (or finish) one cell of one seed, evaluate it, write its result file (keeping
+    the figures of the result it replaces, where the preset's epochs changed)."""
     start = time.perf_counter()
     scale = preset.scale
+    path = result_path(results, task, cell, seed)
+    replaced = superseded(path, cell, scale)
     seed_work = seed_folder(work, task, seed)
     data = make_task_data(seed_work / "data", task, scale, seed)
     runs = seed_work / "runs"
     cfg = cell_run(cell, task, data, runs, scale, seed, device)
+    start_over_if_resized(cfg)
     spent = seed_work / "seconds"  # earlier invocations' time on a run they did not finish
     source_seconds = 0.0
     if cfg.model.init:
@@ -247,6 +283,7 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
         # stopped or its checkpoint is missing: its result file may be another
         # machine's, whose CPU rounds differently (the result records what it started from)
         source_cfg = cell_run(source_cell(cell), task, data, runs, scale, seed, device)
+        start_over_if_resized(source_cfg)
         _, source_seconds = timed(spent / f"{cell.slug}-start-model.txt",
                                   lambda: train(source_cfg, deadline))
     lines, seconds = timed(spent / f"{cell.slug}.txt", lambda: train(cfg, deadline))
@@ -264,8 +301,8 @@ def run_one(task: str, cell: Cell, seed: int, preset: Preset, work: Path, result
         "start_model": start_model(cfg, source_seconds), "scans": scan_counts(data),
         "config": cfg.to_dict(), "machine": platform.machine(), "cpu": cpu_name(),
         "date": time.strftime("%Y-%m-%d"),
+        **({"replaces": {k: replaced.get(k) for k in REPLACED_KEYS}} if replaced else {}),
     }
-    path = result_path(results, task, cell, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(result, indent=1))
     return result
@@ -316,9 +353,11 @@ def scan_counts(data: TaskData) -> dict:
             "target_val": len(target.scan_ids("val"))}
 
 
-def pending(runs: list[tuple[str, Cell, int]], results: Path) -> Iterator[tuple[str, Cell, int]]:
-    """The runs whose result file is not there yet."""
-    return ((t, c, s) for t, c, s in runs if not result_path(results, t, c, s).is_file())
+def pending(runs: list[tuple[str, Cell, int]], results: Path,
+            scale: Scale) -> Iterator[tuple[str, Cell, int]]:
+    """The runs whose result file is not there yet, or is superseded (:func:`superseded`)."""
+    return ((t, c, s) for t, c, s in runs if not (path := result_path(results, t, c, s)).is_file()
+            or superseded(path, c, scale))
 
 
 def epochs_started(work: Path, task: str, cell: Cell, seed: int) -> int:
@@ -350,14 +389,15 @@ def other_cpus(cells: dict[str, dict[int, dict]], task: str, cell: Cell, seed: i
     return [] if here in cpus else sorted(cpus)
 
 
-def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) -> None:
+def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path,
+                  scale: Scale) -> None:
     """List the runs still to do, in the order an invocation runs them, each with the
     median wall minutes of the finished runs of its kind on its task (where there are any),
-    the epochs the work folder holds, and where the runs it would pair with ran on another
-    CPU model than this one."""
+    the epochs the work folder holds, the result it replaces, and where the runs it would
+    pair with ran on another CPU model than this one."""
     from benchmarks.label_report import by_cell, load, run_kind, run_minutes
 
-    todo = list(pending(runs, results))
+    todo = list(pending(runs, results, scale))
     finished, here = by_cell(load(results)), cpu_name()
     medians = {task: run_minutes(cells) for task, cells in finished.items()}
     expected = [medians.get(t, {}).get(run_kind(c.name), {}).get("median") for t, c, _ in todo]
@@ -368,8 +408,11 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path) 
     for (task, cell, seed), minutes in zip(todo, expected):
         started = epochs_started(work, task, cell, seed)
         elsewhere = other_cpus(finished.get(task, {}), task, cell, seed, here)
+        old = superseded(result_path(results, task, cell, seed), cell, scale)
         notes = [*([f"runs of its kind: about {minutes:.0f} min"] if minutes is not None else []),
                  *([f"{started} epochs in the work folder"] if started else []),
+                 *([f"replaces its {old['epochs']}-epoch result, "
+                    f"{planned_epochs(cell, scale)} now"] if old else []),
                  *([f"the runs it pairs with ran on {', '.join(elsewhere)}, not this CPU"]
                    if elsewhere else [])]
         print(f"  {task} {cell.name} seed {seed}" + (f" ({'; '.join(notes)})" if notes else ""))
@@ -427,12 +470,12 @@ def main() -> None:
         return
     if args.pending:
         try:
-            print_pending(runs, results, work)
+            print_pending(runs, results, work, preset.scale)
             sys.stdout.flush()
         except BrokenPipeError:  # the reader stopped early (``--pending | head``)
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return
-    todo = list(pending(runs, results))
+    todo = list(pending(runs, results, preset.scale))
     print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, threads "
           f"{threads.use(args.threads)}", flush=True)
     deadline = time.perf_counter() + 60 * args.minutes

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.label_efficiency import Cell
-from pcal.experiments import BUDGET, SIMULATED_TASKS
+from benchmarks.label_efficiency import Cell, planned_epochs
+from pcal.experiments import BUDGET, SIMULATED_TASKS, Scale
 from pcal.fileio import atomic_write_text
 from pcal.stats import Interval, mean_interval, paired_difference
 
@@ -235,6 +235,15 @@ def start_models(cells: dict[str, dict[int, dict]]) -> dict[int, dict[str, dict]
     return dict(sorted(out.items()))
 
 
+def replaced(row: dict) -> dict:
+    """What a rerun on a schedule of another length replaced: the old run's epochs, val mIoU
+    %, and rise across its last fifth (:func:`last_fifth_trend`)."""
+    old = row["replaces"]
+    trend = last_fifth_trend(old.get("curve") or [])
+    return {"epochs": old["epochs"], "miou": _opt_pct(old["val_miou"]),
+            "last_fifth_rise": None if trend is None else trend[0]}
+
+
 def _opt_pct(value: float | None) -> float | None:
     return None if value is None else 100 * value
 
@@ -252,6 +261,7 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
             real = miou_of(runs, "real_scan_miou")
             table[name] = {
                 "seeds": sorted(values), "miou": _pct(mean_interval(list(values.values()))),
+                "miou_by_seed": {s: 100 * v for s, v in values.items()},
                 "of_target_only": _iv(share_of_target(values, target)),
                 "real_scan": _pct(mean_interval(list(real.values()))) if real else None,
             }
@@ -264,6 +274,8 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                                                 for r in runs.values()]
             table[name]["last_fifth_loss_change"] = [
                 last_fifth_loss_change(r.get("loss_curve", [])) for r in runs.values()]
+            table[name]["epochs"] = {s: r.get("epochs") for s, r in runs.items()}
+            table[name]["replaced"] = {s: replaced(r) for s, r in runs.items() if "replaces" in r}
         summary[task] = {
             "wall": {"runs": sum(len(r) for r in cells.values()),
                      "seconds": sum(run_seconds(r) for c in cells.values() for r in c.values())},
@@ -327,6 +339,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                          f"{fmt(cell['miou'])} (n={cell['miou']['n']})"
                          + (f" [{fmt(share, 0)}%]" if share and name != "Target-only" else ""))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if earlier := _earlier_schedules(summary, Scale(**preset["scale"])):
+        lines += ["", "Results of a schedule the preset has changed since (their cells run again, "
+                  "and each new result keeps the old one's figures): " + earlier + "."]
     lines += ["", *_minutes_table(summary)]
     for task in tasks:
         s = summary[task]
@@ -343,6 +358,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                              f"{FLAT_POINTS} point); "
                              "mean over the last fifth vs the fifth before "
                              f"{_points(cell['last_fifth_change'])}; training loss {losses}")
+                if cell["replaced"]:
+                    lines.append(f"- {name} run again on the preset's schedule, vs the run it "
+                                 "replaced (val mIoU %): " + _replacements(cell))
         active = sorted((n for n in s["table"] if n not in SUPERVISED),
                         key=_row_order)
         if active:
@@ -382,6 +400,35 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                 f"{v} {_interval(d)}{' *' if d['excludes_zero'] else ''}"
                 for v, d in variants.items()))
     return "\n".join(lines) + "\n"
+
+
+def _earlier_schedules(summary: dict, scale: Scale) -> str:
+    """'TASK CELL seeds 0, 1 (150 epochs; the preset: 200)' for each cell with results of
+    another length than the preset's, '; '-joined ('' where there are none)."""
+    found = []
+    for task, s in summary.items():
+        for name, cell in sorted(s["table"].items(), key=lambda x: _row_order(x[0])):
+            planned = planned_epochs(Cell(name), scale)
+            other = defaultdict(list)
+            for seed, epochs in cell["epochs"].items():
+                if epochs is not None and epochs != planned:
+                    other[epochs].append(seed)
+            found += [f"{task} {name} seed{'s' * (len(seeds) > 1)} "
+                      f"{', '.join(map(str, sorted(seeds)))} ({epochs} epochs; the preset: "
+                      f"{planned})" for epochs, seeds in sorted(other.items())]
+    return "; ".join(found)
+
+
+def _replacements(cell: dict) -> str:
+    """'seed 4: 55.3 at 150 epochs (last fifth +1.8) -> 58.2 at 200 (+2.9)', ', '-joined."""
+    parts = []
+    for seed, old in sorted(cell["replaced"].items()):
+        now = cell["miou_by_seed"][seed]
+        rise = old["last_fifth_rise"]
+        parts.append(f"seed {seed}: {old['miou']:.1f} at {old['epochs']} epochs"
+                     + ("" if rise is None else f" (last fifth {rise:+.1f})")
+                     + f" -> {now:.1f} at {cell['epochs'][seed]} ({now - old['miou']:+.1f})")
+    return ", ".join(parts)
 
 
 def _extra_seeds(preset: dict) -> str:

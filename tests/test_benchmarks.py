@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import asdict, replace
 
 import pytest
 
@@ -19,9 +20,12 @@ from benchmarks.label_efficiency import (
     official_recipe,
     partners,
     pcal_recipe,
+    pending,
     plan,
     print_pending,
     result_path,
+    start_over_if_resized,
+    superseded,
     timed,
 )
 from benchmarks.label_report import (
@@ -33,7 +37,9 @@ from benchmarks.label_report import (
     summarize,
 )
 from pcal.signals import on_sigterm
+from pcal.train.config import TrainConfig
 
+CPU = asdict(PRESETS["cpu"])  # the report's account of its preset
 TASKS = ["synthetic->kitti64", "synthetic->poss40", "kitti64->nuscenes32",
          "nuscenes32->kitti64"]
 
@@ -83,11 +89,11 @@ def test_pending_lists_the_runs_without_a_result_their_minutes_and_epochs_begun(
         done = result_path(results, task, Cell("AL-random"), seed)  # AL-random's finished seeds
         done.parent.mkdir(parents=True, exist_ok=True)
         done.write_text(json.dumps({**result(task, "AL-random", seed, 0.2), "seconds": seconds,
-                                    "cpu": cpu}))
+                                    "cpu": cpu, "epochs": PRESETS["cpu"].scale.active_epochs}))
     begun = work / "nuscenes32-kitti64" / "seed0" / "runs" / "target-only" / "metrics.jsonl"
     begun.parent.mkdir(parents=True)
     begun.write_text("".join(json.dumps({"epoch": e}) + "\n" for e in (1, 2, 3)))
-    print_pending(runs, results, work)
+    print_pending(runs, results, work, PRESETS["cpu"].scale)
     assert capsys.readouterr().out.splitlines() == [
         "3 of 4 runs to do; 2 of them about 0.5 h of wall time, by the median finished run of "
         "their kind on their task",
@@ -95,6 +101,37 @@ def test_pending_lists_the_runs_without_a_result_their_minutes_and_epochs_begun(
         f"  {task} Target-only seed 0 (3 epochs in the work folder)",  # none of its kind done
         f"  {task} AL-vcd seed 1 (runs of its kind: about 15 min; the runs it pairs with ran "
         "on CPU B, not this CPU)"]  # seed 1's AL-random: another CPU model
+
+
+def test_a_result_of_another_schedule_length_is_superseded_and_listed(tmp_path, capsys):
+    task, scale = "synthetic->poss40", PRESETS["cpu"].scale
+    results = tmp_path / "results"
+    runs = [(task, Cell("Target-only"), 0), (task, Cell("AL-vcd"), 0)]
+    for (_, cell, seed), epochs in zip(runs, (150, scale.active_epochs)):
+        path = result_path(results, task, cell, seed)
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps({**result(task, cell.name, seed, 0.5), "epochs": epochs}))
+    assert scale.target_epochs != 150
+    assert list(pending(runs, results, scale)) == runs[:1]  # Target-only's schedule grew
+    old = result_path(results, task, Cell("Target-only"), 0)
+    assert superseded(old, Cell("Target-only"), replace(scale, target_epochs=150)) is None
+    assert superseded(old, Cell("Target-only"), scale)["epochs"] == 150
+    print_pending(runs, results, tmp_path / "work", scale)
+    assert capsys.readouterr().out.splitlines()[1:] == [
+        f"  {task} Target-only seed 0 (replaces its 150-epoch result, "
+        f"{scale.target_epochs} now)"]
+
+
+def test_a_run_folder_of_another_schedule_length_starts_over(tmp_path):
+    run = tmp_path / "target-only"
+    run.mkdir()
+    cfg = TrainConfig.of("al", tmp_path / "data", run, epochs=4)
+    (run / "config.json").write_text(json.dumps(cfg.to_dict()))
+    start_over_if_resized(cfg)  # the same schedule: resumed, kept
+    assert (run / "config.json").is_file()
+    start_over_if_resized(cfg.with_options(epochs=6))
+    assert not run.exists()
+    start_over_if_resized(cfg)  # no folder: nothing to do
 
 
 def test_pending_into_a_reader_that_stops_early_ends_quietly(tmp_path):
@@ -180,7 +217,7 @@ def test_paired_differences_and_shares_seed_by_seed():
     assert "VCD - Margin" not in summary["differences"]["ASFDA"]  # from another model
     assert summary["table"]["Target-only"]["flat"]  # falling at the end: no longer climbing
     assert not summary["table"]["Source-only"]["flat"]  # still climbing at the end
-    text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
+    text = markdown({t: summary}, "cpu", CPU, "cmd")
     assert "| ASFDA-vcd | 36.7 ± 23.6 (n=3) [92 ± 3%] |" in text
     assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
     assert "Source-only: val mIoU across the last fifth" in text and "NOT flat" in text
@@ -196,6 +233,25 @@ def test_paired_differences_and_shares_seed_by_seed():
             "(trained again): ASFDA-random, ASFDA-vcd; not recorded: ASFDA-margin") in text
     assert ("seed 1's ASFDA / ADA start models (source-only), val %: recorded -; not "
             "recorded: ASFDA-random, ASFDA-vcd") in text
+
+
+def test_the_report_names_results_of_an_older_schedule_and_what_their_reruns_changed():
+    t = "synthetic->kitti64"
+    rows = [{**result(t, "Target-only", s, 0.5 + s / 10), "epochs": e}
+            for s, e in ((0, 200), (1, 150), (2, 150))]
+    rows[0]["replaces"] = {"epochs": 150, "val_miou": 0.45, "curve": [0.1] * 8 + [0.40, 0.45]}
+    summary = summarize(rows, ())
+    assert summary[t]["table"]["Target-only"]["replaced"] == {
+        0: {"epochs": 150, "miou": pytest.approx(45.0), "last_fifth_rise": pytest.approx(5.0)}}
+    text = markdown(summary, "cpu", CPU, "cmd")
+    assert ("has changed since (their cells run again, and each new result keeps the old "
+            "one's figures): synthetic->kitti64 Target-only seeds 1, 2 (150 epochs; the preset: "
+            "200).") in text
+    assert ("- Target-only run again on the preset's schedule, vs the run it replaced (val "
+            "mIoU %): seed 0: 45.0 at 150 epochs (last fifth +5.0) -> 50.0 at 200 (+5.0)") in text
+    for row in rows[1:]:
+        row["epochs"] = 200
+    assert "has changed since" not in markdown(summarize(rows, ()), "cpu", CPU, "cmd")
 
 
 def test_the_budget_curve_comes_from_separate_runs():
@@ -219,7 +275,7 @@ def test_the_budget_curve_comes_from_separate_runs():
     summary = summarize(rows, ())[t]
     assert list(summary["budget_curves"]) == ["ASFDA-vcd"]  # no empty curve
     assert "ASFDA-vcd b1" not in summary["table"]
-    text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
+    text = markdown({t: summary}, "cpu", CPU, "cmd")
     assert "budget curve ASFDA-vcd" in text and "budget curve ASFDA-random" not in text
 
 
@@ -242,7 +298,7 @@ def test_ablations_pair_only_runs_from_the_same_start_model():
     rows += [result(t, "Source-only pcal-recipe", s, 0.3) for s in range(3)]
     summary = summarize(rows, ("no-cap", "pcal-recipe"))  # its own Source-only has a row order
     assert summary[t]["ablations"]["ASFDA-vcd"]["pcal-recipe"]["n"] == 3
-    text = markdown(summary, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5}, "cmd")
+    text = markdown(summary, "cpu", CPU, "cmd")
     assert ("ASFDA-vcd (variant - official, points): no-cap +2.0 [+2.0, +2.0] (n=2) *, "
             "pcal-recipe -4.0 [-6.5, -1.5] (n=3) *") in text
 
@@ -268,8 +324,7 @@ def test_pairs_and_budget_curves_join_runs_of_one_cpu_only():
     summary = summarize(rows, ("no-cap",))[t]
     assert summary["cpus"] == {0: {"CPU B": 2, "not recorded": 2}, 1: {"not recorded": 4},
                                2: {"not recorded": 2}, 3: {"CPU B": 2}}
-    text = markdown({t: summary}, "cpu", {"scale": {}, "seeds": 3, "paired_seeds": 5,
-                                          "extra_seeds": [1, 2, 4]}, "cmd")
+    text = markdown({t: summary}, "cpu", CPU, "cmd")
     assert "synthetic->kitti64, its budget curve and ablations at seeds 1, 2, 4)" in text
     assert ("runs of one CPU only): seed 0: not recorded (2), CPU B (2); seed 1: not recorded "
             "(4); seed 2: not recorded (2); seed 3: CPU B (2)") in text
@@ -410,6 +465,18 @@ def test_an_invocation_writes_each_cell_and_the_next_resumes(tmp_path, monkeypat
     # the retraining's time, over both invocations, is the start model's, not the cell's own
     assert again["start_model"]["seconds"] > active["start_model"]["seconds"]
     assert not list((tmp_path / "work").rglob("seconds/*.txt"))  # nothing left once finished
+
+    # the preset's Source-only grows by an epoch: it trains again from epoch 0 on the new
+    # schedule (not on from the old one's end), and its result keeps the old one's figures
+    first_line = (source_run / "metrics.jsonl").read_text().splitlines()[0]
+    monkeypatch.setitem(PRESETS, "tiny", replace(PRESETS["tiny"], scale=replace(
+        tiny, source_epochs=tiny.source_epochs + 1)))
+    assert "1 runs planned, 0 done" in invoke("--cells", "Source-only")
+    longer = json.loads((results / "synthetic-kitti64/source-only/seed0.json").read_text())
+    assert longer["epochs"] == tiny.source_epochs + 1
+    assert longer["replaces"]["epochs"] == tiny.source_epochs
+    assert longer["replaces"]["val_miou"] == source["val_miou"]
+    assert (source_run / "metrics.jsonl").read_text().splitlines()[0] != first_line
 
 
 def test_a_killed_run_keeps_the_time_it_spent(tmp_path):
