@@ -276,6 +276,8 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                 last_fifth_loss_change(r.get("loss_curve", [])) for r in runs.values()]
             table[name]["epochs"] = {s: r.get("epochs") for s, r in runs.items()}
             table[name]["replaced"] = {s: replaced(r) for s, r in runs.items() if "replaces" in r}
+            table[name]["imported"] = {s: r["imported_from"] for s, r in runs.items()
+                                       if "imported_from" in r}
         summary[task] = {
             "wall": {"runs": sum(len(r) for r in cells.values()),
                      "seconds": sum(run_seconds(r) for c in cells.values() for r in c.values())},
@@ -361,6 +363,8 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                 if cell["replaced"]:
                     lines.append(f"- {name} run again on the preset's schedule, vs the run it "
                                  "replaced (val mIoU %): " + _replacements(cell))
+                lines += [f"- {name} seed {seed}: a run outside the plan, imported from {source}"
+                          for seed, source in sorted(cell["imported"].items())]
         active = sorted((n for n in s["table"] if n not in SUPERVISED),
                         key=_row_order)
         if active:

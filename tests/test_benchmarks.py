@@ -240,6 +240,7 @@ def test_the_report_names_results_of_an_older_schedule_and_what_their_reruns_cha
     rows = [{**result(t, "Target-only", s, 0.5 + s / 10), "epochs": e}
             for s, e in ((0, 200), (1, 150), (2, 150))]
     rows[0]["replaces"] = {"epochs": 150, "val_miou": 0.45, "curve": [0.1] * 8 + [0.40, 0.45]}
+    rows[0]["imported_from"] = "pilot/metrics.jsonl"
     summary = summarize(rows, ())
     assert summary[t]["table"]["Target-only"]["replaced"] == {
         0: {"epochs": 150, "miou": pytest.approx(45.0), "last_fifth_rise": pytest.approx(5.0)}}
@@ -248,7 +249,9 @@ def test_the_report_names_results_of_an_older_schedule_and_what_their_reruns_cha
             "one's figures): synthetic->kitti64 Target-only seeds 1, 2 (150 epochs; the preset: "
             "200).") in text
     assert ("- Target-only run again on the preset's schedule, vs the run it replaced (val "
-            "mIoU %): seed 0: 45.0 at 150 epochs (last fifth +5.0) -> 50.0 at 200 (+5.0)") in text
+            "mIoU %): seed 0: 45.0 at 150 epochs (last fifth +5.0) -> 50.0 at 200 (+5.0)\n"
+            "- Target-only seed 0: a run outside the plan, imported from pilot/metrics.jsonl"
+            ) in text
     for row in rows[1:]:
         row["epochs"] = 200
     assert "has changed since" not in markdown(summarize(rows, ()), "cpu", CPU, "cmd")
