@@ -391,31 +391,48 @@ def other_cpus(cells: dict[str, dict[int, dict]], task: str, cell: Cell, seed: i
 
 def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path,
                   scale: Scale) -> None:
-    """List the runs still to do, in the order an invocation runs them, each with the
-    median wall minutes of the finished runs of its kind on its task (where there are any),
-    the epochs the work folder holds, the result it replaces, and where the runs it would
-    pair with ran on another CPU model than this one."""
-    from benchmarks.label_report import by_cell, load, run_kind, run_minutes
+    """List the runs still to do, in the order an invocation runs them, each with the wall
+    minutes to expect (:func:`expected_minutes`), the epochs the work folder holds, and where
+    the runs it would pair with ran on another CPU model than this one."""
+    from benchmarks.label_report import by_cell, load, run_minutes
 
     todo = list(pending(runs, results, scale))
     finished, here = by_cell(load(results)), cpu_name()
     medians = {task: run_minutes(cells) for task, cells in finished.items()}
-    expected = [medians.get(t, {}).get(run_kind(c.name), {}).get("median") for t, c, _ in todo]
-    known = [m for m in expected if m is not None]
+    expected = [expected_minutes(medians.get(t, {}), c, superseded(
+        result_path(results, t, c, s), c, scale), scale) for t, c, s in todo]
+    known = [m for m, _ in filter(None, expected) if m is not None]
     print(f"{len(todo)} of {len(runs)} runs to do"
           + (f"; {len(known)} of them about {sum(known) / 60:.1f} h of wall time, by the "
-             "median finished run of their kind on their task" if known else ""))
-    for (task, cell, seed), minutes in zip(todo, expected):
+             "finished runs" if known else ""))
+    for (task, cell, seed), guess in zip(todo, expected):
         started = epochs_started(work, task, cell, seed)
         elsewhere = other_cpus(finished.get(task, {}), task, cell, seed, here)
-        old = superseded(result_path(results, task, cell, seed), cell, scale)
-        notes = [*([f"runs of its kind: about {minutes:.0f} min"] if minutes is not None else []),
+        notes = [*([guess[1]] if guess else []),
                  *([f"{started} epochs in the work folder"] if started else []),
-                 *([f"replaces its {old['epochs']}-epoch result, "
-                    f"{planned_epochs(cell, scale)} now"] if old else []),
                  *([f"the runs it pairs with ran on {', '.join(elsewhere)}, not this CPU"]
                    if elsewhere else [])]
         print(f"  {task} {cell.name} seed {seed}" + (f" ({'; '.join(notes)})" if notes else ""))
+
+
+def expected_minutes(medians: dict[str, dict], cell: Cell, old: dict | None,
+                     scale: Scale) -> tuple[float | None, str] | None:
+    """The wall minutes a run may take (None where unknown) and a note on them: from the
+    result it replaces (``old``), that run's time scaled by the epochs; else the median
+    finished run of its kind on its task (``medians``, as
+    :func:`~benchmarks.label_report.run_minutes` gives them); None where nothing tells."""
+    from benchmarks.label_report import run_kind
+
+    if old is not None:
+        epochs = planned_epochs(cell, scale)
+        note = f"replaces its {old['epochs']}-epoch result, {epochs} now"
+        if not old.get("seconds"):
+            return None, note
+        before = old["seconds"] / 60
+        minutes = before * epochs / old["epochs"]
+        return minutes, f"{note}: about {minutes:.0f} min, its {before:.0f} scaled"
+    median = medians.get(run_kind(cell.name), {}).get("median")
+    return None if median is None else (median, f"runs of its kind: about {median:.0f} min")
 
 
 def refuse_unplanned(parser: argparse.ArgumentParser, option: str, given: list | None,

@@ -95,8 +95,7 @@ def test_pending_lists_the_runs_without_a_result_their_minutes_and_epochs_begun(
     begun.write_text("".join(json.dumps({"epoch": e}) + "\n" for e in (1, 2, 3)))
     print_pending(runs, results, work, PRESETS["cpu"].scale)
     assert capsys.readouterr().out.splitlines() == [
-        "3 of 4 runs to do; 2 of them about 0.5 h of wall time, by the median finished run of "
-        "their kind on their task",
+        "3 of 4 runs to do; 2 of them about 0.5 h of wall time, by the finished runs",
         f"  {task} AL-vcd seed 0 (runs of its kind: about 15 min)",  # AL-random's median
         f"  {task} Target-only seed 0 (3 epochs in the work folder)",  # none of its kind done
         f"  {task} AL-vcd seed 1 (runs of its kind: about 15 min; the runs it pairs with ran "
@@ -110,16 +109,19 @@ def test_a_result_of_another_schedule_length_is_superseded_and_listed(tmp_path, 
     for (_, cell, seed), epochs in zip(runs, (150, scale.active_epochs)):
         path = result_path(results, task, cell, seed)
         path.parent.mkdir(parents=True)
-        path.write_text(json.dumps({**result(task, cell.name, seed, 0.5), "epochs": epochs}))
+        path.write_text(json.dumps({**result(task, cell.name, seed, 0.5), "epochs": epochs,
+                                    "seconds": 90 * 60}))
     assert scale.target_epochs != 150
     assert list(pending(runs, results, scale)) == runs[:1]  # Target-only's schedule grew
     old = result_path(results, task, Cell("Target-only"), 0)
     assert superseded(old, Cell("Target-only"), replace(scale, target_epochs=150)) is None
     assert superseded(old, Cell("Target-only"), scale)["epochs"] == 150
     print_pending(runs, results, tmp_path / "work", scale)
-    assert capsys.readouterr().out.splitlines()[1:] == [
-        f"  {task} Target-only seed 0 (replaces its 150-epoch result, "
-        f"{scale.target_epochs} now)"]
+    assert capsys.readouterr().out.splitlines() == [
+        f"1 of 2 runs to do; 1 of them about {1.5 * scale.target_epochs / 150:.1f} h of wall "
+        "time, by the finished runs",
+        f"  {task} Target-only seed 0 (replaces its 150-epoch result, {scale.target_epochs} "
+        f"now: about {90 * scale.target_epochs / 150:.0f} min, its 90 scaled)"]
 
 
 def test_a_run_folder_of_another_schedule_length_starts_over(tmp_path):
