@@ -267,6 +267,7 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
             }
             trends = [last_fifth_trend(r["curve"]) for r in runs.values()]
             rises = [None if t is None else t[0] for t in trends]
+            table[name]["run_seeds"] = list(runs)  # the order of the per-seed lists below
             table[name]["last_fifth_rise"] = rises
             table[name]["last_fifth_rise_error"] = [None if t is None else t[1] for t in trends]
             table[name]["flat"] = all(c is not None and c <= FLAT_POINTS for c in rises)
@@ -351,15 +352,15 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
         for name in SUPERVISED:
             cell = s["table"].get(name)
             if cell:
-                losses = ", ".join("-" if c is None else f"{c:+.1f}%"
-                                   for c in cell["last_fifth_loss_change"])
+                losses = _per_seed(cell, ["-" if c is None else f"{c:+.1f}%"
+                                          for c in cell["last_fifth_loss_change"]])
                 flat = "flat" if cell["flat"] else "NOT flat"
                 lines.append(f"- {name}: val mIoU across the last fifth of the epochs (its "
                              "least-squares line, ± its standard error) "
-                             f"{_rises(cell)} points per seed ({flat} at the end, threshold "
+                             f"{_rises(cell)} points ({flat} at the end, threshold "
                              f"{FLAT_POINTS} point); "
                              "mean over the last fifth vs the fifth before "
-                             f"{_points(cell['last_fifth_change'])}; training loss {losses}")
+                             f"{_points(cell, 'last_fifth_change')}; training loss {losses}")
                 if cell["replaced"]:
                     lines.append(f"- {name} run again on the preset's schedule, vs the run it "
                                  "replaced (val mIoU %): " + _replacements(cell))
@@ -369,8 +370,8 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                         key=_row_order)
         if active:
             lines.append("- active cells, val mIoU across the last fifth of their epochs "
-                         f"(points per seed; NOT flat beyond {FLAT_POINTS}): " + "; ".join(
-                             f"{n} {_points(s['table'][n]['last_fifth_rise'])}"
+                         f"(points; NOT flat beyond {FLAT_POINTS}): " + "; ".join(
+                             f"{n} {_points(s['table'][n], 'last_fifth_rise')}"
                              + ("" if s["table"][n]["flat"] else " (NOT flat)") for n in active))
         for seed, sources in s["start_models"].items():
             for source, start in sources.items():
@@ -480,13 +481,19 @@ def _start_models(start: dict) -> str:
     return f"recorded {recorded}; " + "; ".join(f"{k}: {', '.join(v)}" for k, v in groups.items())
 
 
+def _per_seed(cell: dict, texts: list[str]) -> str:
+    """'seed 0 A, seed 1 B': one text per run, named by its seed (the lists' order)."""
+    return ", ".join(f"seed {seed} {text}" for seed, text in zip(cell["run_seeds"], texts))
+
+
 def _rises(cell: dict) -> str:
-    return ", ".join("-" if r is None else f"{r:+.1f}" + ("" if e is None else f" ± {e:.1f}")
-                     for r, e in zip(cell["last_fifth_rise"], cell["last_fifth_rise_error"]))
+    pairs = zip(cell["last_fifth_rise"], cell["last_fifth_rise_error"])
+    return _per_seed(cell, ["-" if r is None else f"{r:+.1f}" + ("" if e is None else f" ± {e:.1f}")
+                            for r, e in pairs])
 
 
-def _points(changes: list[float | None]) -> str:
-    return ", ".join("-" if c is None else f"{c:+.1f}" for c in changes)
+def _points(cell: dict, key: str) -> str:
+    return _per_seed(cell, ["-" if c is None else f"{c:+.1f}" for c in cell[key]])
 
 
 def _interval(d: dict) -> str:

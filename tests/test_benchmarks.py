@@ -223,12 +223,13 @@ def test_paired_differences_and_shares_seed_by_seed():
     assert "| ASFDA-vcd | 36.7 ± 23.6 (n=3) [92 ± 3%] |" in text
     assert "| VCD - Random | - | +2.7 [" in text and "* |" in text
     assert "Source-only: val mIoU across the last fifth" in text and "NOT flat" in text
-    assert "standard error) -5.0, -5.0, -5.0 points per seed (flat" in text  # two epochs: no error
-    assert "training loss -10.0%" in text
+    # two epochs each: no standard error
+    assert "standard error) seed 0 -5.0, seed 1 -5.0, seed 2 -5.0 points (flat" in text
+    assert "training loss seed 0 -10.0%" in text
     assert summary["minutes_per_run"]["ASFDA"] == {"median": 13.0, "runs": 4}  # 3 unknown
     assert "Target-only" not in summary["minutes_per_run"]
     assert "|---|---|\n| ASFDA | 13 (4) |\n\n" in text  # kinds with no time left out
-    assert "ASFDA-random +14.0, +25.0, +33.0 (NOT flat)" in text  # active cells' ends too
+    assert "ASFDA-random seed 0 +14.0, seed 1 +25.0, seed 2 +33.0 (NOT flat)" in text  # active
     assert summary["start_models"][0] == {"source-only": {"recorded": 10.0, "cells": {
         "ASFDA-random": 12.0, "ASFDA-margin": None, "ASFDA-vcd": 12.0}}}
     assert ("seed 0's ASFDA / ADA start models (source-only), val %: recorded 10.0; 12.0 "
