@@ -236,12 +236,24 @@ def start_models(cells: dict[str, dict[int, dict]]) -> dict[int, dict[str, dict]
 
 
 def replaced(row: dict) -> dict:
-    """What a rerun on a schedule of another length replaced: the old run's epochs, val mIoU
-    %, and rise across its last fifth (:func:`last_fifth_trend`)."""
+    """What a rerun on a schedule of another length replaced: the old run's epochs, val and
+    real-scan mIoU %, and rise across its last fifth (:func:`last_fifth_trend`)."""
     old = row["replaces"]
     trend = last_fifth_trend(old.get("curve") or [])
     return {"epochs": old["epochs"], "miou": _opt_pct(old["val_miou"]),
+            "real_scan": _opt_pct(old.get("real_scan_miou")),
             "last_fifth_rise": None if trend is None else trend[0]}
+
+
+def run_facts(row: dict) -> dict:
+    """One supervised run's row in the report: its best val mIoU % and that epoch, its wall
+    minutes (:func:`own_seconds`), threads and CPU model."""
+    scored = [(v, epoch) for epoch, v in enumerate(row["curve"], 1) if v is not None]
+    best, best_epoch = max(scored, key=lambda s: s[0]) if scored else (None, None)
+    seconds = own_seconds(row)
+    return {"best": _opt_pct(best), "best_epoch": best_epoch,
+            "minutes": None if seconds is None else seconds / 60,
+            "threads": row.get("threads"), "cpu": row.get("cpu")}
 
 
 def _opt_pct(value: float | None) -> float | None:
@@ -264,6 +276,7 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
                 "miou_by_seed": {s: 100 * v for s, v in values.items()},
                 "of_target_only": _iv(share_of_target(values, target)),
                 "real_scan": _pct(mean_interval(list(real.values()))) if real else None,
+                "real_scan_by_seed": {s: 100 * v for s, v in real.items()},
             }
             trends = [last_fifth_trend(r["curve"]) for r in runs.values()]
             rises = [None if t is None else t[0] for t in trends]
@@ -279,6 +292,8 @@ def summarize(rows: list[dict], variants: tuple[str, ...]) -> dict:
             table[name]["replaced"] = {s: replaced(r) for s, r in runs.items() if "replaces" in r}
             table[name]["imported"] = {s: r["imported_from"] for s, r in runs.items()
                                        if "imported_from" in r}
+            if name in SUPERVISED:
+                table[name]["runs"] = {s: run_facts(r) for s, r in runs.items()}
         summary[task] = {
             "wall": {"runs": sum(len(r) for r in cells.values()),
                      "seconds": sum(run_seconds(r) for c in cells.values() for r in c.values())},
@@ -361,9 +376,6 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
                              f"{FLAT_POINTS} point); "
                              "mean over the last fifth vs the fifth before "
                              f"{_points(cell, 'last_fifth_change')}; training loss {losses}")
-                if cell["replaced"]:
-                    lines.append(f"- {name} run again on the preset's schedule, vs the run it "
-                                 "replaced (val mIoU %): " + _replacements(cell))
                 lines += [f"- {name} seed {seed}: a run outside the plan, imported from {source}"
                           for seed, source in sorted(cell["imported"].items())]
         active = sorted((n for n in s["table"] if n not in SUPERVISED),
@@ -404,6 +416,9 @@ def markdown(summary: dict, preset_name: str, preset: dict, command: str) -> str
             lines.append(f"- ablations of {base} (variant - official, points): " + ", ".join(
                 f"{v} {_interval(d)}{' *' if d['excludes_zero'] else ''}"
                 for v, d in variants.items()))
+        for name in SUPERVISED:
+            if name in s["table"]:
+                lines += ["", *_runs_table(name, s["table"][name])]
     return "\n".join(lines) + "\n"
 
 
@@ -424,16 +439,41 @@ def _earlier_schedules(summary: dict, scale: Scale) -> str:
     return "; ".join(found)
 
 
-def _replacements(cell: dict) -> str:
-    """'seed 4: 55.3 at 150 epochs (last fifth +1.8) -> 58.2 at 200 (+2.9)', ', '-joined."""
-    parts = []
-    for seed, old in sorted(cell["replaced"].items()):
-        now = cell["miou_by_seed"][seed]
-        rise = old["last_fifth_rise"]
-        parts.append(f"seed {seed}: {old['miou']:.1f} at {old['epochs']} epochs"
-                     + ("" if rise is None else f" (last fifth {rise:+.1f})")
-                     + f" -> {now:.1f} at {cell['epochs'][seed]} ({now - old['miou']:+.1f})")
-    return ", ".join(parts)
+def _runs_table(name: str, cell: dict) -> list[str]:
+    """A supervised cell's runs as Markdown table lines, one row a seed, with the run of
+    another schedule that a rerun replaced."""
+    lines = [f"| {name} seed | epochs | val mIoU % | best (epoch) | last fifth (points) "
+             "| real scan % | minutes | threads | CPU | the run it replaced |",
+             "|---" * 10 + "|"]
+    rises = dict(zip(cell["run_seeds"], zip(cell["last_fifth_rise"],
+                                              cell["last_fifth_rise_error"])))
+    reals = cell["real_scan_by_seed"]
+    for seed, run in sorted(cell["runs"].items()):
+        rise, error = rises[seed]
+        lines.append("| " + " | ".join([
+            str(seed), str(cell["epochs"][seed]), _opt(cell["miou_by_seed"].get(seed)),
+            f"{_opt(run['best'])} ({run['best_epoch']})",
+            "-" if rise is None else f"{rise:+.1f}" + ("" if error is None else f" ± {error:.1f}"),
+            _opt(reals.get(seed)), _opt(run["minutes"], 0),
+            ", ".join(map(str, run["threads"] or [])) or "-", run["cpu"] or "not recorded",
+            _replacement(cell, seed)]) + " |")
+    return lines
+
+
+def _replacement(cell: dict, seed: int) -> str:
+    """'150 epochs: 55.3 (now +2.9), last fifth +1.8, real scan 18.4', or '-'."""
+    old = cell["replaced"].get(seed)
+    if old is None:
+        return "-"
+    now = cell["miou_by_seed"][seed]
+    rise = old["last_fifth_rise"]
+    return (f"{old['epochs']} epochs: {old['miou']:.1f} (now {now - old['miou']:+.1f})"
+            + ("" if rise is None else f", last fifth {rise:+.1f}")
+            + ("" if old["real_scan"] is None else f", real scan {old['real_scan']:.1f}"))
+
+
+def _opt(value: float | None, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def _extra_seeds(preset: dict) -> str:

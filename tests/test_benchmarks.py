@@ -242,19 +242,24 @@ def test_the_report_names_results_of_an_older_schedule_and_what_their_reruns_cha
     t = "synthetic->kitti64"
     rows = [{**result(t, "Target-only", s, 0.5 + s / 10), "epochs": e}
             for s, e in ((0, 200), (1, 150), (2, 150))]
-    rows[0]["replaces"] = {"epochs": 150, "val_miou": 0.45, "curve": [0.1] * 8 + [0.40, 0.45]}
+    rows[0]["replaces"] = {"epochs": 150, "val_miou": 0.45, "curve": [0.1] * 8 + [0.40, 0.45],
+                           "real_scan_miou": 0.2}
     rows[0]["imported_from"] = "pilot/metrics.jsonl"
+    rows[1].update(seconds=600.0, threads=[1, 2], cpu="AMD EPYC", real_scan_miou=0.25,
+                   curve=[0.2, 0.7, 0.6, 0.7, 0.6])
     summary = summarize(rows, ())
-    assert summary[t]["table"]["Target-only"]["replaced"] == {
-        0: {"epochs": 150, "miou": pytest.approx(45.0), "last_fifth_rise": pytest.approx(5.0)}}
+    assert summary[t]["table"]["Target-only"]["replaced"] == {0: {
+        "epochs": 150, "miou": pytest.approx(45.0), "real_scan": pytest.approx(20.0),
+        "last_fifth_rise": pytest.approx(5.0)}}
     text = markdown(summary, "cpu", CPU, "cmd")
     assert ("has changed since (their cells run again, and each new result keeps the old "
             "one's figures): synthetic->kitti64 Target-only seeds 1, 2 (150 epochs; the preset: "
             "200).") in text
-    assert ("- Target-only run again on the preset's schedule, vs the run it replaced (val "
-            "mIoU %): seed 0: 45.0 at 150 epochs (last fifth +5.0) -> 50.0 at 200 (+5.0)\n"
-            "- Target-only seed 0: a run outside the plan, imported from pilot/metrics.jsonl"
-            ) in text
+    assert "- Target-only seed 0: a run outside the plan, imported from pilot/metrics.jsonl" in text
+    # one row a run: the best epoch is the first of the highest, the rerun says what it replaced
+    assert ("| 0 | 200 | 50.0 | 50.0 (1) | - | - | - | - | not recorded | 150 epochs: 45.0 "
+            "(now +5.0), last fifth +5.0, real scan 20.0 |\n"
+            "| 1 | 150 | 60.0 | 70.0 (2) | - | 25.0 | 10 | 1, 2 | AMD EPYC | - |\n") in text
     for row in rows[1:]:
         row["epochs"] = 200
     assert "has changed since" not in markdown(summarize(rows, ()), "cpu", CPU, "cmd")
