@@ -445,15 +445,12 @@ def _runs_table(name: str, cell: dict) -> list[str]:
     lines = [f"| {name} seed | epochs | val mIoU % | best (epoch) | last fifth (points) "
              "| real scan % | minutes | threads | CPU | the run it replaced |",
              "|---" * 10 + "|"]
-    rises = dict(zip(cell["run_seeds"], zip(cell["last_fifth_rise"],
-                                              cell["last_fifth_rise_error"])))
+    rises = dict(zip(cell["run_seeds"], _rise_texts(cell)))
     reals = cell["real_scan_by_seed"]
     for seed, run in sorted(cell["runs"].items()):
-        rise, error = rises[seed]
         lines.append("| " + " | ".join([
             str(seed), str(cell["epochs"][seed]), _opt(cell["miou_by_seed"].get(seed)),
-            f"{_opt(run['best'])} ({run['best_epoch']})",
-            "-" if rise is None else f"{rise:+.1f}" + ("" if error is None else f" ± {error:.1f}"),
+            f"{_opt(run['best'])} ({run['best_epoch']})", rises[seed],
             _opt(reals.get(seed)), _opt(run["minutes"], 0),
             ", ".join(map(str, run["threads"] or [])) or "-", run["cpu"] or "not recorded",
             _replacement(cell, seed)]) + " |")
@@ -526,10 +523,14 @@ def _per_seed(cell: dict, texts: list[str]) -> str:
     return ", ".join(f"seed {seed} {text}" for seed, text in zip(cell["run_seeds"], texts))
 
 
+def _rise_texts(cell: dict) -> list[str]:
+    """'+1.2 ± 0.4' per run (the lists' order): the last fifth's rise and its error."""
+    return ["-" if r is None else f"{r:+.1f}" + ("" if e is None else f" ± {e:.1f}")
+            for r, e in zip(cell["last_fifth_rise"], cell["last_fifth_rise_error"])]
+
+
 def _rises(cell: dict) -> str:
-    pairs = zip(cell["last_fifth_rise"], cell["last_fifth_rise_error"])
-    return _per_seed(cell, ["-" if r is None else f"{r:+.1f}" + ("" if e is None else f" ± {e:.1f}")
-                            for r, e in pairs])
+    return _per_seed(cell, _rise_texts(cell))
 
 
 def _points(cell: dict, key: str) -> str:
