@@ -80,12 +80,14 @@ def test_setting_spends_the_budget_and_beats_its_round_0_model(domains, tmp_path
     target, source, init = domains
     extra = {"al": {}, "asfda": {"init": str(init)},
              "ada": {"init": str(init), "source": str(source)}}[setting]
-    metrics = fit(config(target, tmp_path / "run", setting, **extra))
+    # 8 of the 10 epochs after the last round, like the official schedule's 76%: fine-tuning
+    # a source model at lr 0.02 first drops below it (ASFDA on an Intel Xeon: 12.4% -> 7.8%
+    # after round 2, 9.5% at epoch 6) and climbs back later
+    metrics = fit(config(target, tmp_path / "run", setting, epochs=10, **extra))
     check_budget(target, tmp_path / "run", 40)
     assert metrics["val_miou"] > metrics["initial_val_miou"], metrics
     lines = [json.loads(x) for x in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
-    assert [line.get("round", {}).get("round") for line in lines] == [1, 2, None, None, None,
-                                                                      None]
+    assert [line.get("round", {}).get("round") for line in lines] == [1, 2] + [None] * 8
     assert lines[1]["round"]["annotated_voxels"] == 80 and lines[1]["round"]["labelled_share"] > 0
 
 
