@@ -451,7 +451,7 @@ def _runs_table(name: str, cell: dict) -> list[str]:
         lines.append("| " + " | ".join([
             str(seed), str(cell["epochs"][seed]), _opt(cell["miou_by_seed"].get(seed)),
             f"{_opt(run['best'])} ({run['best_epoch']})", rises[seed],
-            _opt(reals.get(seed)), _opt(run["minutes"], 0),
+            _opt(reals.get(seed)), _opt(run["minutes"], ".0f"),
             ", ".join(map(str, run["threads"] or [])) or "-", run["cpu"] or "not recorded",
             _replacement(cell, seed)]) + " |")
     return lines
@@ -469,8 +469,9 @@ def _replacement(cell: dict, seed: int) -> str:
             + ("" if old["real_scan"] is None else f", real scan {old['real_scan']:.1f}"))
 
 
-def _opt(value: float | None, digits: int = 1) -> str:
-    return "-" if value is None else f"{value:.{digits}f}"
+def _opt(value: float | None, spec: str = ".1f") -> str:
+    """``value`` in the format ``spec``, or '-' where there is none."""
+    return "-" if value is None else format(value, spec)
 
 
 def _extra_seeds(preset: dict) -> str:
@@ -514,8 +515,8 @@ def _start_models(start: dict) -> str:
             groups["the recorded model"].append(name)
         else:
             groups[f"{value:.1f} (trained again)"].append(name)
-    recorded = "-" if start["recorded"] is None else f"{start['recorded']:.1f}"
-    return f"recorded {recorded}; " + "; ".join(f"{k}: {', '.join(v)}" for k, v in groups.items())
+    return f"recorded {_opt(start['recorded'])}; " + "; ".join(
+        f"{k}: {', '.join(v)}" for k, v in groups.items())
 
 
 def _per_seed(cell: dict, texts: list[str]) -> str:
@@ -534,7 +535,7 @@ def _rises(cell: dict) -> str:
 
 
 def _points(cell: dict, key: str) -> str:
-    return _per_seed(cell, ["-" if c is None else f"{c:+.1f}" for c in cell[key]])
+    return _per_seed(cell, [_opt(c, "+.1f") for c in cell[key]])
 
 
 def _interval(d: dict) -> str:
