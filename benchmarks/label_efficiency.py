@@ -397,8 +397,11 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path,
     from benchmarks.label_report import by_cell, load, run_minutes
 
     todo = list(pending(runs, results, scale))
-    finished, here = by_cell(load(results)), cpu_name()
-    medians = {task: run_minutes(cells) for task, cells in finished.items()}
+    rows, here = load(results), cpu_name()
+    stale = {(t, c.name, s) for t, c, s in todo}  # results of another length among them
+    current = by_cell([r for r in rows if (r["task"], r["cell"], r["seed"]) not in stale])
+    finished = by_cell(rows)
+    medians = {task: run_minutes(cells) for task, cells in current.items()}
     expected = [expected_minutes(medians.get(t, {}), c, superseded(
         result_path(results, t, c, s), c, scale), scale) for t, c, s in todo]
     known = [m for m, _ in filter(None, expected) if m is not None]
@@ -417,22 +420,26 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path,
 
 def expected_minutes(medians: dict[str, dict], cell: Cell, old: dict | None,
                      scale: Scale) -> tuple[float | None, str] | None:
-    """The wall minutes a run may take (None where unknown) and a note on them: from the
-    result it replaces (``old``), that run's time scaled by the epochs; else the median
-    finished run of its kind on its task (``medians``, as
-    :func:`~benchmarks.label_report.run_minutes` gives them); None where nothing tells."""
+    """The wall minutes a run may take (None where unknown) and a note on them: the median
+    finished run of its kind on its task on the schedule planned now (``medians``, as
+    :func:`~benchmarks.label_report.run_minutes` gives them); else, for a run that replaces
+    a result of another length (``old``), that run's time scaled by the epochs; None where
+    nothing tells."""
     from benchmarks.label_report import run_kind
 
-    if old is not None:
-        epochs = planned_epochs(cell, scale)
-        note = f"replaces its {old['epochs']}-epoch result, {epochs} now"
-        if not old.get("seconds"):
-            return None, note
-        before = old["seconds"] / 60
-        minutes = before * epochs / old["epochs"]
-        return minutes, f"{note}: about {minutes:.0f} min, its {before:.0f} scaled"
     median = medians.get(run_kind(cell.name), {}).get("median")
-    return None if median is None else (median, f"runs of its kind: about {median:.0f} min")
+    by_kind = None if median is None else f"runs of its kind: about {median:.0f} min"
+    if old is None:
+        return None if median is None else (median, by_kind)
+    epochs = planned_epochs(cell, scale)
+    note = f"replaces its {old['epochs']}-epoch result, {epochs} now"
+    if median is not None:
+        return median, f"{note}; {by_kind}"
+    if not old.get("seconds"):
+        return None, note
+    before = old["seconds"] / 60
+    minutes = before * epochs / old["epochs"]
+    return minutes, f"{note}: about {minutes:.0f} min, its {before:.0f} scaled"
 
 
 def refuse_unplanned(parser: argparse.ArgumentParser, option: str, given: list | None,

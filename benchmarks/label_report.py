@@ -52,18 +52,24 @@ def share_of_target(cell: dict[int, float], target: dict[int, float]) -> Interva
     return mean_interval([100 * cell[s] / target[s] for s in seeds]) if seeds else None
 
 
+def _last_fifth_points(curve: list[float | None]) -> np.ndarray | None:
+    """The last fifth of the epochs' val mIoU, in points; None under 10 epochs."""
+    values = [v for v in curve if v is not None]
+    fifth = len(values) // 5
+    return None if fifth < 2 else 100 * np.asarray(values[-fifth:], dtype=np.float64)
+
+
 def last_fifth_trend(curve: list[float | None]) -> tuple[float, float | None] | None:
     """How many val mIoU points the least-squares line through the last fifth of the epochs
     rises from its first epoch to its last, and that rise's standard error (from the scatter
     about the line: how much rise epoch-to-epoch noise alone makes; None where two epochs
     leave no scatter to measure); None under 10 epochs."""
-    values = [v for v in curve if v is not None]
-    fifth = len(values) // 5
-    if fifth < 2:
+    y = _last_fifth_points(curve)
+    if y is None:
         return None
+    fifth = len(y)
     x = np.arange(fifth, dtype=np.float64) - (fifth - 1) / 2
-    y = 100 * np.asarray(values[-fifth:], dtype=np.float64)
-    y -= y.mean()
+    y = y - y.mean()
     slope = float(x @ y / (x @ x))
     rise = slope * (fifth - 1)
     if fifth == 2:
@@ -71,6 +77,19 @@ def last_fifth_trend(curve: list[float | None]) -> tuple[float, float | None] | 
     residuals = y - slope * x
     scatter = float(residuals @ residuals) / (fifth - 2)
     return rise, (scatter / float(x @ x)) ** 0.5 * (fifth - 1)
+
+
+def last_fifth_robust_rise(curve: list[float | None]) -> float | None:
+    """The rise across the last fifth of the epochs of its Theil-Sen line (slope: the median
+    of the slopes between every two of its epochs), which a few single-epoch dips cannot
+    tilt as they tilt the least-squares line of :func:`last_fifth_trend`; None under 10
+    epochs."""
+    y = _last_fifth_points(curve)
+    if y is None:
+        return None
+    first, second = np.triu_indices(len(y), k=1)
+    slopes = (y[second] - y[first]) / (second - first)
+    return float(np.median(slopes)) * (len(y) - 1)
 
 
 def last_fifths(curve: list[float | None]) -> tuple[float, float] | None:
@@ -246,12 +265,14 @@ def replaced(row: dict) -> dict:
 
 
 def run_facts(row: dict) -> dict:
-    """One supervised run's row in the report: its best val mIoU % and that epoch, its wall
-    minutes (:func:`own_seconds`), threads and CPU model."""
+    """One supervised run's row in the report: its best val mIoU % and that epoch, its last
+    fifth's Theil-Sen rise (:func:`last_fifth_robust_rise`), its wall minutes
+    (:func:`own_seconds`), threads and CPU model."""
     scored = [(v, epoch) for epoch, v in enumerate(row["curve"], 1) if v is not None]
     best, best_epoch = max(scored, key=lambda s: s[0]) if scored else (None, None)
     seconds = own_seconds(row)
     return {"best": _opt_pct(best), "best_epoch": best_epoch,
+            "robust_rise": last_fifth_robust_rise(row["curve"]),
             "minutes": None if seconds is None else seconds / 60,
             "threads": row.get("threads"), "cpu": row.get("cpu")}
 
@@ -443,14 +464,16 @@ def _runs_table(name: str, cell: dict) -> list[str]:
     """A supervised cell's runs as Markdown table lines, one row a seed, with the run of
     another schedule that a rerun replaced."""
     lines = [f"| {name} seed | epochs | val mIoU % | best (epoch) | last fifth (points) "
-             "| real scan % | minutes | threads | CPU | the run it replaced |",
-             "|---" * 10 + "|"]
+             "| last fifth, Theil-Sen | real scan % | minutes | threads | CPU "
+             "| the run it replaced |",
+             "|---" * 11 + "|"]
     rises = dict(zip(cell["run_seeds"], _rise_texts(cell)))
     reals = cell["real_scan_by_seed"]
     for seed, run in sorted(cell["runs"].items()):
         lines.append("| " + " | ".join([
             str(seed), str(cell["epochs"][seed]), _opt(cell["miou_by_seed"].get(seed)),
             f"{_opt(run['best'])} ({run['best_epoch']})", rises[seed],
+            _opt(run["robust_rise"], "+.1f"),
             _opt(reals.get(seed)), _opt(run["minutes"], ".0f"),
             ", ".join(map(str, run["threads"] or [])) or "-", run["cpu"] or "not recorded",
             _replacement(cell, seed)]) + " |")

@@ -122,6 +122,15 @@ def test_a_result_of_another_schedule_length_is_superseded_and_listed(tmp_path, 
         "time, by the finished runs",
         f"  {task} Target-only seed 0 (replaces its 150-epoch result, {scale.target_epochs} "
         f"now: about {90 * scale.target_epochs / 150:.0f} min, its 90 scaled)"]
+    # a finished run of its kind on the schedule planned now tells better; the old one is no
+    # such run (with it the median would be 95)
+    rerun = result_path(results, task, Cell("Target-only"), 1)
+    rerun.write_text(json.dumps({**result(task, "Target-only", 1, 0.5), "seconds": 100 * 60,
+                                 "epochs": scale.target_epochs}))
+    print_pending(runs, results, tmp_path / "work", scale)
+    assert capsys.readouterr().out.splitlines()[1] == (
+        f"  {task} Target-only seed 0 (replaces its 150-epoch result, {scale.target_epochs} "
+        "now; runs of its kind: about 100 min)")
 
 
 def test_a_run_folder_of_another_schedule_length_starts_over(tmp_path):
@@ -257,9 +266,9 @@ def test_the_report_names_results_of_an_older_schedule_and_what_their_reruns_cha
             "200).") in text
     assert "- Target-only seed 0: a run outside the plan, imported from pilot/metrics.jsonl" in text
     # one row a run: the best epoch is the first of the highest, the rerun says what it replaced
-    assert ("| 0 | 200 | 50.0 | 50.0 (1) | - | - | - | - | not recorded | 150 epochs: 45.0 "
+    assert ("| 0 | 200 | 50.0 | 50.0 (1) | - | - | - | - | - | not recorded | 150 epochs: 45.0 "
             "(now +5.0), last fifth +5.0, real scan 20.0 |\n"
-            "| 1 | 150 | 60.0 | 70.0 (2) | - | 25.0 | 10 | 1, 2 | AMD EPYC | - |\n") in text
+            "| 1 | 150 | 60.0 | 70.0 (2) | - | - | 25.0 | 10 | 1, 2 | AMD EPYC | - |\n") in text
     for row in rows[1:]:
         row["epochs"] = 200
     assert "has changed since" not in markdown(summarize(rows, ()), "cpu", CPU, "cmd")
@@ -353,6 +362,20 @@ def test_last_fifth_trend_is_the_fitted_line_across_the_last_fifth_and_its_error
     assert rise == pytest.approx(-0.6) and error == pytest.approx(3 * math.sqrt(1.8 / 2 / 5))
     assert last_fifth_trend([0.1] * 8 + [0.2, 0.3]) == (pytest.approx(10.0), None)  # no scatter
     assert last_fifth_trend([0.1] * 9) is None  # no fifth of two epochs
+
+
+def test_the_theil_sen_rise_is_the_median_slope_which_a_dip_does_not_tilt():
+    from benchmarks.label_report import last_fifth_robust_rise, last_fifth_trend
+
+    line = [0.0] * 20 + [0.30, 0.31, 0.32, 0.33, 0.34]
+    assert last_fifth_robust_rise(line) == pytest.approx(last_fifth_trend(line)[0])  # 4.0
+    dipped = [0.0] * 40 + [0.5] * 10  # flat, but for two dips near the fifth's start
+    dipped[40] = dipped[41] = 0.3
+    assert last_fifth_trend(dipped)[0] > 1.0  # the least-squares line reads a climb
+    assert last_fifth_robust_rise(dipped) == 0.0
+    # by hand, in points: slopes -1 (epochs 1-2), +2 (2-3), +0.5 (1-3); median +0.5, 2 epochs
+    assert last_fifth_robust_rise([0.0] * 12 + [0.10, 0.09, 0.11]) == pytest.approx(1.0)
+    assert last_fifth_robust_rise([0.1] * 9) is None
 
 
 def test_last_fifth_change():
