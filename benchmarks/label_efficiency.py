@@ -398,12 +398,18 @@ def print_pending(runs: list[tuple[str, Cell, int]], results: Path, work: Path,
 
     todo = list(pending(runs, results, scale))
     rows, here = load(results), cpu_name()
-    stale = {(t, c.name, s) for t, c, s in todo}  # results of another length among them
-    current = by_cell([r for r in rows if (r["task"], r["cell"], r["seed"]) not in stale])
+    todo_keys = {(t, c.name, s) for t, c, s in todo}
+
+    def key(row: dict) -> tuple[str, str, int]:
+        return row["task"], row["cell"], row["seed"]
+
+    # a run to do that has a result has one of another length (:func:`superseded`)
+    stale = {key(r): r for r in rows if key(r) in todo_keys}
+    current = by_cell([r for r in rows if key(r) not in stale])
     finished = by_cell(rows)
     medians = {task: run_minutes(cells) for task, cells in current.items()}
-    expected = [expected_minutes(medians.get(t, {}), c, superseded(
-        result_path(results, t, c, s), c, scale), scale) for t, c, s in todo]
+    expected = [expected_minutes(medians.get(t, {}), c, stale.get((t, c.name, s)), scale)
+                for t, c, s in todo]
     known = [m for m, _ in filter(None, expected) if m is not None]
     print(f"{len(todo)} of {len(runs)} runs to do"
           + (f"; {len(known)} of them about {sum(known) / 60:.1f} h of wall time, by the "
