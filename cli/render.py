@@ -243,13 +243,17 @@ def render_frequency_cmd(
     from pcal.select.store import LabelStore
 
     check_png(out)
+    if title and len(title) > len(store):
+        raise OptionError("--title", f"{len(title)} titles for {len(store)} --store folders")
     dataset = UnifiedDataset(data)
     m = dataset.manifest
     counts, names = [], list(title or [])
     for i, path in enumerate(store):
         label_store = LabelStore(path)
         label_store.check(dataset)
-        counts.append(label_store.totals.get("class_counts", {}))
+        # totals are {} while an annotation is unfinished (or was killed): count the records
+        totals = label_store.totals or label_store.count(dataset).to_dict()
+        counts.append(totals["class_counts"])
         if i >= len(names):
             names.append(str(path))
     split = label_store.split

@@ -351,3 +351,23 @@ def predict_cmd(
         written = predict_files(checkpoint, scans, out, native=native, save_probs=save_probs,
                                 device=device, on_file=lambda _: advance())
     console.print(f"Wrote {counted(len(written), 'file')} to {out}")
+
+
+@app.command("convert-checkpoint", epilog="Example: pcal convert-checkpoint old/best.pt "
+                                          "--out best.pt")
+@reports_errors
+def convert_checkpoint_cmd(
+    checkpoint: Annotated[Path, typer.Argument(help="A checkpoint of an older pcal (format 1). "
+                                               "Reading it runs the Python code a pickle may "
+                                               "carry: convert only files you trust. E.g. "
+                                               "old/best.pt.")],
+    out: Annotated[Path, typer.Option(help="Where to write it in the current format (read "
+                                      "without running code). E.g. --out best.pt.")],
+) -> None:
+    """Rewrite an older pcal checkpoint (its RNG state pickled) in the current format."""
+    from pcal.train.checkpoint import convert_legacy
+
+    if out.resolve() == checkpoint.resolve():
+        raise OptionError("--out", "must be another file than the checkpoint")
+    convert_legacy(checkpoint, out)
+    console.print(f"Wrote {out} (format 2: pcal reads it without running code from it)")

@@ -6,6 +6,7 @@ file, and leaves the target as it was.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import sys
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pcal.errors import BadFileError, BusyError, WriteError
+from pcal.errors import BadFileError, BusyError, WriteError, os_reason
 
 
 def _read_umask() -> int:
@@ -108,52 +109,105 @@ def atomic_write_array(path: str | Path, array: np.ndarray) -> None:
 
 
 def lock_path(path: str | Path) -> Path:
-    """Where the lock of ``path`` (a folder or file) lives: ``.NAME.lock`` beside it."""
-    path = Path(path)
+    """The lock file of ``path``: ``.NAME.lock`` beside its real path. It names the process
+    that holds the lock (and is the lock itself for :func:`exclusive_beside`)."""
+    path = Path(path).resolve()
     return path.parent / f".{path.name}.lock"
 
 
 @contextmanager
 def exclusive(path: str | Path) -> Iterator[None]:
-    """Hold the exclusive lock of ``path`` (the file :func:`lock_path`, there while held).
+    """Hold the exclusive lock of folder ``path`` (made where missing, and removed again
+    where it was made and is still empty at the end).
 
-    Raises :class:`~pcal.errors.BusyError` naming ``path`` and the holding process where
-    another process holds it. The lock is the operating system's (``flock``): a killed holder
-    releases it. Not reentrant: a process takes each lock once.
+    The lock is the operating system's ``flock`` on a descriptor of the folder itself, at its
+    real path: a symlink to it, a path with ``..`` or a bind path take one lock, deleting a
+    file cannot release it, and a killed holder releases it. Raises
+    :class:`~pcal.errors.BusyError` naming ``path`` and the holding process (from
+    :func:`lock_path`) where another holds it. Not reentrant: a process takes each lock once.
     """
+    real = Path(path).resolve()
+    made = not real.exists()
+    try:
+        real.mkdir(parents=True, exist_ok=True)
+        fd = _locked(real, path, folder=True)
+    except OSError as e:
+        raise WriteError(path, f"cannot take its lock: {os_reason(e)}") from None
+    try:
+        with _holder_note(path, lock_path(real)):
+            yield
+    finally:
+        if made:
+            with contextlib.suppress(OSError):
+                real.rmdir()  # only where empty: a run that wrote nothing leaves nothing
+        os.close(fd)
+
+
+@contextmanager
+def exclusive_beside(path: str | Path) -> Iterator[None]:
+    """Hold the exclusive lock of ``path`` as a ``flock`` on its lock file
+    (:func:`lock_path`), for an output that is replaced whole (a conversion swaps in a new
+    folder, which a lock on the folder itself would not cover). Raises
+    :class:`~pcal.errors.BusyError` as :func:`exclusive` does."""
     lock = lock_path(path)
     try:
         lock.parent.mkdir(parents=True, exist_ok=True)
-        fd = _locked_fd(lock, path)
+        fd = _locked(lock, path, folder=False)
     except OSError as e:
-        raise WriteError.of(lock, e) from None
+        raise WriteError(path, f"cannot take its lock: {os_reason(e)}") from None
     try:
-        command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"process {os.getpid()} ({command})".encode(), 0)
+        os.pwrite(fd, _holder().encode(), 0)
         yield
     finally:
         lock.unlink(missing_ok=True)  # still holding it: a waiting process sees a new file
         os.close(fd)
 
 
-def _locked_fd(lock: Path, path: str | Path) -> int:
-    """An fd of ``lock`` holding its flock, retried where a releasing holder removed it."""
+@contextmanager
+def _holder_note(path: str | Path, note: Path) -> Iterator[None]:
+    """Write who holds the lock of ``path`` to ``note`` for the block (a full disk is an
+    error naming ``path``)."""
+    try:
+        atomic_write_text(note, _holder())
+    except WriteError as e:
+        raise WriteError(path, f"cannot take its lock ({e.reason})") from None
+    try:
+        yield
+    finally:
+        note.unlink(missing_ok=True)
+
+
+def _holder() -> str:
+    """Who this process is, for a lock's note: ``process PID (COMMAND)``."""
+    return f"process {os.getpid()} ({' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])})"
+
+
+def _locked(target: Path, path: str | Path, folder: bool) -> int:
+    """A descriptor of ``target`` (a folder, or a lock file made where missing) holding its
+    flock; retried where ``target`` was removed or replaced while we waited."""
     while True:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, _FILE_MODE)
+        if folder:
+            target.mkdir(parents=True, exist_ok=True)
+            fd = os.open(target, os.O_RDONLY | os.O_DIRECTORY)
+        else:
+            fd = os.open(target, os.O_RDWR | os.O_CREAT, _FILE_MODE)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 1024, 0).decode(errors="replace").strip()
             os.close(fd)
+            try:
+                holder = lock_path(path).read_text(errors="replace").strip()
+            except OSError:
+                holder = ""
             raise BusyError(path, f"in use by {holder or 'another process'}; wait for it to "
                                   "finish") from None
         try:
-            if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+            if os.stat(target).st_ino == os.fstat(fd).st_ino:
                 return fd
         except FileNotFoundError:
             pass
-        os.close(fd)  # the file was removed while we waited: lock the one there now
+        os.close(fd)
 
 
 def read_text(path: str | Path) -> str:

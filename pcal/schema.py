@@ -18,10 +18,10 @@ T = TypeVar("T")
 
 
 def from_dict(cls: type[T], data: Any, path: str | Path, what: str,
-              error: type[PcalError] = ManifestError) -> T:
-    """``cls(**data)`` with every field present (or defaulted), no unknown key, and each value
-    of its annotated type (checked one level into lists and dicts); raises ``error`` naming
-    ``path``, ``what`` the document is, and the key.
+              error: type[PcalError] = ManifestError, required: bool = False) -> T:
+    """``cls(**data)`` with every field present (or defaulted, unless ``required``), no
+    unknown key, and each value of its annotated type (checked one level into lists and
+    dicts); raises ``error`` naming ``path``, ``what`` the document is, and the key.
 
     Examples
     --------
@@ -42,8 +42,8 @@ def from_dict(cls: type[T], data: Any, path: str | Path, what: str,
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for name, field in fields.items():
         if name not in data:
-            if field.default is dataclasses.MISSING and \
-                    field.default_factory is dataclasses.MISSING:
+            if required or (field.default is dataclasses.MISSING and
+                             field.default_factory is dataclasses.MISSING):
                 raise error(path, f"invalid {what}: missing key {name!r}")
             continue
         if not _is(data[name], hints[name]):

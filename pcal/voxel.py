@@ -15,6 +15,8 @@ from pcal.errors import OptionError
 #: Bits per packed coordinate; coordinates must lie in [-2**(BITS-1), 2**(BITS-1)).
 COORD_BITS = 18
 _OFFSET = 1 << (COORD_BITS - 1)
+#: Packable coordinates lie in [-COORD_LIMIT, COORD_LIMIT).
+COORD_LIMIT = _OFFSET
 _MASK = (1 << COORD_BITS) - 1
 
 

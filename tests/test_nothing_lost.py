@@ -21,7 +21,7 @@ from pcal.datasets.manifest import read_manifest
 from pcal.datasets.pointfile import read_point_file
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BusyError, OptionError, PcalError, WriteError
-from pcal.fileio import atomic_write_text, exclusive, lock_path
+from pcal.fileio import atomic_write_text, exclusive, exclusive_beside, lock_path
 from pcal.select import rounds
 from pcal.select.store import LabelStore
 from pcal.train import loop
@@ -105,7 +105,7 @@ def test_cli_writers_name_the_holder(data, tmp_path, run_cli):
                       batch_size=1, voxel_size=0.2)
     with exclusive(tmp_path / "run"), pytest.raises(BusyError, match="run: in use by"):
         loop.fit(cfg)
-    with exclusive(tmp_path / "o"), pytest.raises(BusyError, match="o: in use by"):
+    with exclusive_beside(tmp_path / "o"), pytest.raises(BusyError, match="o: in use by"):
         convert(make_kitti(tmp_path / "src", {"00": 1}), tmp_path / "o", "semantickitti",
                 TASKS["syn2kitti"])
 

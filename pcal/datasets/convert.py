@@ -28,7 +28,7 @@ from pcal.datasets.formats import VAL_SHARE, NativeFormat
 from pcal.datasets.manifest import Manifest, write_manifest
 from pcal.datasets.scan import check_label_count, check_points
 from pcal.errors import BadFileError, OptionError, check_seed, warn
-from pcal.fileio import atomic_write_text, exclusive, hard_link, read_text
+from pcal.fileio import atomic_write_text, exclusive_beside, hard_link, read_text
 
 SUMMARY_NAME = "conversion.json"
 
@@ -374,7 +374,7 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
     if not src.is_dir():
         raise BadFileError(src, "no such folder")
     _check_finished_simulation(src)
-    with exclusive(out):  # one conversion into OUT at a time
+    with exclusive_beside(out):  # one conversion into OUT at a time (OUT is swapped whole)
         _recover(out)
         _check_out(out, overwrite)
         planned, skipped = plan_conversion(src, native, sequences,

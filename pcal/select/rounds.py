@@ -17,6 +17,7 @@ from pcal.errors import BadFileError, OptionError, check_seed
 from pcal.select.store import (
     LabelStore,
     Round,
+    RunBudget,
     ScanLabels,
     ScanQueries,
     Totals,
@@ -72,11 +73,13 @@ def check_probability_source(strategy: str, probabilities) -> None:
 
 
 def open_store(dataset: UnifiedDataset, store: LabelStore, split: str,
-               voxel_size: float, rounding: str = "floor", cap: int | str = "all") -> int:
-    """Create or check the store for a new round; returns that round's number."""
+               voxel_size: float, rounding: str = "floor", cap: int | str = "all",
+               run: RunBudget | None = None) -> int:
+    """Create or check the store (of training run ``run``, or of none) for a new round;
+    returns that round's number."""
     if not dataset.scan_ids(split):
         raise OptionError("--split", f"{dataset.root} has no scans in split {split!r}")
-    store.create_or_check(dataset, split, voxel_size, rounding, cap)
+    store.create_or_check(dataset, split, voxel_size, rounding, cap, run)
     if store.open_round() is not None:
         raise OptionError(store.root, f"round {store.open_round().round} has open queries: "
                                       "annotate them (pcal annotate) before the next round")

@@ -29,6 +29,7 @@ from pcal.errors import ManifestError, OptionError
 from pcal.fileio import atomic_write_bytes, atomic_write_text, exclusive, read_text
 from pcal.schema import from_dict
 from pcal.voxel import (
+    COORD_LIMIT,
     ROUNDINGS,
     VoxelMap,
     check_point_cap,
@@ -39,10 +40,17 @@ from pcal.voxel import (
     voxelize,
 )
 
-FORMAT = 1
+FORMAT = 2
+#: The format before stores recorded their run (read as a store of no run, written as 2).
+LEGACY_FORMAT = 1
 INDEX_NAME = "store.json"
 #: What ties a store to a dataset split (:meth:`LabelStore.identity`).
 _IDENTITY_KEYS = ("task", "source_path", "split", "scans", "classes")
+_IDENTITY_TYPES = {"task": str, "source_path": str, "split": str, "scans": int, "classes": list}
+#: The keys of a counted ``totals`` entry and their types (an uncounted one is ``{}``).
+_TOTALS_TYPES = {"scans": int, "points": int, "labelled_points": int, "labelled_share": float,
+                 "annotated_voxels": int, "open_voxels": int, "voxels_per_scan": float,
+                 "voxels_per_scan_max": int, "class_counts": dict}
 
 
 @dataclass
@@ -117,11 +125,22 @@ class Round:
 
 
 @dataclass
+class RunBudget:
+    """The training run a store belongs to (``out``, its folder) and the budget it spends:
+    ``budget`` voxels per scan in ``rounds`` rounds."""
+
+    out: str
+    budget: int
+    rounds: int
+
+
+@dataclass
 class StoreIndex:
     """``store.json``: the dataset split it labels (``dataset``: task, source_path, split,
     scans, classes), the selection grid, the points per voxel that a query covers
-    (:func:`pcal.voxel.point_cap`), the committed rounds, the totals, and ``data``, the
-    converted dataset's folder when the store was made (shown, not checked: it may move)."""
+    (:func:`pcal.voxel.point_cap`), the committed rounds, the totals, ``run`` (the training
+    run that owns the store, None for a store of ``pcal select``) and ``data``, the converted
+    dataset's folder when the store was made (shown, not checked: it may move)."""
 
     dataset: dict
     voxel_size: float
@@ -130,19 +149,21 @@ class StoreIndex:
     rounds: list[Round] = field(default_factory=list)
     totals: dict = field(default_factory=dict)
     data: str | None = None
+    run: dict | None = None
     format: int = FORMAT
 
     @classmethod
     def from_dict(cls, data: dict, path: Path) -> StoreIndex:
-        """The index from its JSON data; raises :class:`ManifestError` naming ``path``."""
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
+        """The index from its JSON data, every key required and checked; raises
+        :class:`ManifestError` naming ``path`` and the key."""
+        if not isinstance(data, dict) or data.get("format") not in (LEGACY_FORMAT, FORMAT):
             raise ManifestError(path, f"not a label store of format {FORMAT}")
-        index = from_dict(cls, data, path, "label store index")
-        index.rounds = [from_dict(Round, r, path, "label store round") for r in index.rounds]
-        missing = sorted(set(_IDENTITY_KEYS) - set(index.dataset))
-        if missing:
-            raise ManifestError(path, f"invalid label store index: 'dataset' has no "
-                                      f"{missing[0]!r}")
+        if data["format"] == LEGACY_FORMAT and "run" not in data:
+            data = {**data, "run": None, "format": FORMAT}  # format 1 recorded no run
+        index = from_dict(cls, data, path, "label store index", required=True)
+        index.rounds = [from_dict(Round, r, path, "label store round", required=True)
+                        for r in index.rounds]
+        _check_identity(path, index.dataset)
         if not 0 < index.voxel_size < float("inf") or index.rounding not in ROUNDINGS:
             raise ManifestError(path, f"invalid label store index: voxel_size "
                                       f"{index.voxel_size}, rounding {index.rounding!r}")
@@ -150,7 +171,22 @@ class StoreIndex:
             check_point_cap("point_cap", index.point_cap)
         except OptionError as e:
             raise ManifestError(path, f"invalid label store index: {e.reason}") from None
+        numbers = [r.round for r in index.rounds]
+        if numbers != list(range(1, len(numbers) + 1)):
+            raise ManifestError(path, f"invalid label store index: rounds are numbered "
+                                      f"{numbers}, not 1..{len(numbers)}")
+        _check_totals(path, index.totals, index.dataset["classes"])
+        if index.run is not None:
+            run = from_dict(RunBudget, index.run, path, "label store run", required=True)
+            if run.budget < 1 or run.rounds < 1:
+                raise ManifestError(path, f"invalid label store run: budget {run.budget} in "
+                                          f"{run.rounds} rounds")
         return index
+
+    @property
+    def owner(self) -> RunBudget | None:
+        """The training run that owns the store, if any."""
+        return RunBudget(**self.run) if self.run is not None else None
 
     def to_dict(self) -> dict:
         """Plain data for ``store.json`` (the format first)."""
@@ -276,17 +312,44 @@ class LabelStore:
         return dict(zip(_IDENTITY_KEYS, values))
 
     def create_or_check(self, dataset: UnifiedDataset, split: str, voxel_size: float,
-                        rounding: str = "floor", cap: int | str = "all") -> None:
-        """Create the index for this dataset split, selection grid and point cap, or check
-        it matches."""
+                        rounding: str = "floor", cap: int | str = "all",
+                        run: RunBudget | None = None) -> None:
+        """Create the index for this dataset split, selection grid, point cap and owning
+        ``run`` (None: a store of ``pcal select``), or check it matches."""
         if not self.exists():
             if self.root.is_dir() and any(self.root.iterdir()):
                 raise OptionError(self.root, "is not empty and is not a label store")
             self.__dict__["index"] = StoreIndex(self.identity(dataset, split), voxel_size,
-                                                rounding, cap, data=str(dataset.root))
+                                                rounding, cap, data=str(dataset.root),
+                                                run=asdict(run) if run else None)
             self._write_index()
             return
         self.check(dataset, split, voxel_size, rounding, cap)
+        self.check_owner(run)
+
+    def check_owner(self, run: RunBudget | None) -> None:
+        """Refuse a selection that is not the owning run's: ``pcal select`` (``run`` None)
+        on a run's store, a run of another budget, or a store past ``run``'s budget. A run
+        whose folder moved takes its store along (the new folder is recorded)."""
+        owner = self.index.owner
+        if run is None:
+            if owner is not None:
+                raise OptionError(self.root, f"belongs to the training run {owner.out} "
+                                             f"(budget {owner.budget} voxels per scan in "
+                                             f"{owner.rounds} rounds), which selects its "
+                                             "rounds itself: continue it with pcal train "
+                                             "--resume")
+            return
+        if owner is not None and (owner.budget, owner.rounds) != (run.budget, run.rounds):
+            raise OptionError(self.root, f"was made by a run with a budget of {owner.budget} "
+                                         f"voxels per scan in {owner.rounds} rounds, not "
+                                         f"{run.budget} in {run.rounds}")
+        if len(self.rounds) > run.rounds:
+            raise OptionError(self.root, f"holds {len(self.rounds)} rounds, past the run's "
+                                         f"budget of {run.rounds}")
+        if owner is None or owner.out != run.out:
+            self.index.run = asdict(run)
+            self._write_index()
 
     def check(self, dataset: UnifiedDataset, split: str | None = None,
               voxel_size: float | None = None, rounding: str | None = None,
@@ -396,7 +459,7 @@ class LabelStore:
             return ScanLabels.empty(scan_id, num_points)
         record = ScanLabels(scan_id, *_read_arrays(path, ("queries", "labels",
                                                           "labelled_round")))
-        _check_record(path, record, num_points)
+        _check_record(path, record, num_points, len(self.index.dataset["classes"]))
         record.queries = self._committed(record.queries)
         stale = record.labelled_round > len(self.rounds)
         record.labels[stale], record.labelled_round[stale] = 0, 0
@@ -445,6 +508,49 @@ class LabelStore:
                           fsync=True)
 
 
+def _check_identity(path: Path, identity: dict) -> None:
+    """Raise :class:`ManifestError` unless ``identity`` has every key of a store's dataset,
+    each of its type."""
+    for key, kind in _IDENTITY_TYPES.items():
+        value = identity.get(key)
+        if key not in identity:
+            raise ManifestError(path, f"invalid label store index: 'dataset' has no {key!r}")
+        if not isinstance(value, kind) or isinstance(value, bool) or \
+                (kind is list and not all(isinstance(n, str) for n in value)):
+            raise ManifestError(path, f"invalid label store index: 'dataset.{key}' is "
+                                      f"{value!r:.40}, not {kind.__name__}")
+    unknown = sorted(set(identity) - set(_IDENTITY_TYPES))
+    if unknown:
+        raise ManifestError(path, f"invalid label store index: 'dataset' has unknown key "
+                                  f"{unknown[0]!r}")
+
+
+def _check_totals(path: Path, totals: dict, class_names: list[str]) -> None:
+    """Raise :class:`ManifestError` unless ``totals`` is ``{}`` (not counted) or every count
+    of :class:`Totals`, of its type, with a class count for ignored and each class."""
+    if not totals:
+        return
+    for key, kind in _TOTALS_TYPES.items():
+        if key not in totals:
+            raise ManifestError(path, f"invalid label store index: 'totals' has no {key!r}")
+        value = totals[key]
+        numeric = kind in (int, float) and isinstance(value, int | float) and \
+            not isinstance(value, bool) and (kind is float or isinstance(value, int))
+        if not (numeric or (kind is dict and isinstance(value, dict))) or \
+                (kind is not dict and not 0 <= value < float("inf")):
+            raise ManifestError(path, f"invalid label store index: 'totals.{key}' is "
+                                      f"{value!r:.40}")
+    counts = totals["class_counts"]
+    if list(counts) != ["ignored", *class_names] or not all(
+            isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts.values()):
+        raise ManifestError(path, "invalid label store index: 'totals.class_counts' is not a "
+                                  "count per class (ignored and each class of the dataset)")
+    unknown = sorted(set(totals) - set(_TOTALS_TYPES))
+    if unknown:
+        raise ManifestError(path, f"invalid label store index: 'totals' has unknown key "
+                                  f"{unknown[0]!r}")
+
+
 def _read_arrays(path: Path, names: tuple[str, ...]) -> list[np.ndarray]:
     """The named arrays of a record's .npz; raises :class:`ManifestError` naming ``path``
     where it cannot be read."""
@@ -459,16 +565,30 @@ def _read_arrays(path: Path, names: tuple[str, ...]) -> list[np.ndarray]:
 
 
 def _check_queries(path: Path, queries: np.ndarray) -> None:
-    """Raise :class:`ManifestError` unless ``queries`` is an integer (Q, 5) array."""
+    """Raise :class:`ManifestError` unless ``queries`` is an integer (Q, 5) array of rounds
+    1 or more, voxel keys that pcal can pack, 0/1 flags and no voxel queried twice."""
     if queries.dtype.kind not in "iu":
         raise ManifestError(path, "label store record holds non-integer arrays")
     if queries.ndim != 2 or queries.shape[1] != 5:
         raise ManifestError(path, f"queries have shape {queries.shape}, not (Q, 5)")
+    if not len(queries):
+        return
+    queries = queries.astype(np.int64)
+    if queries[:, 0].min() < 1:
+        raise ManifestError(path, f"a query has round {queries[:, 0].min()} (rounds count "
+                                  "from 1)")
+    keys = queries[:, 1:4]
+    if keys.min() < -COORD_LIMIT or keys.max() >= COORD_LIMIT:
+        raise ManifestError(path, f"a query's voxel key lies beyond +-{COORD_LIMIT}")
+    if not np.isin(queries[:, 4], (0, 1)).all():
+        raise ManifestError(path, "a query's annotated flag is not 0 or 1")
+    if len(np.unique(keys, axis=0)) < len(keys):
+        raise ManifestError(path, "a voxel is queried twice")
 
 
-def _check_record(path: Path, record: ScanLabels, num_points: int) -> None:
-    """Raise :class:`ManifestError` unless the record's arrays have the shapes and types of
-    one for a scan of ``num_points``."""
+def _check_record(path: Path, record: ScanLabels, num_points: int, num_classes: int) -> None:
+    """Raise :class:`ManifestError` unless the record's arrays have the shapes, types and
+    values of one for a scan of ``num_points`` in a task of ``num_classes``."""
     arrays = {"labels": record.labels, "labelled_round": record.labelled_round}
     if any(a.dtype.kind not in "iu" for a in arrays.values()):
         raise ManifestError(path, "label store record holds non-integer arrays")
@@ -477,6 +597,11 @@ def _check_record(path: Path, record: ScanLabels, num_points: int) -> None:
         if arrays[name].shape != (num_points,):
             raise ManifestError(path, f"has {name} of shape {arrays[name].shape}, the scan "
                                       f"{num_points} points")
+    if record.labels.max(initial=0) > num_classes:
+        raise ManifestError(path, f"holds label {record.labels.max()} outside the task's "
+                                  f"0..{num_classes}")
+    if np.any((record.labels != 0) & (record.labelled_round == 0)):
+        raise ManifestError(path, "holds labels on points it records as unlabelled")
 
 
 @dataclass

@@ -22,7 +22,7 @@ from pcal.select.rounds import (
     select_scan,
     select_scans,
 )
-from pcal.select.store import LabelStore, Round
+from pcal.select.store import LabelStore, Round, RunBudget
 from pcal.select.strategies import NEEDS_NO_PROBS
 from pcal.train.config import TrainConfig
 from pcal.train.data import Batch
@@ -43,6 +43,19 @@ class Paused:
 def label_store(cfg: TrainConfig) -> LabelStore:
     """The run's label store, ``RUN_DIR/labels``."""
     return LabelStore(Path(cfg.out) / STORE_NAME)
+
+
+def run_budget(cfg: TrainConfig) -> RunBudget:
+    """What the run's store records of the run: its folder (real path) and budget."""
+    return RunBudget(str(Path(cfg.out).resolve()), cfg.selection.budget, cfg.rounds)
+
+
+def check_run_store(cfg: TrainConfig, data: UnifiedDataset, store: LabelStore) -> None:
+    """Refuse to resume with a store made for another dataset, selection grid or budget."""
+    if store.exists():
+        s = cfg.selection
+        store.check(data, "train", s.voxel_size, s.rounding, s.point_cap)
+        store.check_owner(run_budget(cfg))
 
 
 def selection_step(cfg: TrainConfig, epoch: int, predictor: Predictor, data: UnifiedDataset,
@@ -66,7 +79,8 @@ def selection_step(cfg: TrainConfig, epoch: int, predictor: Predictor, data: Uni
     with store.locked() if ranks.main else contextlib.nullcontext():
         if not store.exists() or len(store.rounds) < round_:
             if ranks.main:
-                open_store(data, store, "train", s.voxel_size, s.rounding, s.point_cap)
+                open_store(data, store, "train", s.voxel_size, s.rounding, s.point_cap,
+                           run_budget(cfg))
             ranks.barrier()
             store.reload()
             if s.mode == "online":

@@ -1,7 +1,14 @@
-"""Checkpoints: model, optimizer, scaler, progress, RNG states, config and task, as a plain dict."""
+"""Checkpoints: model, optimizer, scaler, progress, RNG states, config and task, as a plain dict.
+
+A checkpoint holds tensors and plain data only (numbers, strings, lists, dicts), so it is read
+with ``torch.load(weights_only=True)``, which runs no code from the file. Format 1 (pcal's
+older checkpoints) pickled numpy's RNG state, which that loader refuses:
+:func:`convert_legacy` rewrites such a file, for files the user trusts.
+"""
 
 from __future__ import annotations
 
+import math
 import pickle
 import zipfile
 from dataclasses import asdict, dataclass
@@ -18,7 +25,9 @@ from pcal.nn import MODELS, build_network
 from pcal.schema import from_dict
 from pcal.train.config import TrainConfig
 
-FORMAT = 1
+FORMAT = 2
+#: The format whose RNG state needs pickle (:func:`convert_legacy` rewrites it).
+LEGACY_FORMAT = 1
 _KEYS = ("format", "config", "task", "model", "epoch", "step")
 #: A run folder's checkpoints: the end of the last finished epoch, and the best one so far.
 LAST = "last.pt"
@@ -76,15 +85,12 @@ def save_checkpoint(path: str | Path, checkpoint: dict) -> None:
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
-    """Read a checkpoint; raises :class:`BadFileError` for a missing or corrupt one."""
+    """Read a checkpoint without running code from it; raises :class:`BadFileError` for a
+    missing, corrupt or code-carrying one."""
     path = Path(path)
     if not path.is_file():
         raise BadFileError(path, "no such checkpoint")
-    try:
-        checkpoint = torch.load(path, map_location=device, weights_only=False)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError) as e:
-        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise BadFileError(path, f"not a readable checkpoint ({reason})") from None
+    checkpoint = _torch_load(path, device, weights_only=True)
     if not isinstance(checkpoint, dict) or any(k not in checkpoint for k in _KEYS):
         raise BadFileError(path, "not a pcal checkpoint (missing model, config or task)")
     if checkpoint["format"] != FORMAT:
@@ -95,6 +101,90 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
         raise BadFileError(path, f"invalid checkpoint: no weights of a known network "
                                  f"({config.model.name!r})")
     return checkpoint
+
+
+def _torch_load(path: Path, device: str, weights_only: bool):
+    """``torch.load``; a file it cannot read (or, ``weights_only``, one that would run code)
+    becomes a :class:`BadFileError` naming ``path``."""
+    try:
+        return torch.load(path, map_location=device, weights_only=weights_only)
+    except pickle.UnpicklingError as e:
+        if weights_only and "weights only load failed" in str(e).lower():
+            raise BadFileError(path, "holds Python objects that loading it would run (a "
+                                     "checkpoint of an older pcal, or not pcal's); if you "
+                                     "trust it, convert it: pcal convert-checkpoint "
+                                     f"{path} --out NEW.pt") from None
+        raise BadFileError(path, f"not a readable checkpoint ({_first_line(e)})") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, UnicodeDecodeError,
+            ValueError, RecursionError) as e:
+        raise BadFileError(path, f"not a readable checkpoint ({_first_line(e)})") from None
+
+
+def _first_line(error: BaseException) -> str:
+    return str(error).splitlines()[0] if str(error) else type(error).__name__
+
+
+def convert_legacy(path: str | Path, out: str | Path) -> None:
+    """Rewrite an older pcal checkpoint (format 1, whose RNG state is pickled numpy data) as
+    one :func:`load_checkpoint` reads. Reading it runs the pickle: only for trusted files."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadFileError(path, "no such checkpoint")
+    checkpoint = _torch_load(path, "cpu", weights_only=False)
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") not in (LEGACY_FORMAT,
+                                                                           FORMAT):
+        raise BadFileError(path, "not a pcal checkpoint of format 1 or 2")
+    rng = checkpoint.get("rng")
+    if checkpoint["format"] == LEGACY_FORMAT and isinstance(rng, dict):
+        checkpoint["rng"] = rng_state_data(rng["torch"], rng["numpy"], rng["python"])
+    checkpoint.pop("format")
+    save_checkpoint(out, checkpoint)
+    load_checkpoint(out)  # what it wrote reads as a checkpoint
+
+
+def rng_state_data(torch_state: torch.Tensor, numpy_state: tuple, python_state: tuple) -> dict:
+    """The three RNG states as tensors and plain data (what ``weights_only`` loads)."""
+    kind, keys, position, has_gauss, gauss = numpy_state
+    version, internal, gauss_next = python_state
+    return {"torch": torch_state,
+            "numpy": {"kind": str(kind), "keys": torch.from_numpy(np.asarray(keys, np.int64)),
+                      "position": int(position), "has_gauss": int(has_gauss),
+                      "gauss": float(gauss)},
+            "python": {"version": int(version), "internal": [int(i) for i in internal],
+                       "gauss_next": gauss_next}}
+
+
+def numpy_state(data: dict) -> tuple:
+    """numpy's legacy RNG state from :func:`rng_state_data`'s ``numpy`` entry."""
+    return (data["kind"], data["keys"].numpy().astype(np.uint32), data["position"],
+            data["has_gauss"], data["gauss"])
+
+
+def python_state(data: dict) -> tuple:
+    """Python's ``random`` state from :func:`rng_state_data`'s ``python`` entry."""
+    return data["version"], tuple(data["internal"]), data["gauss_next"]
+
+
+def check_progress(checkpoint: dict, path: str | Path) -> None:
+    """Raise :class:`BadFileError` naming ``path`` unless the checkpoint's progress (epoch,
+    step, best score) and RNG state are what a run of pcal writes."""
+    epochs = run_config(checkpoint, path).num_epochs
+    for key, limit in (("epoch", epochs), ("step", None)):
+        value = checkpoint[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0 or \
+                (limit is not None and value > limit):
+            raise BadFileError(path, f"invalid checkpoint: {key} is {value!r}, not a whole "
+                                     f"number 0..{limit if limit is not None else 'n'}")
+    best = checkpoint.get("best_score", -math.inf)
+    if isinstance(best, bool) or not isinstance(best, int | float) or best != best:
+        raise BadFileError(path, f"invalid checkpoint: best_score is {best!r}")
+    rng = checkpoint.get("rng")
+    if not (isinstance(rng, dict) and isinstance(rng.get("torch"), torch.Tensor)
+            and isinstance(rng.get("numpy"), dict) and isinstance(rng.get("python"), dict)
+            and isinstance(rng["numpy"].get("keys"), torch.Tensor)
+            and rng["numpy"]["keys"].shape == (624,)
+            and isinstance(rng["python"].get("internal"), list)):
+        raise BadFileError(path, "invalid checkpoint: its RNG state is not pcal's")
 
 
 def run_config(checkpoint: dict, path: str | Path) -> TrainConfig:

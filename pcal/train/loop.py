@@ -26,14 +26,24 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
 from pcal.fileio import atomic_write_text, exclusive, read_text
 from pcal.select.store import LabelStore
-from pcal.train.active import OnlineRound, Paused, label_store, selection_step
+from pcal.train.active import (
+    OnlineRound,
+    Paused,
+    check_run_store,
+    label_store,
+    selection_step,
+)
 from pcal.train.checkpoint import (
     BEST,
     LAST,
     Task,
     build_model,
+    check_progress,
     load_checkpoint,
     load_weights,
+    numpy_state,
+    python_state,
+    rng_state_data,
     save_checkpoint,
 )
 from pcal.train.config import TrainConfig
@@ -78,14 +88,13 @@ def learning_rate(step: int, steps_per_epoch: int, epochs: int, base_lr: float,
 
 
 def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-            "python": random.getstate()}
+    return rng_state_data(torch.get_rng_state(), np.random.get_state(), random.getstate())
 
 
 def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    np.random.set_state(numpy_state(state["numpy"]))
+    random.setstate(python_state(state["python"]))
 
 
 def _datasets(cfg: TrainConfig) -> tuple[UnifiedDataset, list[str], UnifiedDataset | None]:
@@ -172,17 +181,22 @@ def fit(cfg: TrainConfig, resume: bool = False,
     """
     cfg.check()
     ranks, process_device = start(device_name(cfg.device))
-    try:
-        with exclusive(cfg.out) if ranks.main else contextlib.nullcontext():  # one run per folder
+    store = label_store(cfg) if cfg.active else None
+    try:  # one run per folder; an active run holds its store throughout (no select beside it)
+        with (exclusive(cfg.out) if ranks.main else contextlib.nullcontext(),
+              store.locked() if store is not None and ranks.main else contextlib.nullcontext()):
             return _fit(cfg, resume, ranks, resolve_device(process_device),
-                        on_step if ranks.main else None, on_epoch if ranks.main else None)
+                        on_step if ranks.main else None, on_epoch if ranks.main else None,
+                        store)
     finally:
         stop(ranks)
 
 
 def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
-         on_step, on_epoch) -> dict:
+         on_step, on_epoch, store: LabelStore | None) -> dict:
     data, train_ids, val = _datasets(cfg)
+    if store is not None:
+        check_run_store(cfg, data, store)
     source_scans = _source_scans(cfg, data)
     out = Path(cfg.out)
     net = _network(cfg, data, device)  # an unusable --init is refused before OUT is made
@@ -192,12 +206,11 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     optimizer = torch.optim.SGD(net.parameters(), lr=peak_lr, momentum=0.9, weight_decay=1e-4)
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
     state = _start(out, cfg, resume, net, optimizer, scaler, device, ranks)
-    ranks.barrier()
-    if ranks.main:
-        atomic_write_text(out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
-    store = label_store(cfg) if cfg.active else None
     scans = ScanDataset(data, train_ids, cfg.data.voxel_size,
                         augment_seed=cfg.seed if cfg.data.augment else None, label_store=store)
+    ranks.barrier()
+    if ranks.main:  # once every input is known good
+        atomic_write_text(out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
     predictor = Predictor(net, Task.of(data.manifest), cfg.data.voxel_size, device)
     steps_per_epoch = math.ceil(math.ceil(len(scans) / ranks.world) / cfg.scans_per_step)
     if (ranks.main and cfg.active and val is not None and state["epoch"] == 0
@@ -358,7 +371,8 @@ def _read_config(path: Path) -> dict:
 def _check_config(path: Path, made_with: dict, cfg: TrainConfig, done: int = 0) -> None:
     """Refuse to resume a run made with other options; more epochs are allowed (the run goes
     on with the schedule of the new total), fewer than the ``done`` ones are not."""
-    changed = [k for k in _differences(made_with, cfg.to_dict()) if k != "schedule.epochs"]
+    changed = [k for k in _differences(made_with, cfg.to_dict())
+               if k not in ("schedule.epochs", "out")]  # a moved folder resumes where it is
     if changed:
         raise OptionError(path, f"was made with other options ({', '.join(changed)}); resume "
                                 "with the same command (only --epochs may grow)")
@@ -381,12 +395,22 @@ def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 
 def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device,
             ranks: Ranks = ALONE) -> dict:
+    """Load ``last.pt`` into the run (every part checked before anything changes)."""
     checkpoint = load_checkpoint(path, device=str(device))
+    check_progress(checkpoint, path)
     _check_config(path, checkpoint["config"], cfg, checkpoint["epoch"])
-    model.load_state_dict(checkpoint["model"])
-    optimizer.load_state_dict(checkpoint["optimizer"])
-    scaler.load_state_dict(checkpoint["scaler"])
-    _set_rng_state(checkpoint["rng"])
+    load_weights(model, checkpoint, path)
+    try:
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scaler.load_state_dict(checkpoint["scaler"])
+        if any(p.shape != s["momentum_buffer"].shape for p, s in optimizer.state.items()
+               if isinstance(s.get("momentum_buffer"), torch.Tensor)):
+            raise ValueError("a momentum buffer's shape is not its weight's")
+        _set_rng_state(checkpoint["rng"])
+    except (ValueError, TypeError, KeyError, RuntimeError, AttributeError, IndexError) as e:
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise BadFileError(path, f"invalid checkpoint: its optimizer, scaler or RNG state "
+                                 f"cannot be restored ({reason[:120]})") from None
     if ranks.main:
         _truncate_metrics(path.parent / METRICS_NAME, checkpoint["epoch"])
     return {k: checkpoint[k] for k in ("epoch", "step", "best_score", "initial_val_miou")
