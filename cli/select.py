@@ -172,10 +172,15 @@ def _serve(dataset: UnifiedDataset, store: LabelStore, host: str, port: int,
         p = session.progress
         console.print(f"Labelling round {session.round} of {store.root}: "
                       f"{p.total_saved} of {counted(p.total_queried, 'voxel')} saved, in "
-                      f"{counted(len(session.scan_ids), 'scan')}. Open {address} in a browser; "
-                      "Ctrl-C stops (every saved voxel is in the store).", highlight=False)
+                      f"{counted(len(session.scan_ids), 'scan')}. Ctrl-C stops (every saved "
+                      "voxel is in the store). Open this address (its token lets you in) in "
+                      "a browser:", highlight=False)
+        console.print(f"  {address}", highlight=False, soft_wrap=True)
 
-    session = serve(dataset, store, host, port, predict, on_ready=ready)
+    def refused(reason: str) -> None:
+        console.print(f"Refused a connection: {reason}", highlight=False)
+
+    session = serve(dataset, store, host, port, predict, on_ready=ready, on_refused=refused)
     p = session.progress
     done = "the round is annotated" if session.done else \
         f"{p.total_queried - p.total_saved} still open"

@@ -58,7 +58,7 @@ def start_server(data, store, *extra: str) -> tuple[subprocess.Popen, str]:
     while time.monotonic() < deadline:
         line = server.stdout.readline()
         lines.append(line)
-        found = re.search(r"Open (http://\S+) in a browser", line)
+        found = re.search(r"^  (http://\S+token=\S+)$", line)
         if found:
             return server, found.group(1)
         if not line and server.poll() is not None:

@@ -201,3 +201,91 @@ def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, tmp_p
     for scan_id, class_id in (("00/000000", 1), ("00/000001", 2)):
         record = store.load_scan(scan_id, dataset.load(scan_id).num_points)
         assert set(record.labels[record.labelled].tolist()) == {class_id}
+
+
+def test_relabelling_a_saved_voxel_saves_it_again_in_one_undo_step(browser, sample):
+    dataset, store = sample
+    server, address = start_server(dataset.root, store.root)
+    try:
+        page = open_page(browser, address)
+        wait_for_text(page, r"voxel 1 of 5 \(open\)")
+        page.keyboard.press("3")  # motorcycle, saved; on to voxel 2
+        wait_for_text(page, r"voxel 2 of 5 \(open\)")
+        page.keyboard.press("ArrowLeft")
+        wait_for_text(page, r"voxel 1 of 5 \(saved\)")
+        page.keyboard.press("i")  # every point selected
+        page.keyboard.press("8")  # fence, on the selection of a saved voxel
+        wait_for_text(page, r"\(saved again\)")
+        points = query_points(dataset, store)
+        assert np.all(record_of(dataset, store).labels[points[0]] == 8)
+        page.keyboard.press("z")  # one step back: motorcycle again, still saved
+        wait_for_text(page, fr"motorcycle {len(points[0])}$")
+        assert np.all(record_of(dataset, store).labels[points[0]] == 3)
+        page.keyboard.press("i")
+        page.keyboard.press("8")
+        wait_for_text(page, r"\(saved again\)")
+    finally:
+        output = stop_server(server)
+    assert server.returncode == 0, output
+    record = record_of(dataset, store)  # after the restart of nothing: what the page said
+    assert np.all(record.labels[points[0]] == 8) and record.queries[0, 4] == 1
+
+
+def test_two_tabs_on_one_voxel_never_overwrite_each_other_unawares(browser, sample):
+    dataset, store = sample
+    server, address = start_server(dataset.root, store.root)
+    try:
+        first, second = open_page(browser, address), open_page(browser, address)
+        for tab in (first, second):
+            wait_for_text(tab, r"voxel 1 of 5 \(open\)")
+        first.bring_to_front()
+        first.keyboard.press("i")
+        first.keyboard.press("4")  # truck on every point, not saved yet
+        wait_for_text(first, r"Labels: truck")
+        second.bring_to_front()
+        second.keyboard.press("6")  # drawn before the first tab's edit: refused
+        wait_for_text(second, "was changed in another tab")
+        wait_for_text(second, r"Labels: truck")  # the current labels shown
+        assert record_of(dataset, store).queries[0, 4] == 0
+        second.keyboard.press("6")  # now on what it shows: person, saved
+        wait_for_text(second, "1 of 5 voxels saved")
+        first.bring_to_front()
+        first.keyboard.press("z")  # its edit was overtaken: its undo is refused, said so
+        wait_for_text(first, "changed in another tab after your edit")
+        points = query_points(dataset, store)
+        assert np.all(record_of(dataset, store).labels[points[0]] == 6)
+    finally:
+        stop_server(server)
+
+
+def test_a_page_without_the_token_or_from_another_origin_is_refused(browser, sample):
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    dataset, store = sample
+    server, address = start_server(dataset.root, store.root)
+    try:
+        base = address.split("?")[0]
+        socket_url = address.split("websocket=")[1]
+        page = browser.new_page(viewport=VIEWPORT)
+        page.goto(base)  # the page without its token: no labelling GUI
+        page.wait_for_timeout(5_000)
+        assert page.get_by_text("voxels saved").count() == 0
+        for url, origin in ((socket_url, "http://evil.example"),
+                            (base.replace("http", "ws") + "token=wrong", None)):
+            try:
+                with connect(url, origin=origin, subprotocols=["viser-v1.1.1"],
+                             open_timeout=10) as ws:
+                    ws.recv(timeout=10)
+                    ws.recv(timeout=10)
+                    raise AssertionError("the connection stayed open")
+            except InvalidStatus as refused:  # refused at the handshake: also fine
+                assert refused.response.status_code >= 400
+            except Exception as closed:  # closed by the server
+                assert "1008" in str(closed) or "refused" in str(closed), closed
+        assert store.reload().open_round() is not None
+        assert record_of(dataset, store).queries[:, 4].sum() == 0
+    finally:
+        output = stop_server(server)
+    assert "Refused a connection: no valid token" in output
+    assert "Refused a connection: a page of another origin (http://evil.example)" in output

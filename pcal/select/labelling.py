@@ -40,6 +40,8 @@ class VoxelQuery:
     upper: np.ndarray
     labels: np.ndarray
     saved: bool = False
+    #: Counts the changes of ``labels`` or ``saved``: an edit made on an older one is refused.
+    version: int = 0
 
     @property
     def center(self) -> np.ndarray:
@@ -64,12 +66,19 @@ class ScanWork:
 
 @dataclass
 class Edit:
-    """What one action changed, for undo: a voxel's labels and saved state before it."""
+    """What one action of tab ``editor`` changed, for its undo: a voxel's labels and saved
+    state before it, and the voxel's version the action left."""
 
+    editor: int
     scan_id: str
     voxel: int
     labels: np.ndarray
     saved: bool
+    version: int = 0
+
+
+class StaleEditError(OptionError):
+    """An edit made on a view of a voxel that another tab has changed since."""
 
 
 @dataclass
@@ -119,6 +128,7 @@ class LabellingSession:
         self.scan_ids = list(self.progress.queried)
         self._loaded: OrderedDict[str, ScanWork] = OrderedDict()
         self._undo: list[Edit] = []
+        self._versions: dict[tuple[str, tuple[int, ...]], int] = {}
         self._writing = False
         if self.done:  # every record answered, the index not told (a server killed at the end)
             store.mark_annotated(store.count(dataset))
@@ -151,50 +161,94 @@ class LabellingSession:
                 labels = predicted[points].astype(np.int64)
             else:
                 labels = np.full(len(points), UNLABELLED, np.int64)
+            version = self._versions.get((scan_id, tuple(row[1:4].tolist())), 0)
             voxels.append(VoxelQuery(int(row[0]), row[1:4].copy(), points, lower[q], upper[q],
-                                     labels, saved))
+                                     labels, saved, version))
         self._loaded[scan_id] = ScanWork(scan, voxels, predicted)
         while len(self._loaded) > CACHED_SCANS:
             self._loaded.popitem(last=False)
         return self._loaded[scan_id]
 
+    def voxel(self, scan_id: str, voxel: int) -> VoxelQuery:
+        """Voxel ``voxel`` of scan ``scan_id``; raises :class:`OptionError` for a scan or voxel
+        the round does not have (a value a browser made up)."""
+        if not isinstance(voxel, int) or isinstance(voxel, bool):
+            raise OptionError("voxel", f"{voxel!r} is not a voxel number")
+        voxels = self.work(scan_id).voxels
+        if not 0 <= voxel < len(voxels):
+            raise OptionError("voxel", f"scan {scan_id} has voxels 1..{len(voxels)} in round "
+                                       f"{self.round}, not {voxel + 1}")
+        return voxels[voxel]
+
     def label(self, scan_id: str, voxel: int, class_id: int,
-              points: np.ndarray | None = None, save: bool = False) -> None:
+              points: np.ndarray | None = None, save: bool = False, editor: int = 0,
+              seen: int | None = None) -> None:
         """Give ``class_id`` (1..C, or 0: ignored, e.g. noise) to ``points`` (a mask over the
-        voxel's points; all where None) of voxel ``voxel``; with ``save`` the voxel is then
-        written to the store."""
+        voxel's points; all where None) of voxel ``voxel``, for tab ``editor``, which last
+        saw the voxel at version ``seen`` (None: unchecked). The voxel is then written to the
+        store with ``save``, and always where it was saved already (one undo step)."""
         if not 0 <= class_id <= len(self.class_names):
             raise OptionError("class", f"{class_id} is not a class of the task "
                                        f"(0..{len(self.class_names)})")
-        query = self.work(scan_id).voxels[voxel]
-        self._remember(scan_id, voxel)
+        query = self._editable(scan_id, voxel, seen)
+        if points is not None and (points.dtype != bool or points.shape != query.labels.shape):
+            raise OptionError("selection", f"does not cover the voxel's {len(query.labels)} "
+                                           "points")
+        self._remember(editor, scan_id, voxel)
         query.labels[slice(None) if points is None else points] = class_id
-        if save:
+        self._bump(scan_id, query)
+        if save or query.saved:
             self._write(scan_id, query, saved=True)
+        self._undo[-1].version = query.version
 
-    def save(self, scan_id: str, voxel: int) -> None:
+    def save(self, scan_id: str, voxel: int, editor: int = 0, seen: int | None = None) -> None:
         """Write voxel ``voxel`` as shown to the store (accepting pre-filled labels); raises
-        :class:`OptionError` while a point has no label."""
-        query = self.work(scan_id).voxels[voxel]
+        :class:`OptionError` while a point has no label, :class:`StaleEditError` where the voxel
+        changed after version ``seen``."""
+        query = self._editable(scan_id, voxel, seen)
         if not query.complete:
             missing = int((query.labels == UNLABELLED).sum())
             raise OptionError("voxel", f"{missing} of its {len(query.labels)} points have no "
                                        "label yet")
-        self._remember(scan_id, voxel)
+        self._remember(editor, scan_id, voxel)
         self._write(scan_id, query, saved=True)
+        self._undo[-1].version = query.version
 
-    def undo(self) -> tuple[str, int] | None:
-        """Take back the last edit (reopening a voxel in the store where the edit saved it);
-        returns the scan and voxel it touched, None where there is nothing to undo."""
-        if not self._undo:
+    def undo(self, editor: int = 0) -> tuple[str, int] | None:
+        """Take back tab ``editor``'s last edit (reopening a voxel in the store where the
+        edit saved it); returns the scan and voxel it touched, None where the tab has nothing
+        to undo. Raises :class:`StaleEditError` where another tab changed the voxel since."""
+        index = next((i for i in range(len(self._undo) - 1, -1, -1)
+                      if self._undo[i].editor == editor), None)
+        if index is None:
             return None
-        edit = self._undo.pop()
-        query = self.work(edit.scan_id).voxels[edit.voxel]
+        edit = self._undo[index]
+        query = self.voxel(edit.scan_id, edit.voxel)
+        if query.version != edit.version:
+            del self._undo[index]
+            raise StaleEditError("undo", f"voxel {edit.voxel + 1} of scan {edit.scan_id} was "
+                                    "changed in another tab after your edit; its labels now "
+                                    "are shown")
+        del self._undo[index]
         was_saved = query.saved
         query.labels[:] = edit.labels
+        self._bump(edit.scan_id, query)
         if edit.saved or was_saved:
             self._write(edit.scan_id, query, saved=edit.saved)
         return edit.scan_id, edit.voxel
+
+    def _bump(self, scan_id: str, query: VoxelQuery) -> None:
+        """Count a change of the voxel (kept past the scan's eviction from the cache)."""
+        query.version += 1
+        self._versions[scan_id, tuple(query.key.tolist())] = query.version
+
+    def _editable(self, scan_id: str, voxel: int, seen: int | None) -> VoxelQuery:
+        query = self.voxel(scan_id, voxel)
+        if seen is not None and query.version != seen:
+            raise StaleEditError("voxel", f"voxel {voxel + 1} of scan {scan_id} was changed in "
+                                     "another tab; its labels now are shown (press the key "
+                                     "again to change them)")
+        return query
 
     def close(self) -> None:
         """Count the store's totals again if anything was written (they are unknown while
@@ -203,9 +257,9 @@ class LabellingSession:
             self.store.mark_annotated(self.store.count(self.dataset))
             self._writing = False
 
-    def _remember(self, scan_id: str, voxel: int) -> None:
-        query = self.work(scan_id).voxels[voxel]
-        self._undo.append(Edit(scan_id, voxel, query.labels.copy(), query.saved))
+    def _remember(self, editor: int, scan_id: str, voxel: int) -> None:
+        query = self.voxel(scan_id, voxel)
+        self._undo.append(Edit(editor, scan_id, voxel, query.labels.copy(), query.saved))
 
     def _write(self, scan_id: str, query: VoxelQuery, saved: bool) -> None:
         """Write the scan's record with ``query`` answered (``saved``) or open again."""
@@ -223,5 +277,6 @@ class LabellingSession:
         self.store.save_scan(record)
         self.progress.saved[scan_id] += int(saved) - int(query.saved)
         query.saved = saved
+        self._bump(scan_id, query)
         if self.done:
             self.close()

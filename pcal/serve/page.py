@@ -3,21 +3,25 @@
 Each browser tab is a viser client with its own place (scan, voxel, selection, colouring);
 all tabs share the session, so labels saved in one show in the others. Callbacks are
 ``async`` and never await: viser runs them one at a time on its event loop, in the order the
-keys arrived, so two tabs never write the store at once.
+keys arrived, so two tabs never write the store at once. A tab is served only where its
+websocket carries the page's token from a page of the server's own origin
+(:mod:`pcal.serve.guard`); an edit of a voxel that another tab changed since this tab drew it
+is refused, and undo takes back the tab's own edits.
 """
 
 from __future__ import annotations
 
 import asyncio
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import viser
 
-from pcal.errors import PcalError
+from pcal.errors import OptionError, PcalError
 from pcal.select.labelling import LabellingSession, ScanWork, VoxelQuery
-from pcal.serve import view
+from pcal.serve import guard, view
 
 #: Keys of classes 1..10; with Shift held, classes 11..20.
 CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")
@@ -28,6 +32,8 @@ COLOR_MODES = ("intensity", "prediction")
 FLIGHT_SECONDS = 0.4
 #: The brush's starting radius (metres around the click's ray): 0.4 of a 0.25 m voxel.
 BRUSH_RADIUS = 0.1
+#: The brush radii the slider offers (metres).
+BRUSH_RANGE = (0.01, 0.25)
 #: World-space point sizes (metres): the scan, the other queried voxels, the current voxel.
 SCAN_POINT, QUERY_POINT, VOXEL_POINT = 0.012, 0.04, 0.05
 KEY_HELP = """**Keys** (click the scene first)
@@ -42,7 +48,7 @@ KEY_HELP = """**Keys** (click the scene first)
 | Shift + drag | select the points in a rectangle |
 | Shift + click | brush: select the points under the cursor |
 | I / Esc | invert / clear the selection |
-| Z | undo (the last edit on this server, any tab) |
+| Z | undo (this tab's last edit) |
 | C | colour by intensity / prediction |
 | F | fly to the voxel again |
 """
@@ -73,25 +79,56 @@ class ClientView:
     gui: dict = field(default_factory=dict)
     nodes: dict = field(default_factory=dict)
     flight: asyncio.Task | None = None
+    #: The version of the current voxel this tab last drew (its edits are made on it).
+    seen: int = 0
+    limit: guard.RateLimit = field(default_factory=guard.RateLimit)
+
+    @property
+    def editor(self) -> int:
+        """The tab's id, as the session's undo knows it."""
+        return self.client.client_id
 
 
 class LabellingPage:
-    """The page of ``session`` on ``server``; ``lock`` guards the session against the thread
-    that closes it."""
+    """The page of ``session`` on ``server`` for tabs that bring ``token``; ``lock`` guards
+    the session against the thread that closes it; ``on_refused`` hears why a connection was
+    refused."""
 
     def __init__(self, server: viser.ViserServer, session: LabellingSession,
-                 lock: threading.Lock) -> None:
+                 lock: threading.Lock, token: str,
+                 on_refused: Callable[[str], None] | None = None) -> None:
         self.server = server
         self.session = session
         self.lock = lock
+        self.token = token
+        self.on_refused = on_refused
         self.colors = [c["color"] for c in session.dataset.manifest.classes]
         self.views: dict[int, ClientView] = {}
+        self.admitted: set[int] = set()
+        server._websock_server.on_client_connect(self._admit)
         server.on_client_connect(self._connect)
-        server.on_client_disconnect(lambda client: self.views.pop(client.client_id, None))
+        server.on_client_disconnect(self._disconnect)
 
     # ---- per tab set-up -------------------------------------------------------------------
 
+    async def _admit(self, connection) -> None:
+        """At a websocket's handshake (before it can send anything): refuse and close one
+        without the token or from another origin."""
+        # viser 1.1 keeps the handshake on its connection and offers no public way to it
+        socket = self.server._websock_server._live_connections.get(connection.client_id)
+        reason = "no connection" if socket is None else guard.refusal(
+            self.token, socket.request.path, socket.request.headers)
+        if reason is None:
+            self.admitted.add(connection.client_id)
+            return
+        if self.on_refused is not None:
+            self.on_refused(reason)
+        if socket is not None:
+            await socket.close(1008, "refused by pcal")
+
     async def _connect(self, client: viser.ClientHandle) -> None:
+        if client.client_id not in self.admitted:
+            return
         with self.lock:
             first = self._next_open(self.session.scan_ids[0], -1) or \
                 (self.session.scan_ids[0], 0)
@@ -107,6 +144,10 @@ class LabellingPage:
             client.scene.on_rect_select(modifier="shift")(self._on(self._rectangle))
             client.scene.on_click(modifier="shift")(self._on(self._brush))
             self._refresh(v)
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        self.views.pop(client.client_id, None)
+        self.admitted.discard(client.client_id)
 
     def _build_gui(self, v: ClientView) -> None:
         gui = v.client.gui
@@ -124,7 +165,8 @@ class LabellingPage:
                                   ("Undo (Z)", self._undo),
                                   ("Colour: intensity / prediction (C)", self._toggle_color)):
                 gui.add_button(label).on_click(self._on(action))
-            v.gui["brush"] = gui.add_slider("Brush radius (m)", 0.01, 0.25, 0.01, BRUSH_RADIUS)
+            v.gui["brush"] = gui.add_slider("Brush radius (m)", *BRUSH_RANGE, 0.01,
+                                            BRUSH_RADIUS)
             for class_id in [*range(1, len(self.colors) + 1), IGNORED]:
                 gui.add_button(f"{class_key(class_id)}: {self._name(class_id)}",
                                color=self._rgb(class_id)
@@ -157,7 +199,10 @@ class LabellingPage:
 
         async def callback(event) -> None:
             v = self.views.get(event.client.client_id) if event.client is not None else None
-            if v is None:  # a tab gone, or a value the server set (no client)
+            if v is None:  # a tab gone, a refused one, or a value the server set (no client)
+                return
+            if not v.limit.take():  # one tab must not starve the others
+                v.message = "Too many commands at once: some were dropped"
                 return
             with self.lock:
                 v.message = ""
@@ -175,16 +220,22 @@ class LabellingPage:
         def label(v: ClientView, event) -> None:
             if v.selection.any():
                 count = int(v.selection.sum())
-                self.session.label(v.scan_id, v.voxel, class_id, points=v.selection)
-                v.message = (f"{count} selected points: {self._name(class_id)} (I selects the "
-                             "others, Enter saves)")
+                was_saved = self._query(v).saved
+                self.session.label(v.scan_id, v.voxel, class_id, points=v.selection,
+                                   editor=v.editor, seen=v.seen)
+                v.message = (f"{count} selected points: {self._name(class_id)} " +
+                             ("(saved again)" if was_saved else "(I selects the others, "
+                                                                 "Enter saves)"))
+                if was_saved:
+                    self._refresh_others(v)
             else:
-                self.session.label(v.scan_id, v.voxel, class_id, save=True)
+                self.session.label(v.scan_id, v.voxel, class_id, save=True, editor=v.editor,
+                                   seen=v.seen)
                 self._after_save(v)
         return label
 
     def _accept(self, v: ClientView, event) -> None:
-        self.session.save(v.scan_id, v.voxel)
+        self.session.save(v.scan_id, v.voxel, editor=v.editor, seen=v.seen)
         self._after_save(v)
 
     def _next_voxel(self, v: ClientView, event) -> None:
@@ -200,7 +251,11 @@ class LabellingPage:
         self._step_scan(v, -1)
 
     def _choose_scan(self, v: ClientView, event) -> None:
-        scan_id = v.gui["scan"].value.split(" ")[0]
+        value = v.gui["scan"].value
+        scan_id = value.split(" ")[0] if isinstance(value, str) else ""
+        if scan_id not in self.session.progress.queried:
+            raise OptionError("scan", f"{str(value)[:60]!r} is not a scan of round "
+                                      f"{self.session.round}")
         if scan_id != v.scan_id:
             self._go(v, scan_id, 0)
 
@@ -211,9 +266,9 @@ class LabellingPage:
         self._select_none(v)
 
     def _undo(self, v: ClientView, event) -> None:
-        touched = self.session.undo()
+        touched = self.session.undo(v.editor)
         if touched is None:
-            v.message = "Nothing to undo"
+            v.message = "Nothing of this tab's to undo"
             return
         self._go(v, *touched)
         self._refresh_others(v)
@@ -231,13 +286,19 @@ class LabellingPage:
     def _rectangle(self, v: ClientView, event) -> None:
         camera = v.client.camera
         pinhole = view.Camera(camera.position, camera.wxyz, camera.fov, camera.aspect)
+        corners = [guard.vector(c, 2, "rectangle") for c in (event.screen_min,
+                                                             event.screen_max)]
         xyz = self._work(v).scan.points[self._query(v).points, :3]
-        v.selection |= view.in_rectangle(pinhole, xyz, event.screen_min, event.screen_max)
+        v.selection |= view.in_rectangle(pinhole, xyz, *corners)
 
     def _brush(self, v: ClientView, event) -> None:
+        origin = guard.vector(event.ray_origin, 3, "click")
+        direction = guard.vector(event.ray_direction, 3, "click")
+        if not np.linalg.norm(direction) > 0:
+            raise OptionError("click", "has no direction")
+        radius = guard.number_in(v.gui["brush"].value, *BRUSH_RANGE, "Brush radius")
         xyz = self._work(v).scan.points[self._query(v).points, :3]
-        v.selection |= view.near_ray(xyz, np.array(event.ray_origin),
-                                     np.array(event.ray_direction), v.gui["brush"].value)
+        v.selection |= view.near_ray(xyz, origin, direction, radius)
 
     # ---- moving about ---------------------------------------------------------------------
 
@@ -286,6 +347,7 @@ class LabellingPage:
         self._go(v, scan_id, len(self.session.work(scan_id).voxels) - 1 if last else 0)
 
     def _go(self, v: ClientView, scan_id: str, voxel: int) -> None:
+        self.session.voxel(scan_id, voxel)  # one the round has, before the tab moves
         changed_scan = scan_id != v.scan_id
         v.scan_id, v.voxel = scan_id, voxel
         self._select_none(v)
@@ -370,6 +432,7 @@ class LabellingPage:
         session = self.session
         progress = session.progress
         query = self._query(v)
+        v.seen = query.version  # what this tab shows now: its next edit is made on it
         saved, queried = progress.total_saved, progress.total_queried
         v.gui["title"].content = (f"**pcal annotate** · round {session.round} · "
                                   f"{saved} of {queried} voxels saved")

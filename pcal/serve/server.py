@@ -11,9 +11,10 @@ import numpy as np
 
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import OptionError, os_reason
+from pcal.errors import OptionError, os_reason, warn
 from pcal.select.labelling import LabellingSession
 from pcal.select.store import LabelStore
+from pcal.serve import guard
 from pcal.signals import on_sigterm
 
 DEFAULT_HOST = "127.0.0.1"
@@ -23,27 +24,34 @@ DEFAULT_PORT = 8765
 def serve(dataset: UnifiedDataset, store: LabelStore, host: str = DEFAULT_HOST,
           port: int = DEFAULT_PORT, predict: Callable[[Scan], np.ndarray] | None = None,
           on_ready: Callable[[str, LabellingSession], None] | None = None,
-          stop: threading.Event | None = None) -> LabellingSession:
+          stop: threading.Event | None = None,
+          on_refused: Callable[[str], None] | None = None) -> LabellingSession:
     """Serve the labelling page of ``store``'s open round until ``stop`` is set, Ctrl-C or
     SIGTERM; returns the closed session.
 
     The store's lock is held throughout (a second server or a training run on the same store
-    is refused, naming this process). ``on_ready`` gets the page's address once it is up.
+    is refused, naming this process). ``on_ready`` gets the page's address, with its random
+    token, once it is up; ``on_refused`` why a connection without it was refused. A ``host``
+    other than loopback is warned about (other machines reach the page, token and all).
     """
     import viser  # loaded on first use
 
     check_address(host, port)
+    if not guard.is_loopback(host):
+        warn("--host", f"{host} lets other machines reach the page: anyone who has its "
+                       "address (the token in it) can label; share it with care")
     stop = stop or threading.Event()
     lock = threading.Lock()
+    token = guard.new_token()
     with store.locked():
         session = LabellingSession(dataset, store, predict)
         server = viser.ViserServer(host=host, port=port, verbose=False)
         try:
             from pcal.serve.page import LabellingPage
 
-            LabellingPage(server, session, lock)
+            LabellingPage(server, session, lock, token, on_refused)
             if on_ready is not None:
-                on_ready(f"http://{host}:{server.get_port()}", session)
+                on_ready(guard.page_url(host, server.get_port(), token), session)
             _wait(stop)
         finally:
             server.stop()
