@@ -22,7 +22,7 @@ import typer
 from rich.table import Table
 
 from cli.common import console, counting_progress, reports_errors
-from pcal.errors import OptionError
+from pcal.errors import BadFileError, OptionError
 
 if TYPE_CHECKING:
     from pcal.experiments import Scale
@@ -134,6 +134,8 @@ def demo_cmd(
     from pcal.experiments import Scale
 
     preset = Scale(**PRESETS["quick" if quick else "default"])
+    if real_data is not None and not real_data.is_dir():
+        raise BadFileError(real_data, "no such folder of real scans (--real-data)")
     if out is not None:
         marker = out / "demo.json"  # a demo folder: an interrupted demo continues in it
         if out.exists() and any(out.iterdir()) and not marker.exists():

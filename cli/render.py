@@ -10,6 +10,7 @@ import typer
 
 from cli.common import DATA, SCAN, console, listed, reports_errors
 from pcal.datasets import kitti
+from pcal.datasets.scan import check_label_count
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
 from pcal.render.scans import VIEWS, check_png
@@ -35,18 +36,21 @@ def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None, pred: Pa
     if (checkpoint is None) == (pred is None):
         raise OptionError("--pred", "give --checkpoint CKPT or --pred FILE.label for each panel")
     if pred is not None:
-        return saved_labels(pred, scan.num_points, f"scan {scan.scan_id}")
+        return saved_labels(pred, scan.num_points, dataset.manifest.num_classes)
     from pcal.train.predictor import Predictor
 
     return Predictor.load(checkpoint, device, dataset.manifest.class_names).labels(scan)
 
 
-def saved_labels(pred: Path, num_points: int, owner: str) -> np.ndarray:
-    """The semantic ids of a ``.label`` file, which must hold one per point of ``owner``."""
+def saved_labels(pred: Path, num_points: int, num_classes: int) -> np.ndarray:
+    """The semantic ids of a ``.label`` file, which must hold one per point of its scan and
+    only unified ids 0..``num_classes``."""
     labels = kitti.semantic(kitti.read_labels(pred)).astype(np.int64)
-    if len(labels) != num_points:
-        raise BadFileError(pred, f"has {len(labels):,} labels but {owner} has {num_points:,} "
-                                 "points")
+    check_label_count(pred, len(labels), num_points)
+    if labels.max(initial=0) > num_classes:
+        raise BadFileError(pred, f"holds id {int(labels.max())}; the task has {num_classes} "
+                                 "classes (unified ids, as pcal predict writes without "
+                                 "--native)")
     return labels
 
 
@@ -183,7 +187,7 @@ def render_points_cmd(
     if color_by in ("intensity", "height"):
         panel = _value_panel(scan, color_by, points.name)
     elif color_by == "pred":
-        names, colors, labels = _predicted_classes(scan, checkpoint, pred, task, device, points)
+        names, colors, labels = _predicted_classes(scan, checkpoint, pred, task, device)
         panel = class_panel(scan[:, :3], labels, names, colors, f"{points.name}: prediction")
     else:
         raise OptionError("--color-by", f"unknown value {color_by!r} (choose intensity, "
@@ -201,7 +205,7 @@ def _value_panel(points: np.ndarray, color_by: str, name: str):
 
 
 def _predicted_classes(scan: np.ndarray, checkpoint: Path | None, pred: Path | None,
-                       task: str | None, device: str, points: Path):
+                       task: str | None, device: str):
     """(class names, colours, unified ids per point) from a model or a .label and a task."""
     if (checkpoint is None) == (pred is None):
         raise OptionError("--pred", "--color-by pred needs --checkpoint CKPT or --pred FILE")
@@ -215,11 +219,7 @@ def _predicted_classes(scan: np.ndarray, checkpoint: Path | None, pred: Path | N
     from pcal.datasets.classmaps import get_task
 
     cm = get_task(task)
-    labels = saved_labels(pred, len(scan), str(points))
-    if labels.max(initial=0) > cm.num_classes:
-        raise BadFileError(pred, f"holds id {int(labels.max())}; task {task} has "
-                                 f"{cm.num_classes} classes (unified ids, as pcal predict "
-                                 "writes without --native)")
+    labels = saved_labels(pred, len(scan), cm.num_classes)
     return list(cm.classes), [list(c) for c in cm.colors], labels
 
 

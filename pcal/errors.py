@@ -6,6 +6,7 @@ The CLI prints ``str(error)`` as one line and exits with code 2.
 from __future__ import annotations
 
 import errno
+import re
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -58,12 +59,16 @@ def warn(where: str | Path, reason: str) -> None:
     warnings.warn(PcalWarning(f"{where}: {reason}"), stacklevel=2)
 
 
+#: numpy's ``tofile`` on a full disk says only this (no errno).
+_SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")
+
+
 def os_reason(error: OSError) -> str:
     """What an OSError means, in lower-case words ("no space left on device (the disk is
     full)", "permission denied", ...)."""
-    if error.errno == errno.ENOSPC:
-        return "no space left on device (the disk is full)"
     reason = error.strerror or str(error)
+    if error.errno == errno.ENOSPC or _SHORT_WRITE.fullmatch(reason):
+        return "no space left on device (the disk is full)"
     return reason[:1].lower() + reason[1:]
 
 

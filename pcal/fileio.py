@@ -8,16 +8,26 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import os
 import sys
 import tempfile
+import tokenize
+import zipfile
+import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import yaml
 
-from pcal.errors import BadFileError, BusyError, WriteError, os_reason
+from pcal.errors import BadFileError, BusyError, PcalError, WriteError, os_reason
+
+#: What ``np.load`` raises for a damaged .npy / .npz (a bad header is parsed as Python
+#: tokens, a bad archive member fails in zip or zlib).
+NUMPY_READ_ERRORS = (OSError, ValueError, SyntaxError, EOFError, tokenize.TokenError,
+                     NotImplementedError, KeyError, zipfile.BadZipFile, zlib.error)
 
 
 def _read_umask() -> int:
@@ -220,3 +230,37 @@ def read_text(path: str | Path) -> str:
     except UnicodeDecodeError as e:
         raise BadFileError(path, f"not UTF-8 text (byte {e.object[e.start]:#04x} at offset "
                                  f"{e.start})") from None
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """YAML's safe loader without aliases (``*name``): a document of a few lines cannot
+    stand for billions of nodes."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed",
+                                              event.start_mark)
+        return super().compose_node(parent, index)
+
+
+def parse_json(path: str | Path, text: str, error: type[PcalError] = BadFileError):
+    """The JSON document ``text`` of ``path``; raises ``error`` naming ``path`` where it is
+    not valid JSON or is nested too deeply to read."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise error(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+    except RecursionError:
+        raise error(path, "not valid JSON here (nested too deeply)") from None
+
+
+def parse_yaml(path: str | Path, text: str, error: type[PcalError] = BadFileError):
+    """The YAML document ``text`` of ``path`` (safe, no aliases); raises ``error`` naming
+    ``path`` where it is not valid YAML or is nested too deeply to read."""
+    try:
+        return yaml.load(text, Loader=_NoAliasLoader)
+    except yaml.YAMLError as e:
+        raise error(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+    except RecursionError:
+        raise error(path, "not valid YAML here (nested too deeply)") from None

@@ -11,6 +11,7 @@ import torch
 import yaml
 
 from pcal.datasets import kitti
+from pcal.datasets.classmaps import get_task
 from pcal.datasets.unified import UnifiedDataset
 from pcal.select import rounds
 from pcal.select.store import LabelStore
@@ -205,11 +206,83 @@ CASES = [
      lambda t, u, s, c: ["evaluate", "--checkpoint", _checkpoint(
          t, c, lambda k: k["config"]["model"].update(width=0.5)), "--data", u],
      ["bad.pt", "its weights do not fit the network"], []),
+    ("store.json nested 100000 deep",
+     lambda t, u, s, c: (s / "store.json").write_text("[" * 100_000 + "]" * 100_000) and
+     ["store-info", "--store", s], ["store.json", "nested too deeply"], []),
+    ("pcal.yaml nested 100000 deep",
+     lambda t, u, s, c: (u / "pcal.yaml").write_text("[" * 100_000 + "]" * 100_000) and
+     ["info", "--data", u], ["pcal.yaml", "nested too deeply"], []),
+    ("--map nested 100000 deep",
+     lambda t, u, s, c: (t / "m.yaml").write_text("[" * 100_000 + "]" * 100_000) and
+     ["convert", "--data", make_kitti(t / "src", {"00": 1}), "--out", t / "o", "-f",
+      "semantickitti", "--map", t / "m.yaml"], ["m.yaml", "nested too deeply"], ["o"]),
+    ("a YAML alias bomb in pcal.yaml",
+     lambda t, u, s, c: (u / "pcal.yaml").write_text(
+         "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+             f"{chr(98 + i)}: &{chr(98 + i)} [*{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, "
+             f"*{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}]\n" for i in range(9))) and
+     ["info", "--data", u, "--json", t / "i.json"], ["pcal.yaml", "aliases"], ["i.json"]),
+    ("a class name that is a number",
+     lambda t, u, s, c: _edit_yaml(u / "pcal.yaml", lambda d: d["classes"][2].update(name=5))
+     or ["info", "--data", u], ["pcal.yaml", "class names must be words, got 5"], []),
+    ("two classes of one name in pcal.yaml",
+     lambda t, u, s, c: _edit_yaml(u / "pcal.yaml", lambda d: d["classes"][2].update(
+         name=d["classes"][1]["name"])) or ["info", "--data", u], ["pcal.yaml", "named twice"],
+     []),
+    ("an intensity scale of NaN",
+     lambda t, u, s, c: _edit_yaml(u / "pcal.yaml", lambda d: d.update(
+         intensity_scale=float("nan"))) or ["info", "--data", u],
+     ["pcal.yaml", "intensity_scale must be a positive number"], []),
+    ("train and val sharing a sequence",
+     lambda t, u, s, c: _edit_yaml(u / "pcal.yaml", lambda d: d["splits"].update(
+         val=d["splits"]["train"][:1])) or ["info", "--data", u],
+     ["pcal.yaml", "in both the train and val splits"], []),
+    ("two classes of one name in --map",
+     lambda t, u, s, c: _spoiled_map(t, lambda d: d["classes"][2].update(
+         name=d["classes"][1]["name"])) and
+     ["convert", "--data", make_kitti(t / "src", {"00": 1}), "--out", t / "o", "-f",
+      "semantickitti", "--map", t / "m.yaml"], ["m.yaml", "named twice"], ["o"]),
+    ("a --map source_format that is a list",
+     lambda t, u, s, c: _spoiled_map(t, lambda d: d.update(source_format=["a"])) and
+     ["convert", "--data", make_kitti(t / "src", {"00": 1}), "--out", t / "o", "-f",
+      "semantickitti", "--map", t / "m.yaml"], ["m.yaml", "source_format must be"], ["o"]),
+    ("predict an .npy with a broken header",
+     lambda t, u, s, c: (t / "b.npy").write_bytes(
+         b"\x93NUMPY\x01\x00v\x00{'descr': '<f4', 'fortran_order': False, 'shape': (64,   "
+         + b" " * 60 + b"\n") and
+     ["predict", t / "b.npy", "--checkpoint", c, "--out", t / "o"],
+     ["b.npy", "not a readable .npy array"], ["o"]),
+    ("simulate --range-max 1e9",
+     lambda t, u, s, c: ["simulate", "--out", t / "sim", "--sensor", "kitti64", "--scans", "1",
+                         "--range-max", "1e9"], ["--range-max", "at most 250 m"], ["sim"]),
+    ("ada --source-epochs -1",
+     lambda t, u, s, c: ["train", "--setting", "ada", "--data", u, "--source", u, "--init", c,
+                         "--out", t / "o", "--source-epochs", "-1"],
+     ["--source-epochs", "must be 0 or more"], ["o"]),
+    ("demo --real-data of a missing folder",
+     lambda t, u, s, c: ["demo", "--out", t / "demo", "--real-data", t / "nope"],
+     ["nope", "no such folder of real scans"], ["demo"]),
+    ("render-errors --pred with ids above C",
+     lambda t, u, s, c: kitti.write_labels(t / "p.label", np.full(1_500, 99, np.uint32)) or
+     ["render-errors", "--data", u, "--scan", "00/000000", "--pred", t / "p.label", "--out",
+      t / "e.png"], ["p.label", "holds id 99; the task has 19 classes"], ["e.png"]),
+    ("render-scan --color-by pred with ids above C",
+     lambda t, u, s, c: kitti.write_labels(t / "p.label", np.full(1_500, 99, np.uint32)) or
+     ["render-scan", "--data", u, "--scan", "00/000000", "--color-by", "pred", "--pred",
+      t / "p.label", "--out", t / "e.png"], ["p.label", "holds id 99"], ["e.png"]),
     ("--json into a folder",
      lambda t, u, s, c: (t / "e.json").mkdir() or
      ["evaluate", "--checkpoint", c, "--data", u, "--json", t / "e.json"],
      ["e.json: cannot write"], []),
 ]
+
+
+def _spoiled_map(tmp_path, change):
+    """The syn2kitti class map as a YAML file that ``change`` spoils."""
+    doc = get_task("syn2kitti").to_dict()
+    change(doc)
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(doc))
+    return tmp_path / "m.yaml"
 
 
 def _folder_for_scan(tmp_path):

@@ -12,9 +12,11 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import BadFileError, BusyError, WriteError
+from pcal.errors import BadFileError, BusyError, PcalError, WriteError
 from pcal.fileio import exclusive, lock_path
 from pcal.select import rounds
 from pcal.select.store import LabelStore
@@ -292,3 +294,98 @@ def test_a_full_disk_while_taking_a_lock_names_the_store(tmp_path, monkeypatch):
           exclusive(tmp_path / "store")):
         pass
     assert not (tmp_path / "store").exists()
+
+
+def test_a_short_write_of_numpy_is_said_to_be_a_full_disk():
+    from pcal.errors import os_reason
+
+    assert os_reason(OSError("115249 requested and 44032 written")) == \
+        "no space left on device (the disk is full)"
+    assert os_reason(OSError(errno.ENOSPC, "No space left on device")).endswith("disk is full)")
+    assert os_reason(OSError(errno.EACCES, "Permission denied")) == "permission denied"
+
+
+def test_eval_json_of_a_split_without_labels_is_strict_json():
+    from pcal.train.evaluation import Evaluation
+
+    result = Evaluation(["a", "b"], np.zeros((2, 2), np.int64), 1).to_dict()
+    text = json.dumps(result, allow_nan=False)  # raises on a bare NaN
+    assert json.loads(text)["miou"] is None
+
+
+_JSON = st.recursive(st.none() | st.booleans() | st.integers(-2**40, 2**40) |
+                     st.floats(allow_nan=False) | st.text(max_size=8),
+                     lambda inner: st.lists(inner, max_size=4) |
+                     st.dictionaries(st.text(max_size=8), inner, max_size=4), max_leaves=12)
+
+
+def _spoil(doc, choices, value):
+    """``doc`` with the node that ``choices`` walk to replaced by ``value`` (or removed)."""
+    node = doc
+    for choice in choices:
+        keys = list(node) if isinstance(node, dict) else list(range(len(node)))
+        if not keys:
+            break
+        key = keys[choice % len(keys)]
+        if not isinstance(node[key], dict | list) or choice % 7 == 0:
+            if value is _REMOVE and isinstance(node, dict):
+                del node[key]
+            else:
+                node[key] = None if value is _REMOVE else value
+            return doc
+        node = node[key]
+    return doc
+
+
+_REMOVE = object()
+
+
+@settings(max_examples=int(os.environ.get("PCAL_FUZZ_EXAMPLES", "25")), deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(choices=st.lists(st.integers(0, 100), min_size=1, max_size=6),
+       value=_JSON | st.just(_REMOVE))
+def test_a_spoiled_store_index_fails_only_with_pcal_errors(made, tmp_path_factory, choices,
+                                                           value):
+    data, _, run = made
+    store = tmp_path_factory.mktemp("fuzz") / "s"
+    shutil.copytree(run / "labels", store)
+    doc = json.loads((store / "store.json").read_text())
+    (store / "store.json").write_text(json.dumps(_spoil(doc, choices, value)))
+    dataset = UnifiedDataset(data)
+    try:
+        label_store = LabelStore(store)
+        label_store.check(dataset)
+        label_store.count(dataset).to_dict()
+        for scan_id in dataset.scan_ids(label_store.split):
+            label_store.load_scan(scan_id, dataset.load(scan_id).num_points)
+    except PcalError:
+        pass
+
+
+@settings(max_examples=int(os.environ.get("PCAL_FUZZ_EXAMPLES", "25")), deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=st.sampled_from(["queries", "labels", "labelled_round"]),
+       values=st.lists(st.integers(-2**20, 2**20), max_size=40),
+       shape=st.sampled_from(["same", "flat", "short"]))
+def test_a_spoiled_store_record_fails_only_with_pcal_errors(made, tmp_path_factory, name,
+                                                            values, shape):
+    data, _, run = made
+    store = tmp_path_factory.mktemp("fuzz") / "s"
+    shutil.copytree(run / "labels", store)
+
+    def change(arrays):
+        old = arrays[name]
+        new = old.copy().reshape(-1)
+        new[:len(values)] = np.asarray(values[:new.size], dtype=np.int64).astype(new.dtype)
+        arrays[name] = new.reshape(old.shape) if shape == "same" else \
+            new if shape == "flat" else new[:-1]
+
+    _spoil_record(store, change)
+    dataset = UnifiedDataset(data)
+    try:
+        label_store = LabelStore(store)
+        for scan_id in dataset.scan_ids("train"):
+            label_store.load_scan(scan_id, dataset.load(scan_id).num_points)
+            label_store.query_points(dataset.load(scan_id))
+    except PcalError:
+        pass

@@ -10,11 +10,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from pcal.datasets.formats import NativeFormat, get_format
-from pcal.errors import OptionError, lookup
-from pcal.fileio import read_text
+from pcal.errors import BadFileError, OptionError, lookup
+from pcal.fileio import parse_yaml, read_text
 
 #: Native formats and the raw ids each defines (id -> name).
 RAW_CLASSES: dict[str, dict[int, str]] = {
@@ -314,6 +313,9 @@ def class_map_from_dict(data: dict, path: Path) -> ClassMap:
             raise _bad(path, f"missing key {key!r}")
     user = {}
     for key in ("source_format", "target_format"):
+        if not isinstance(data[key], dict | str):
+            raise _bad(path, f"{key} must be a format's name or a mapping, not "
+                             f"{type(data[key]).__name__}")
         if isinstance(data[key], dict):
             fmt = _user_format(data[key], path, key)
             user[fmt.native.name] = fmt
@@ -326,8 +328,10 @@ def class_map_from_dict(data: dict, path: Path) -> ClassMap:
         raise _bad(path, "classes must be a list of 1 to 255 entries")
     parsed, seen = [], {"source": set(), "target": set()}
     for i, row in enumerate(rows, start=1):
-        if not isinstance(row, dict) or not isinstance(row.get("name"), str):
+        if not isinstance(row, dict) or not isinstance(row.get("name"), str) or not row["name"]:
             raise _bad(path, f"class {i} needs a name")
+        if any(row["name"] == p[0] for p in parsed):
+            raise _bad(path, f"class {row['name']!r} is named twice")
         if row.get("id", i) != i:
             raise _bad(path, f"class {row['name']!r} has id {row['id']}, expected {i}")
         color = row.get("color", [0, 0, 0])
@@ -379,8 +383,9 @@ def _user_format(data: dict, path: Path, key: str) -> UserFormat:
 def load_class_map(path: str | Path) -> ClassMap:
     """Read a user class map from YAML (the shape of :meth:`ClassMap.to_dict`)."""
     path = Path(path)
+    text = read_text(path)
     try:
-        data = yaml.safe_load(read_text(path))
-    except yaml.YAMLError as e:
-        raise _bad(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+        data = parse_yaml(path, text)
+    except BadFileError as e:
+        raise _bad(path, e.reason) from None
     return class_map_from_dict(data, path)

@@ -10,7 +10,7 @@ import yaml
 
 from pcal.datasets.classmaps import raw_id_table
 from pcal.errors import ManifestError
-from pcal.fileio import atomic_write_text, read_text
+from pcal.fileio import atomic_write_text, parse_yaml, read_text
 from pcal.schema import from_dict
 
 MANIFEST_NAME = "pcal.yaml"
@@ -78,10 +78,7 @@ def read_manifest(root: str | Path) -> Manifest:
     path = manifest_path(root)
     if not path.is_file():
         raise ManifestError(path, "no such file (not a dataset converted by pcal convert)")
-    try:
-        data = yaml.safe_load(read_text(path))
-    except yaml.YAMLError as e:
-        raise ManifestError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+    data = parse_yaml(path, read_text(path), ManifestError)
     if not isinstance(data, dict):
         raise ManifestError(path, "expected a YAML mapping")
     if data.get("format_version") != FORMAT_VERSION:
@@ -103,6 +100,22 @@ def _check_types(m: Manifest) -> None:
         raise ValueError("classes must be a list of {id, name, color}")
     if [c["id"] for c in m.classes] != list(range(1, len(m.classes) + 1)):
         raise ValueError("class ids must be 1..C in order")
+    names = m.class_names
+    bad = [n for n in names if not isinstance(n, str) or not n]
+    if bad:
+        raise ValueError(f"class names must be words, got {bad[0]!r}")
+    twice = [n for n in names if names.count(n) > 1]
+    if twice:
+        raise ValueError(f"class {twice[0]!r} is named twice")
+    for split, counts in m.point_counts.items():
+        if set(counts) - {"ignored", *names}:
+            raise ValueError(f"point_counts of split {split!r} name a class the dataset does "
+                             f"not have ({sorted(set(counts) - {'ignored', *names})[0]!r})")
+    if not 0 < m.intensity_scale < float("inf"):
+        raise ValueError(f"intensity_scale must be a positive number, got {m.intensity_scale}")
+    shared = set(m.splits.get("train", [])) & set(m.splits.get("val", []))
+    if shared:
+        raise ValueError(f"sequence {sorted(shared)[0]} is in both the train and val splits")
     for c in m.classes:
         rgb = c["color"]
         if not (isinstance(rgb, list) and len(rgb) == 3 and

@@ -18,7 +18,7 @@ import numpy as np
 
 from pcal.datasets.binfiles import read_records
 from pcal.errors import BadFileError
-from pcal.fileio import atomic_write_array, atomic_write_text, read_text
+from pcal.fileio import atomic_write_array, atomic_write_text, parse_json, read_text
 
 POINT_COLUMNS = 5
 INTENSITY_MAX = 255.0
@@ -72,10 +72,7 @@ def read_lidarseg(path: str | Path) -> np.ndarray:
 
 
 def _load_table(path: Path) -> list[dict]:
-    try:
-        table = json.loads(read_text(path))
-    except json.JSONDecodeError as e:
-        raise BadFileError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+    table = parse_json(path, read_text(path))
     if not isinstance(table, list) or not all(isinstance(r, dict) for r in table):
         raise BadFileError(path, "expected a JSON list of records")
     return table

@@ -15,6 +15,7 @@ import numpy as np
 from pcal.datasets.binfiles import file_size, read_records
 from pcal.datasets.scan import check_points
 from pcal.errors import BadFileError, warn
+from pcal.fileio import NUMPY_READ_ERRORS
 
 SUFFIXES = (".bin", ".ply", ".pcd", ".npy")
 
@@ -103,7 +104,7 @@ def warn_if_odd(path: Path, xyz: np.ndarray, intensity: np.ndarray | None) -> No
 def _read_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         array = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError, SyntaxError, EOFError) as e:
+    except NUMPY_READ_ERRORS as e:
         reason = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise BadFileError(path, f"not a readable .npy array ({reason})") from None
     if array.dtype.kind not in "fiu":

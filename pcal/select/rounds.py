@@ -14,6 +14,7 @@ from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError, check_seed
+from pcal.fileio import NUMPY_READ_ERRORS
 from pcal.select.store import (
     LabelStore,
     Round,
@@ -207,7 +208,7 @@ def probabilities_from_dir(root: Path) -> ProbabilitySource:
             probs = np.load(path, allow_pickle=False)
         except FileNotFoundError:
             raise BadFileError(path, "no such probabilities file") from None
-        except (OSError, ValueError) as e:
+        except NUMPY_READ_ERRORS as e:
             raise BadFileError(path, f"not a readable .npy array ({e})") from None
         if probs.ndim != 2:
             raise BadFileError(path, f"expected (N, C) probabilities, got shape {probs.shape}")

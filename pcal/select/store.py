@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import io
 import json
-import zipfile
-import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -26,7 +24,14 @@ from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import ManifestError, OptionError
-from pcal.fileio import atomic_write_bytes, atomic_write_text, exclusive, read_text
+from pcal.fileio import (
+    NUMPY_READ_ERRORS,
+    atomic_write_bytes,
+    atomic_write_text,
+    exclusive,
+    parse_json,
+    read_text,
+)
 from pcal.schema import from_dict
 from pcal.voxel import (
     COORD_LIMIT,
@@ -293,10 +298,7 @@ class LabelStore:
         """The index (read and checked on first use)."""
         if not self.index_path.is_file():
             raise ManifestError(self.index_path, "no such file (not a pcal label store)")
-        try:
-            data = json.loads(read_text(self.index_path))
-        except json.JSONDecodeError as e:
-            raise ManifestError(self.index_path, f"unreadable label store index ({e})") from None
+        data = parse_json(self.index_path, read_text(self.index_path), ManifestError)
         return StoreIndex.from_dict(data, self.index_path)
 
     def reload(self) -> LabelStore:
@@ -557,8 +559,7 @@ def _read_arrays(path: Path, names: tuple[str, ...]) -> list[np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as data:
             return [data[name] for name in names]
-    except (OSError, KeyError, ValueError, EOFError, NotImplementedError,
-            zipfile.BadZipFile, zlib.error) as e:
+    except NUMPY_READ_ERRORS as e:
         raise ManifestError(path, f"unreadable label store record "
                                   f"({str(e).splitlines()[0] if str(e) else type(e).__name__})"
                             ) from None

@@ -168,6 +168,10 @@ def _check_state(out: Path, state: dict) -> None:
         raise OptionError(out, "is not empty and holds no pcal simulation; choose another OUT")
 
 
+#: The longest range a simulated sensor may have (metres; the scene grows with it).
+MAX_RANGE = 250.0
+
+
 def simulate(out: str | Path, sensor: str, scans: int, sequences: int = 1, seed: int = 0,
              range_max: float | None = None, workers: int = 1,
              on_scan: Callable[[], None] | None = None) -> SimulationSummary:
@@ -175,9 +179,10 @@ def simulate(out: str | Path, sensor: str, scans: int, sequences: int = 1, seed:
     out = Path(out)
     domain = get_domain(sensor)
     check_seed(seed)
-    if range_max is not None and not domain.sensor.range_min < range_max < float("inf"):
+    if range_max is not None and not domain.sensor.range_min < range_max <= MAX_RANGE:
         raise OptionError("--range-max", f"must exceed the sensor's minimum range "
-                                         f"{domain.sensor.range_min} m")
+                                         f"{domain.sensor.range_min} m and be at most "
+                                         f"{MAX_RANGE:g} m, got {range_max}")
     jobs = plan_jobs(domain, scans, sequences)
     state = {"sensor": sensor, "scans": scans, "sequences": sequences, "seed": seed,
              "range_max": range_max}

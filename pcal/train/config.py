@@ -10,12 +10,11 @@ single fields. :meth:`TrainConfig.check` is the one validation for the CLI and l
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pcal.errors import BadFileError, OptionError, check_seed
-from pcal.fileio import read_text
+from pcal.fileio import parse_json, parse_yaml, read_text
 from pcal.nn import MODELS
 from pcal.schema import from_dict
 from pcal.voxel import check_voxel_size
@@ -323,6 +322,8 @@ class TrainConfig:
         for option, value in (("--budget", s.budget), ("--rounds-every", s.rounds_every)):
             if value < 1:
                 raise OptionError(option, f"must be at least 1, got {value}")
+        if self.ada.epochs is not None and self.ada.epochs < 0:
+            raise OptionError("--source-epochs", f"must be 0 or more, got {self.ada.epochs}")
         if self.setting in ("asfda", "ada") and self.model.init is None:
             raise OptionError("--init", f"--setting {self.setting} starts from a source "
                                         "checkpoint: give --init SOURCE_CKPT")
@@ -357,17 +358,14 @@ def load_config(path: str | Path, **options) -> TrainConfig:
     """The config in the YAML or JSON file ``path`` with flat ``options`` (those not None)
     set over it; raises :class:`BadFileError` naming the file for a bad one and
     :class:`OptionError` where the setting or run folder is given nowhere."""
-    import yaml
-
     path = Path(path)
     if not path.is_file():
         raise BadFileError(path, "no such run config (a YAML file or a run's config.json)")
     text = read_text(path)
     try:
-        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as e:
-        reason = str(e).splitlines()[0]
-        raise BadFileError(path, f"not a readable run config ({reason})") from None
+        data = parse_json(path, text) if path.suffix == ".json" else parse_yaml(path, text)
+    except BadFileError as e:
+        raise BadFileError(path, f"not a readable run config ({e.reason})") from None
     partial = from_dict(_Partial, data if data is not None else {}, path, "run config",
                         BadFileError)
     given = {k: str(v) if isinstance(v, Path) else v for k, v in options.items()

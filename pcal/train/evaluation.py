@@ -40,8 +40,11 @@ class Evaluation:
         return float(np.nan_to_num(self.ious, nan=0.0).mean())
 
     def to_dict(self) -> dict:
-        """Plain data for JSON (n/a classes as null)."""
-        return {"miou": self.miou, "miou_absent_as_zero": self.miou_absent_as_zero,
+        """Plain data for JSON (n/a classes, and the mIoU of a split with no labelled point,
+        as null)."""
+        miou = self.miou
+        return {"miou": miou if np.isfinite(miou) else None,
+                "miou_absent_as_zero": self.miou_absent_as_zero,
                 "scans": self.scans,
                 "iou": {n: (None if np.isnan(v) else float(v))
                         for n, v in zip(self.class_names, self.ious)},
