@@ -241,7 +241,7 @@ def test_store_api_commits_marks_and_reloads(pool, tmp_path):
     assert other.totals == store.totals
     index = json.loads(store.index_path.read_text())
     assert list(index) == ["format", "dataset", "voxel_size", "rounding", "point_cap", "rounds",
-                           "totals", "data"]
+                           "totals", "data", "run"]
     assert index["data"] == str(pool.root)  # the converted dataset, shown by store-info
     assert index["rounds"][0]["annotated"] is True
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import pickle
+import re
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -109,12 +110,14 @@ def _torch_load(path: Path, device: str, weights_only: bool):
     try:
         return torch.load(path, map_location=device, weights_only=weights_only)
     except pickle.UnpicklingError as e:
-        if weights_only and "weights only load failed" in str(e).lower():
+        if weights_only and re.search(r"Unsupported (global|class)", str(e)):
             raise BadFileError(path, "holds Python objects that loading it would run (a "
                                      "checkpoint of an older pcal, or not pcal's); if you "
                                      "trust it, convert it: pcal convert-checkpoint "
                                      f"{path} --out NEW.pt") from None
-        raise BadFileError(path, f"not a readable checkpoint ({_first_line(e)})") from None
+        reason = next((line.strip() for line in str(e).splitlines()
+                       if "WeightsUnpickler error" in line), _first_line(e))
+        raise BadFileError(path, f"not a readable checkpoint ({reason[:120]})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, UnicodeDecodeError,
             ValueError, RecursionError) as e:
         raise BadFileError(path, f"not a readable checkpoint ({_first_line(e)})") from None
