@@ -59,6 +59,13 @@ def warn(where: str | Path, reason: str) -> None:
     warnings.warn(PcalWarning(f"{where}: {reason}"), stacklevel=2)
 
 
+def first_line(error: BaseException) -> str:
+    """The first line of an exception's message, or its type's name where it has none (for a
+    reason quoted in one line)."""
+    text = str(error)
+    return text.splitlines()[0] if text else type(error).__name__
+
+
 #: numpy's ``tofile`` on a full disk says only this (no errno).
 _SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")
 

@@ -139,8 +139,7 @@ def exclusive(path: str | Path) -> Iterator[None]:
     real = Path(path).resolve()
     made = not real.exists()
     try:
-        real.mkdir(parents=True, exist_ok=True)
-        fd = _locked(real, path, folder=True)
+        fd = _locked(real, path, folder=True)  # makes the folder where missing
     except OSError as e:
         raise WriteError(path, f"cannot take its lock: {os_reason(e)}") from None
     try:

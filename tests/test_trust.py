@@ -134,10 +134,13 @@ def _edit(path, change):
     (lambda d: d.pop("totals"), "missing key 'totals'"),
     (lambda d: d.pop("rounding"), "missing key 'rounding'"),
     (lambda d: d.pop("run"), "missing key 'run'"),
-    (lambda d: d["totals"].pop("open_voxels"), "'totals' has no 'open_voxels'"),
-    (lambda d: d["totals"].update(points="many"), "'totals.points' is 'many'"),
+    (lambda d: d["totals"].pop("open_voxels"),
+     "invalid label store totals: missing key 'open_voxels'"),
+    (lambda d: d["totals"].update(points="many"),
+     "invalid label store totals: 'points' is 'many', not int"),
     (lambda d: d["totals"]["class_counts"].pop("car"), "'totals.class_counts'"),
-    (lambda d: d["dataset"].update(scans="2"), "'dataset.scans' is '2'"),
+    (lambda d: d["dataset"].update(scans="2"),
+     "invalid label store dataset: 'scans' is '2', not int"),
     (lambda d: d["rounds"][1].update(round=5), "rounds are numbered [1, 5]"),
     (lambda d: d["rounds"][0].pop("mode"), "missing key 'mode'"),
     (lambda d: d["run"].pop("budget"), "missing key 'budget'"),
@@ -201,7 +204,7 @@ def test_render_frequency_counts_the_records_after_a_killed_annotation(made, tmp
 def test_a_format_1_store_reads_as_a_store_of_no_run(made, tmp_path, run_cli):
     _, store = _store_copy(made, tmp_path)
     _edit(store / "store.json", lambda d: (d.pop("run"), d.update(format=1)))
-    assert LabelStore(store).index.owner is None
+    assert LabelStore(store).index.run is None
     assert run_cli("store-info", "--store", store).exit_code == 0
 
 
@@ -239,7 +242,7 @@ def test_a_moved_run_resumes_and_its_store_follows(made, tmp_path):
     data, _, run = made
     shutil.copytree(run, tmp_path / "moved")
     fit(_al(data, tmp_path / "moved", epochs=3), resume=True)
-    owner = LabelStore(tmp_path / "moved" / "labels").index.owner
+    owner = LabelStore(tmp_path / "moved" / "labels").index.run
     assert owner.out == str((tmp_path / "moved").resolve()) and owner.rounds == 2
 
 

@@ -108,9 +108,10 @@ def _check_types(m: Manifest) -> None:
     if twice:
         raise ValueError(f"class {twice[0]!r} is named twice")
     for split, counts in m.point_counts.items():
-        if set(counts) - {"ignored", *names}:
+        unknown = sorted(set(counts) - {"ignored", *names})
+        if unknown:
             raise ValueError(f"point_counts of split {split!r} name a class the dataset does "
-                             f"not have ({sorted(set(counts) - {'ignored', *names})[0]!r})")
+                             f"not have ({unknown[0]!r})")
     if not 0 < m.intensity_scale < float("inf"):
         raise ValueError(f"intensity_scale must be a positive number, got {m.intensity_scale}")
     shared = set(m.splits.get("train", [])) & set(m.splits.get("val", []))

@@ -14,7 +14,7 @@ import numpy as np
 
 from pcal.datasets.binfiles import file_size, read_records
 from pcal.datasets.scan import check_points
-from pcal.errors import BadFileError, warn
+from pcal.errors import BadFileError, first_line, warn
 from pcal.fileio import NUMPY_READ_ERRORS
 
 SUFFIXES = (".bin", ".ply", ".pcd", ".npy")
@@ -105,8 +105,7 @@ def _read_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         array = np.load(path, mmap_mode="r", allow_pickle=False)
     except NUMPY_READ_ERRORS as e:
-        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise BadFileError(path, f"not a readable .npy array ({reason})") from None
+        raise BadFileError(path, f"not a readable .npy array ({first_line(e)})") from None
     if array.dtype.kind not in "fiu":
         raise BadFileError(path, f"expected numbers, got an array of {array.dtype}")
     if array.ndim != 2 or array.shape[1] < 3:

@@ -194,12 +194,12 @@ class LabellingSession:
         if points is not None and (points.dtype != bool or points.shape != query.labels.shape):
             raise OptionError("selection", f"does not cover the voxel's {len(query.labels)} "
                                            "points")
-        self._remember(editor, scan_id, voxel)
+        edit = self._remember(editor, scan_id, voxel, query)
         query.labels[slice(None) if points is None else points] = class_id
         self._bump(scan_id, query)
         if save or query.saved:
             self._write(scan_id, query, saved=True)
-        self._undo[-1].version = query.version
+        edit.version = query.version
 
     def save(self, scan_id: str, voxel: int, editor: int = 0, seen: int | None = None) -> None:
         """Write voxel ``voxel`` as shown to the store (accepting pre-filled labels); raises
@@ -210,9 +210,9 @@ class LabellingSession:
             missing = int((query.labels == UNLABELLED).sum())
             raise OptionError("voxel", f"{missing} of its {len(query.labels)} points have no "
                                        "label yet")
-        self._remember(editor, scan_id, voxel)
+        edit = self._remember(editor, scan_id, voxel, query)
         self._write(scan_id, query, saved=True)
-        self._undo[-1].version = query.version
+        edit.version = query.version
 
     def undo(self, editor: int = 0) -> tuple[str, int] | None:
         """Take back tab ``editor``'s last edit (reopening a voxel in the store where the
@@ -222,14 +222,12 @@ class LabellingSession:
                       if self._undo[i].editor == editor), None)
         if index is None:
             return None
-        edit = self._undo[index]
+        edit = self._undo.pop(index)
         query = self.voxel(edit.scan_id, edit.voxel)
         if query.version != edit.version:
-            del self._undo[index]
             raise StaleEditError("undo", f"voxel {edit.voxel + 1} of scan {edit.scan_id} was "
-                                    "changed in another tab after your edit; its labels now "
-                                    "are shown")
-        del self._undo[index]
+                                         "changed in another tab after your edit; its labels "
+                                         "now are shown")
         was_saved = query.saved
         query.labels[:] = edit.labels
         self._bump(edit.scan_id, query)
@@ -257,9 +255,12 @@ class LabellingSession:
             self.store.mark_annotated(self.store.count(self.dataset))
             self._writing = False
 
-    def _remember(self, editor: int, scan_id: str, voxel: int) -> None:
-        query = self.voxel(scan_id, voxel)
-        self._undo.append(Edit(editor, scan_id, voxel, query.labels.copy(), query.saved))
+    def _remember(self, editor: int, scan_id: str, voxel: int, query: VoxelQuery) -> Edit:
+        """Record voxel ``voxel`` (``query``) as it is before ``editor``'s edit; the edit sets
+        the version it leaves."""
+        edit = Edit(editor, scan_id, voxel, query.labels.copy(), query.saved)
+        self._undo.append(edit)
+        return edit
 
     def _write(self, scan_id: str, query: VoxelQuery, saved: bool) -> None:
         """Write the scan's record with ``query`` answered (``saved``) or open again."""

@@ -23,7 +23,7 @@ import numpy as np
 from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import ManifestError, OptionError
+from pcal.errors import ManifestError, OptionError, first_line
 from pcal.fileio import (
     NUMPY_READ_ERRORS,
     atomic_write_bytes,
@@ -49,13 +49,33 @@ FORMAT = 2
 #: The format before stores recorded their run (read as a store of no run, written as 2).
 LEGACY_FORMAT = 1
 INDEX_NAME = "store.json"
-#: What ties a store to a dataset split (:meth:`LabelStore.identity`).
-_IDENTITY_KEYS = ("task", "source_path", "split", "scans", "classes")
-_IDENTITY_TYPES = {"task": str, "source_path": str, "split": str, "scans": int, "classes": list}
-#: The keys of a counted ``totals`` entry and their types (an uncounted one is ``{}``).
-_TOTALS_TYPES = {"scans": int, "points": int, "labelled_points": int, "labelled_share": float,
-                 "annotated_voxels": int, "open_voxels": int, "voxels_per_scan": float,
-                 "voxels_per_scan_max": int, "class_counts": dict}
+
+
+@dataclass
+class StoreDataset:
+    """What ties a store to a dataset split (:meth:`LabelStore.identity`): the task, the
+    converted dataset's source, the split, its scan count and the class names."""
+
+    task: str
+    source_path: str
+    split: str
+    scans: int
+    classes: list[str]
+
+
+@dataclass
+class TotalsRecord:
+    """The index's ``totals`` once counted (:meth:`Totals.to_dict`; ``{}`` while not)."""
+
+    scans: int
+    points: int
+    labelled_points: int
+    labelled_share: float
+    annotated_voxels: int
+    open_voxels: int
+    voxels_per_scan: float
+    voxels_per_scan_max: int
+    class_counts: dict[str, int]
 
 
 @dataclass
@@ -154,7 +174,7 @@ class StoreIndex:
     rounds: list[Round] = field(default_factory=list)
     totals: dict = field(default_factory=dict)
     data: str | None = None
-    run: dict | None = None
+    run: RunBudget | None = None
     format: int = FORMAT
 
     @classmethod
@@ -168,7 +188,7 @@ class StoreIndex:
         index = from_dict(cls, data, path, "label store index", required=True)
         index.rounds = [from_dict(Round, r, path, "label store round", required=True)
                         for r in index.rounds]
-        _check_identity(path, index.dataset)
+        from_dict(StoreDataset, index.dataset, path, "label store dataset", required=True)
         if not 0 < index.voxel_size < float("inf") or index.rounding not in ROUNDINGS:
             raise ManifestError(path, f"invalid label store index: voxel_size "
                                       f"{index.voxel_size}, rounding {index.rounding!r}")
@@ -180,18 +200,17 @@ class StoreIndex:
         if numbers != list(range(1, len(numbers) + 1)):
             raise ManifestError(path, f"invalid label store index: rounds are numbered "
                                       f"{numbers}, not 1..{len(numbers)}")
-        _check_totals(path, index.totals, index.dataset["classes"])
+        if index.totals:
+            _check_counts(path, from_dict(TotalsRecord, index.totals, path,
+                                          "label store totals", required=True),
+                          index.dataset["classes"])
         if index.run is not None:
-            run = from_dict(RunBudget, index.run, path, "label store run", required=True)
+            index.run = run = from_dict(RunBudget, index.run, path, "label store run",
+                                        required=True)
             if run.budget < 1 or run.rounds < 1:
                 raise ManifestError(path, f"invalid label store run: budget {run.budget} in "
                                           f"{run.rounds} rounds")
         return index
-
-    @property
-    def owner(self) -> RunBudget | None:
-        """The training run that owns the store, if any."""
-        return RunBudget(**self.run) if self.run is not None else None
 
     def to_dict(self) -> dict:
         """Plain data for ``store.json`` (the format first)."""
@@ -310,8 +329,8 @@ class LabelStore:
     def identity(dataset: UnifiedDataset, split: str) -> dict:
         """What ties a store to a dataset split."""
         m = dataset.manifest
-        values = (m.task, m.source_path, split, len(dataset.scan_ids(split)), m.class_names)
-        return dict(zip(_IDENTITY_KEYS, values))
+        return asdict(StoreDataset(m.task, m.source_path, split, len(dataset.scan_ids(split)),
+                                   m.class_names))
 
     def create_or_check(self, dataset: UnifiedDataset, split: str, voxel_size: float,
                         rounding: str = "floor", cap: int | str = "all",
@@ -323,7 +342,7 @@ class LabelStore:
                 raise OptionError(self.root, "is not empty and is not a label store")
             self.__dict__["index"] = StoreIndex(self.identity(dataset, split), voxel_size,
                                                 rounding, cap, data=str(dataset.root),
-                                                run=asdict(run) if run else None)
+                                                run=run)
             self._write_index()
             return
         self.check(dataset, split, voxel_size, rounding, cap)
@@ -333,7 +352,7 @@ class LabelStore:
         """Refuse a selection that is not the owning run's: ``pcal select`` (``run`` None)
         on a run's store, a run of another budget, or a store past ``run``'s budget. A run
         whose folder moved takes its store along (the new folder is recorded)."""
-        owner = self.index.owner
+        owner = self.index.run
         if run is None:
             if owner is not None:
                 raise OptionError(self.root, f"belongs to the training run {owner.out} "
@@ -349,8 +368,8 @@ class LabelStore:
         if len(self.rounds) > run.rounds:
             raise OptionError(self.root, f"holds {len(self.rounds)} rounds, past the run's "
                                          f"budget of {run.rounds}")
-        if owner is None or owner.out != run.out:
-            self.index.run = asdict(run)
+        if owner != run:  # the same budget: a new run folder, or a store of no run yet
+            self.index.run = run
             self._write_index()
 
     def check(self, dataset: UnifiedDataset, split: str | None = None,
@@ -510,47 +529,16 @@ class LabelStore:
                           fsync=True)
 
 
-def _check_identity(path: Path, identity: dict) -> None:
-    """Raise :class:`ManifestError` unless ``identity`` has every key of a store's dataset,
-    each of its type."""
-    for key, kind in _IDENTITY_TYPES.items():
-        value = identity.get(key)
-        if key not in identity:
-            raise ManifestError(path, f"invalid label store index: 'dataset' has no {key!r}")
-        if not isinstance(value, kind) or isinstance(value, bool) or \
-                (kind is list and not all(isinstance(n, str) for n in value)):
-            raise ManifestError(path, f"invalid label store index: 'dataset.{key}' is "
-                                      f"{value!r:.40}, not {kind.__name__}")
-    unknown = sorted(set(identity) - set(_IDENTITY_TYPES))
-    if unknown:
-        raise ManifestError(path, f"invalid label store index: 'dataset' has unknown key "
-                                  f"{unknown[0]!r}")
-
-
-def _check_totals(path: Path, totals: dict, class_names: list[str]) -> None:
-    """Raise :class:`ManifestError` unless ``totals`` is ``{}`` (not counted) or every count
-    of :class:`Totals`, of its type, with a class count for ignored and each class."""
-    if not totals:
-        return
-    for key, kind in _TOTALS_TYPES.items():
-        if key not in totals:
-            raise ManifestError(path, f"invalid label store index: 'totals' has no {key!r}")
-        value = totals[key]
-        numeric = kind in (int, float) and isinstance(value, int | float) and \
-            not isinstance(value, bool) and (kind is float or isinstance(value, int))
-        if not (numeric or (kind is dict and isinstance(value, dict))) or \
-                (kind is not dict and not 0 <= value < float("inf")):
-            raise ManifestError(path, f"invalid label store index: 'totals.{key}' is "
-                                      f"{value!r:.40}")
-    counts = totals["class_counts"]
-    if list(counts) != ["ignored", *class_names] or not all(
-            isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts.values()):
+def _check_counts(path: Path, totals: TotalsRecord, class_names: list[str]) -> None:
+    """Raise :class:`ManifestError` unless the counts are finite and not negative, with a
+    class count for ignored and each class of ``class_names``."""
+    for key, value in asdict(totals).items():
+        if key != "class_counts" and not 0 <= value < float("inf"):
+            raise ManifestError(path, f"invalid label store totals: {key!r} is {value!r}")
+    if list(totals.class_counts) != ["ignored", *class_names] or \
+            min(totals.class_counts.values(), default=0) < 0:
         raise ManifestError(path, "invalid label store index: 'totals.class_counts' is not a "
                                   "count per class (ignored and each class of the dataset)")
-    unknown = sorted(set(totals) - set(_TOTALS_TYPES))
-    if unknown:
-        raise ManifestError(path, f"invalid label store index: 'totals' has unknown key "
-                                  f"{unknown[0]!r}")
 
 
 def _read_arrays(path: Path, names: tuple[str, ...]) -> list[np.ndarray]:
@@ -560,9 +548,7 @@ def _read_arrays(path: Path, names: tuple[str, ...]) -> list[np.ndarray]:
         with np.load(path, allow_pickle=False) as data:
             return [data[name] for name in names]
     except NUMPY_READ_ERRORS as e:
-        raise ManifestError(path, f"unreadable label store record "
-                                  f"({str(e).splitlines()[0] if str(e) else type(e).__name__})"
-                            ) from None
+        raise ManifestError(path, f"unreadable label store record ({first_line(e)})") from None
 
 
 def _check_queries(path: Path, queries: np.ndarray) -> None:
@@ -634,11 +620,10 @@ class Totals:
         """Plain data for the index and JSON output."""
         counts = self.class_counts if self.class_counts is not None else \
             np.zeros(len(self.class_names) + 1, np.int64)
-        return {
-            "scans": self.scans, "points": self.points, "labelled_points": self.labelled_points,
-            "labelled_share": self.labelled_points / self.points if self.points else 0.0,
-            "annotated_voxels": self.annotated_voxels, "open_voxels": self.open_voxels,
-            "voxels_per_scan": self.annotated_voxels / self.scans if self.scans else 0.0,
-            "voxels_per_scan_max": self.voxels_per_scan_max,
-            "class_counts": {n: int(c) for n, c in zip(["ignored", *self.class_names], counts)},
-        }
+        return asdict(TotalsRecord(
+            self.scans, self.points, self.labelled_points,
+            self.labelled_points / self.points if self.points else 0.0,
+            self.annotated_voxels, self.open_voxels,
+            self.annotated_voxels / self.scans if self.scans else 0.0,
+            self.voxels_per_scan_max,
+            {n: int(c) for n, c in zip(["ignored", *self.class_names], counts)}))

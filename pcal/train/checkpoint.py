@@ -20,7 +20,7 @@ import torch
 
 from pcal.datasets.classmaps import raw_id_table
 from pcal.datasets.manifest import Manifest
-from pcal.errors import BadFileError, OptionError, WriteError
+from pcal.errors import BadFileError, OptionError, WriteError, first_line
 from pcal.fileio import atomic_path
 from pcal.nn import MODELS, build_network
 from pcal.schema import from_dict
@@ -80,9 +80,8 @@ def save_checkpoint(path: str | Path, checkpoint: dict) -> None:
         try:
             torch.save({"format": FORMAT, **checkpoint}, tmp)
         except RuntimeError as e:  # torch reports a failed write (a full disk) this way
-            reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise WriteError(path, f"cannot write the checkpoint ({reason}); is the disk "
-                                   "full?") from None
+            raise WriteError(path, f"cannot write the checkpoint ({first_line(e)}); is the "
+                                   "disk full?") from None
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
@@ -116,15 +115,11 @@ def _torch_load(path: Path, device: str, weights_only: bool):
                                      "trust it, convert it: pcal convert-checkpoint "
                                      f"{path} --out NEW.pt") from None
         reason = next((line.strip() for line in str(e).splitlines()
-                       if "WeightsUnpickler error" in line), _first_line(e))
+                       if "WeightsUnpickler error" in line), first_line(e))
         raise BadFileError(path, f"not a readable checkpoint ({reason[:120]})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, UnicodeDecodeError,
             ValueError, RecursionError) as e:
-        raise BadFileError(path, f"not a readable checkpoint ({_first_line(e)})") from None
-
-
-def _first_line(error: BaseException) -> str:
-    return str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise BadFileError(path, f"not a readable checkpoint ({first_line(e)})") from None
 
 
 def convert_legacy(path: str | Path, out: str | Path) -> None:
@@ -203,8 +198,8 @@ def load_weights(model: torch.nn.Module, checkpoint: dict, path: str | Path) -> 
     try:
         model.load_state_dict(checkpoint["model"])
     except (RuntimeError, KeyError, TypeError) as e:
-        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise BadFileError(path, f"its weights do not fit the network ({reason[:120]})") from None
+        raise BadFileError(path, f"its weights do not fit the network "
+                                 f"({first_line(e)[:120]})") from None
 
 
 def build_model(config: TrainConfig, num_classes: int) -> torch.nn.Module:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import BadFileError, OptionError
+from pcal.errors import BadFileError, OptionError, first_line
 from pcal.fileio import atomic_write_text, exclusive, read_text
 from pcal.select.store import LabelStore
 from pcal.train.active import (
@@ -408,9 +408,8 @@ def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device,
             raise ValueError("a momentum buffer's shape is not its weight's")
         _set_rng_state(checkpoint["rng"])
     except (ValueError, TypeError, KeyError, RuntimeError, AttributeError, IndexError) as e:
-        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise BadFileError(path, f"invalid checkpoint: its optimizer, scaler or RNG state "
-                                 f"cannot be restored ({reason[:120]})") from None
+                                 f"cannot be restored ({first_line(e)[:120]})") from None
     if ranks.main:
         _truncate_metrics(path.parent / METRICS_NAME, checkpoint["epoch"])
     return {k: checkpoint[k] for k in ("epoch", "step", "best_score", "initial_val_miou")
