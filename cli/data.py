@@ -76,6 +76,10 @@ def convert_cmd(
     raw_intensity: Annotated[bool, typer.Option(help="Keep intensities as the format stores "
                                                 "them (nuScenes 0-255, as the official code) "
                                                 "instead of scaling them to [0, 1].")] = False,
+    copy: Annotated[bool, typer.Option(help="Write every point file, where pcal would "
+                                       "hard-link one whose bytes need no change to the "
+                                       "source's (a tool that edits a linked file in place "
+                                       "edits the source dataset).")] = False,
 ) -> None:
     """Convert a native dataset (SemanticKITTI, SemanticPOSS, SynLiDAR, nuScenes-lidarseg) into pcal's unified layout with a task's class map."""  # noqa: E501
     class_map = resolve_class_map(task, map_file)
@@ -92,13 +96,17 @@ def convert_cmd(
         summary = convert(
             data, out, format, class_map, side=side, sequences=split_list(sequences),
             pairs=pairs, workers=workers, seed=seed, overwrite=overwrite,
-            raw_intensity=raw_intensity,
+            raw_intensity=raw_intensity, copy=copy,
             on_plan=on_plan, on_scan=lambda nbytes: progress.advance(bar, nbytes),
         )
     finally:
         if progress.live.is_started:
             progress.stop()
     print_summary(summary)
+
+
+HARD_LINKS = ("A hard link is the source's file itself (no disk used): a tool that edits it in "
+              "place edits the source dataset. pcal convert --copy writes copies.")
 
 
 def print_summary(summary: ConversionSummary) -> None:
@@ -110,9 +118,10 @@ def print_summary(summary: ConversionSummary) -> None:
                   f"({summary.bytes_read / 1e6:.1f} MB in {summary.seconds:.2f} s, "
                   f"{mb_per_s:.0f} MB/s)")
     console.print("Scans per split: " + ", ".join(f"{k} {v}" for k, v in summary.scans.items()))
-    console.print(f"Point files: {summary.linked_scans:,} hard-linked to the source's (their "
-                  f"bytes need no change: no disk used), {total - summary.linked_scans:,} "
-                  "written")
+    console.print(f"Point files: {total - summary.linked_scans:,} written, "
+                  f"{summary.linked_scans:,} hard links to the source's files")
+    if summary.linked_scans:
+        console.print(f"[yellow]{HARD_LINKS}[/]")
     console.print(class_table("Points per class", summary.point_counts()))
     if summary.unknown_ids:
         ids = ", ".join(f"{k} ({v:,} points)" for k, v in sorted(summary.unknown_ids.items()))
@@ -167,7 +176,12 @@ def info_cmd(
             f" [red](manifest says {m.scan_counts.get(split)})[/]"
         facts.add_row(f"split {split}",
                       f"{counted(on_disk, 'scan')}{note}; sequences {', '.join(seqs)}")
+    linked = ds.hard_linked_scans()
+    facts.add_row("point files", f"{linked:,} of {counted(len(ds.scan_ids()), 'scan')} hard "
+                                 "links (shared with another dataset)")
     console.print(facts)
+    if linked:
+        console.print(f"[yellow]{HARD_LINKS}[/]")
     console.print(class_table("Points per class", m.point_counts))
 
 

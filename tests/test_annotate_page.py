@@ -165,7 +165,10 @@ def test_a_killed_server_leaves_the_store_intact(browser, sample, run_cli):
     assert np.all(record_of(dataset, store).labels[points[0]] == 3)  # the person's label kept
 
 
-def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, tmp_path):
+@pytest.fixture
+def two_scans(tmp_path):
+    """The kitti64 sample with a second scan (its first, again), converted, with a label
+    store of one open round (2 voxels a scan)."""
     native = tmp_path / "native"
     shutil.copytree(REPO / "data_samples" / "kitti64", native)
     sample = native / "sequences" / "00"
@@ -175,6 +178,11 @@ def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, tmp_p
     dataset = UnifiedDataset(tmp_path / "u")
     store = LabelStore(tmp_path / "labels")
     rounds.select_round(dataset, store, "random", None, per_round=2)
+    return dataset, store
+
+
+def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, two_scans):
+    dataset, store = two_scans
     server, address = start_server(dataset.root, store.root)
     try:
         page = open_page(browser, address)
@@ -289,3 +297,47 @@ def test_a_page_without_the_token_or_from_another_origin_is_refused(browser, sam
         output = stop_server(server)
     assert "Refused a connection: no valid token" in output
     assert "Refused a connection: a page of another origin (http://evil.example)" in output
+
+
+def test_a_forged_scan_id_from_the_tab_is_refused_in_the_page(browser, two_scans):
+    """The tab rewrites its choice of scan 00/000001 into a path on its way to the server (as
+    a hand-made client could send it): the page's messages to its websocket worker are
+    forged."""
+    dataset, store = two_scans
+    server, address = start_server(dataset.root, store.root)
+    try:
+        context = browser.new_context(viewport=VIEWPORT)
+        context.add_init_script(FORGE_SCAN % ("00/000001 (0/2)", "../../etc/passwd (0/2)"))
+        page = context.new_page()
+        page.goto(address)
+        wait_for_text(page, r"Scan 00/000000 · voxel 1 of 2 \(open\)")
+        page.locator('input[role="combobox"][value="00/000000 (0/2)"]').click()
+        page.get_by_role("option", name="00/000001 (0/2)").click()
+        wait_for_text(page, r"Not done: '\.\./\.\./etc/passwd \(0/2\)' is not a scan of "
+                            "round 1")
+        assert page.evaluate("() => window.forged") == 1
+        wait_for_text(page, r"Scan 00/000000 · voxel 1 of 2 \(open\)")  # where it was
+        page.mouse.click(VIEWPORT["width"] // 3, VIEWPORT["height"] // 2)
+        page.keyboard.press("1")  # and not stuck: the next key labels and saves
+        wait_for_text(page, "1 of 4 voxels saved")
+    finally:
+        output = stop_server(server)
+    assert "Traceback" not in output
+
+
+#: A page script that replaces one string by another in every message the page posts to a
+#: worker (viser's websocket runs in one).
+FORGE_SCAN = """
+window.forged = 0;
+const forge = (x) => {
+  if (x === %r) { window.forged += 1; return %r; }
+  if (Array.isArray(x)) return x.map(forge);
+  if (x && typeof x === "object" && Object.getPrototypeOf(x) === Object.prototype)
+    return Object.fromEntries(Object.entries(x).map(([k, v]) => [k, forge(v)]));
+  return x;
+};
+const post = Worker.prototype.postMessage;
+Worker.prototype.postMessage = function (data, ...rest) {
+  return post.call(this, forge(data), ...rest);
+};
+"""

@@ -251,3 +251,41 @@ def load_class_map_roundtrip(cm, tmp_path):
 
     (tmp_path / "again.yaml").write_text(yaml.safe_dump(cm.to_dict()))
     return load_class_map(tmp_path / "again.yaml").to_dict()
+
+
+def test_copy_writes_every_point_file_and_info_counts_the_links(tmp_path, run_cli):
+    import os
+
+    src = make_kitti(tmp_path / "src", {"00": 2})
+    linked = run_cli("convert", "--data", src, "--out", tmp_path / "out", "-f", "semantickitti",
+                     "--task", "syn2kitti")
+    assert "2 hard links to the source's files" in linked.stdout
+    assert "edits the source dataset" in linked.stdout
+    assert "2 of 2 scans hard links" in run_cli("info", "--data", tmp_path / "out").stdout
+    copied = run_cli("convert", "--data", src, "--out", tmp_path / "copy", "-f", "semantickitti",
+                     "--task", "syn2kitti", "--copy")
+    assert copied.exit_code == 0, copied.output
+    assert "0 hard links" in copied.stdout and "edits the source" not in copied.stdout
+    assert not os.path.samefile(kitti.scan_path(src, "00", 0),
+                                kitti.scan_path(tmp_path / "copy", "00", 0))
+    assert "0 of 2 scans hard links" in run_cli("info", "--data", tmp_path / "copy").stdout
+
+
+def test_convert_warns_once_of_scans_with_points_at_the_origin(tmp_path):
+    import warnings
+
+    from pcal.errors import PcalWarning
+
+    src = make_kitti(tmp_path / "src", {"00": 3})
+    for i in (1, 2):
+        path = kitti.scan_path(src, "00", i)
+        points = np.fromfile(path, np.float32).reshape(-1, 4)
+        points[:50, :3] = 0  # 25% no-return points
+        points.tofile(path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary = convert(src, tmp_path / "out", "semantickitti", TASKS["syn2kitti"])
+    (said,) = [str(w.message) for w in caught if issubclass(w.category, PcalWarning)]
+    assert said.startswith(str(kitti.scan_path(src, "00", 1)))
+    assert "25% of its points lie at (0, 0, 0)" in said and "(2 of the 3 scans alike)" in said
+    assert summary.to_dict()["odd_scans"]["origin"]["scans"] == 2

@@ -174,3 +174,16 @@ def test_odd_scans_read_with_a_warning(tmp_path):
     kitti.write_labels(tmp_path / "000000.bin", labels)  # a .label renamed .bin
     (said,) = _warnings_of(tmp_path / "000000.bin")
     assert "integers read as float32, such as a .label file named .bin?" in said
+
+
+@pytest.mark.parametrize("suffix, header", [
+    (".ply", "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float z\n"
+             "end_header\n1 2\n3 4\n"),
+    (".pcd", "VERSION .7\nFIELDS x y\nSIZE 4 4\nTYPE F F\nCOUNT 1 1\nWIDTH 2\nHEIGHT 1\n"
+             "POINTS 2\nDATA ascii\n1 2\n3 4\n")])
+def test_a_point_file_without_a_coordinate_is_refused(tmp_path, suffix, header):
+    path = tmp_path / f"s{suffix}"
+    path.write_text(header)
+    missing = "y" if suffix == ".ply" else "z"
+    with pytest.raises(BadFileError, match=f"its header declares no {missing} coordinate"):
+        read_point_file(path)

@@ -5,6 +5,7 @@ import torch
 
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
+from pcal.datasets.unified import UnifiedDataset
 from tests.helpers import assert_one_line_error, make_kitti, small_dataset
 
 TRAIN = ("train", "--setting", "target-only", "--width", "0.25", "--epochs", "1",
@@ -144,6 +145,17 @@ def test_evaluate_saved_predictions(trained, tmp_path, run_cli):
     assert_one_line_error(run_cli("evaluate", "--pred", tmp_path / "unified", "--data", data),
                           "000000.label", "label 0 at point 0 is not one of the unified ids")
     assert_one_line_error(run_cli("evaluate", "--data", data), "give --checkpoint or --pred")
+    native = tmp_path / "native/sequences/08/predictions/000000.label"
+    raw = np.fromfile(native, np.uint32)
+    raw[:500] = 0  # SemanticKITTI's "unlabeled": false negatives of their true class
+    raw.tofile(native)
+    result = run_cli("evaluate", "--pred", tmp_path / "native", "--native", "--data", data,
+                     "--json", tmp_path / "c.json")
+    assert result.exit_code == 0, result.output
+    c = json.loads((tmp_path / "c.json").read_text())
+    truth = UnifiedDataset(data).load("08/000000").labels
+    assert sum(c["predicted_ignored"].values()) == int((truth[:500] > 0).sum())
+    assert c["miou"] < a["miou"]
 
 
 def test_a_finished_run_is_extended_by_resume_with_more_epochs(tmp_path, run_cli):

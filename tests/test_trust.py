@@ -182,6 +182,21 @@ def test_a_spoiled_store_record_is_refused_when_read(made, tmp_path, run_cli, ch
         assert_one_line_error(run_cli(*args), path.name, fragment)
 
 
+def test_export_writes_nothing_where_a_later_record_is_spoiled(made, tmp_path, run_cli):
+    data = made[0]
+    store = tmp_path / "st"
+    selected = run_cli("select", "--data", data, "--store", store, "--strategy", "random")
+    assert selected.exit_code == 0
+    last = sorted((store / "scans").rglob("*.npz"))[-1]
+    with np.load(last) as f:
+        arrays = dict(f)
+    arrays["queries"][0, 4] = 2
+    np.savez_compressed(last, **arrays)
+    assert_one_line_error(run_cli("export-queries", "--data", data, "--store", store, "--out",
+                                  tmp_path / "q"), last.name, "annotated flag is not 0 or 1")
+    assert not any((tmp_path / "q").rglob("*.*"))
+
+
 def test_render_frequency_counts_the_records_after_a_killed_annotation(made, tmp_path,
                                                                        run_cli, monkeypatch):
     from pcal.render import frequency

@@ -26,6 +26,7 @@ from pcal.datasets.binfiles import record_count
 from pcal.datasets.classmaps import ClassMap, check_side
 from pcal.datasets.formats import VAL_SHARE, NativeFormat
 from pcal.datasets.manifest import Manifest, write_manifest
+from pcal.datasets.pointfile import oddities
 from pcal.datasets.scan import check_label_count, check_points
 from pcal.errors import BadFileError, OptionError, check_seed, warn
 from pcal.fileio import atomic_write_text, exclusive_beside, hard_link, read_text
@@ -73,6 +74,8 @@ class ConversionSummary:
     linked_scans: int = 0
     bytes_read: int = 0
     seconds: float = 0.0
+    #: kind of :func:`~pcal.datasets.pointfile.oddities` -> (scans, the first, its message)
+    odd_scans: dict[str, tuple[int, Path, str]] = field(default_factory=dict)
 
     @property
     def points(self) -> int:
@@ -93,6 +96,8 @@ class ConversionSummary:
             "unknown_ids": {int(k): int(v) for k, v in sorted(self.unknown_ids.items())},
             "skipped": [{"path": p, "why": w} for p, w in self.skipped],
             "intensity_clipped": self.intensity_clipped, "linked_scans": self.linked_scans,
+            "odd_scans": {kind: {"scans": n, "first": str(path), "why": why}
+                          for kind, (n, path, why) in self.odd_scans.items()},
             "bytes_read": self.bytes_read, "seconds": round(self.seconds, 3),
         }
 
@@ -218,7 +223,9 @@ class _ScanResult:
     unknown_ids: dict[int, int]
     intensity_clipped: int
     bytes_read: int
+    scan: Path
     linked: bool = False
+    oddities: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -231,6 +238,7 @@ class _ScanConverter:
     defined: np.ndarray
     num_classes: int
     clip_intensity: bool = True
+    link: bool = True
 
     def _link_unchanged(self, p: PlannedScan, native: np.ndarray, points: np.ndarray) -> bool:
         """Hard-link the converted points to the source where they are its very bytes (a
@@ -239,7 +247,8 @@ class _ScanConverter:
         unchanged = (native.dtype == np.float32 and native.shape[1] == kitti.POINT_COLUMNS
                      and p.scan.stat().st_size == points.nbytes
                      and np.array_equal(native[:, 3], points[:, 3]))
-        return unchanged and hard_link(p.scan, kitti.scan_path(self.out, p.sequence, p.index))
+        target = kitti.scan_path(self.out, p.sequence, p.index)
+        return self.link and unchanged and hard_link(p.scan, target)
 
     def __call__(self, p: PlannedScan) -> _ScanResult:
         read_points, read_labels, _, _ = _LAYOUTS[self.fmt.layout]
@@ -274,7 +283,9 @@ class _ScanConverter:
             unknown_ids=unknown,
             intensity_clipped=clipped,
             bytes_read=native.nbytes + raw.nbytes,
+            scan=p.scan,
             linked=linked,
+            oddities=oddities(native[:, :3], native[:, 3]),
         )
 
 
@@ -353,12 +364,13 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
             overwrite: bool = False,
             on_scan: Callable[[int], None] | None = None,
             on_plan: Callable[[int, int], None] | None = None,
-            raw_intensity: bool = False) -> ConversionSummary:
+            raw_intensity: bool = False, copy: bool = False) -> ConversionSummary:
     """Convert the native dataset at ``src`` into the unified layout at ``out``.
 
     Intensities are scaled to [0, 1] (nuScenes' 0-255 divided by 255; values outside clipped
     and counted); with ``raw_intensity`` they are kept as the format stores them (the official
-    code feeds nuScenes' 0-255 beside KITTI's 0-1 remission).
+    code feeds nuScenes' 0-255 beside KITTI's 0-1 remission). A point file whose bytes need
+    no change is a hard link to the source's (no disk used) unless ``copy``.
 
     ``on_plan(scans, bytes)`` is called once the plan is checked, ``on_scan(bytes)`` after each
     scan. Raises a :class:`~pcal.errors.PcalError` naming the file and the problem; ``out`` is
@@ -388,7 +400,8 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
         staging = out.with_name(f".{out.name}.converting")
         shutil.rmtree(staging, ignore_errors=True)
         converter = _ScanConverter(staging, native, class_map.lookup_table(side), defined,
-                                   class_map.num_classes, clip_intensity=not raw_intensity)
+                                   class_map.num_classes, clip_intensity=not raw_intensity,
+                                   link=not copy)
         summary = ConversionSummary(out=out, class_names=list(class_map.classes), skipped=skipped)
         try:
             with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
@@ -409,6 +422,7 @@ def convert(src: str | Path, out: str | Path, fmt: str, class_map: ClassMap,
             shutil.rmtree(staging, ignore_errors=True)
             raise
         _warn_if_mostly_ignored(summary, fmt)
+        _warn_of_odd_scans(summary)
         return summary
 
 
@@ -425,6 +439,13 @@ def _warn_if_mostly_ignored(summary: ConversionSummary, fmt: str) -> None:
                           f"or of raw ids {fmt} does not define: is --format {fmt} right?")
 
 
+def _warn_of_odd_scans(summary: ConversionSummary) -> None:
+    """One warning per kind of :func:`~pcal.datasets.pointfile.oddities`, on its first scan."""
+    total = sum(summary.scans.values())
+    for scans, first, why in summary.odd_scans.values():
+        warn(first, f"{why} ({scans:,} of the {total:,} scans alike)")
+
+
 def _add(summary: ConversionSummary, r: _ScanResult) -> None:
     summary.scans[r.split] += 1
     if r.split in summary.class_counts:
@@ -435,6 +456,9 @@ def _add(summary: ConversionSummary, r: _ScanResult) -> None:
     summary.intensity_clipped += r.intensity_clipped
     summary.linked_scans += r.linked
     summary.bytes_read += r.bytes_read
+    for kind, why in r.oddities.items():
+        scans, first, first_why = summary.odd_scans.get(kind, (0, r.scan, why))
+        summary.odd_scans[kind] = (scans + 1, first, first_why)
 
 
 def _manifest(src: Path, fmt: NativeFormat, class_map: ClassMap, side: str,

@@ -34,8 +34,38 @@ def _bin_columns(path: Path, columns: int | None) -> int:
     return 5 if path.name.endswith(".pcd.bin") else 4
 
 
+#: The header lines read at most to find a PLY's vertex properties or a PCD's fields.
+HEADER_LINES = 200
+
+
+def _header_fields(path: Path) -> set[str] | None:
+    """The names of a PLY's vertex properties or a PCD's FIELDS, from its text header; None
+    where the header does not say (Open3D's parser then has the last word)."""
+    fields: set[str] = set()
+    in_vertex = False
+    with open(path, "rb") as f:
+        for _, raw in zip(range(HEADER_LINES), f):
+            words = raw.decode("latin-1").split()
+            if not words:
+                continue
+            if words[0] in ("end_header", "DATA"):
+                return fields
+            if words[0] == "FIELDS":
+                fields.update(words[1:])
+            elif words[0] == "element":
+                in_vertex = words[1:2] == ["vertex"]
+            elif words[0] == "property" and in_vertex:
+                fields.add(words[-1])
+    return None
+
+
 def _read_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     import open3d as o3d  # heavy import, only for PLY / PCD
+
+    fields = _header_fields(path)
+    if fields is not None and (missing := [c for c in "xyz" if c not in fields]):
+        raise BadFileError(path, f"its header declares no {', '.join(missing)} coordinate "
+                                 "(Open3D would read garbage in its place)")
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     with _native_stderr() as said:
@@ -79,26 +109,39 @@ ORIGIN_SHARE = 0.1
 SUBNORMAL_SHARE = 0.5
 
 
-def warn_if_odd(path: Path, xyz: np.ndarray, intensity: np.ndarray | None) -> None:
-    """Warn (:func:`pcal.errors.warn`) of a scan that reads but is probably not what was
-    meant: many points at the origin (no-return points), no intensity channel, or a file of
-    integers read as floats (a ``.label`` renamed ``.bin``)."""
+def oddities(xyz: np.ndarray, intensity: np.ndarray | None) -> dict[str, str]:
+    """What makes a scan that reads probably not what was meant, kind -> message:
+    ``integers`` (a file of integers read as floats, a ``.label`` renamed ``.bin``),
+    ``origin`` (many points at the origin: no-return points), ``no-intensity``.
+
+    Examples
+    --------
+    >>> sorted(oddities(np.zeros((4, 3), np.float32), None))
+    ['no-intensity', 'origin']
+    """
     xyz = np.asarray(xyz)
     if not len(xyz):
-        return
+        return {}
     values = np.abs(xyz.astype(np.float32, copy=False))
     subnormal = float(((values > 0) & (values < np.finfo(np.float32).tiny)).mean())
     if subnormal > SUBNORMAL_SHARE:
-        warn(path, f"{100 * subnormal:.0f}% of its values are tiny non-zero floats: integers "
-                   "read as float32, such as a .label file named .bin?")
-        return
+        return {"integers": f"{100 * subnormal:.0f}% of its values are tiny non-zero floats: "
+                            "integers read as float32, such as a .label file named .bin?"}
+    found = {}
     at_origin = float(np.all(xyz == 0, axis=1).mean())
     if at_origin > ORIGIN_SHARE:
-        warn(path, f"{100 * at_origin:.0f}% of its points lie at (0, 0, 0), no-return points "
-                   "of the sensor? They are kept")
+        found["origin"] = (f"{100 * at_origin:.0f}% of its points lie at (0, 0, 0), no-return "
+                           "points of the sensor? They are kept")
     if intensity is None:
-        warn(path, "has no intensity channel: every point gets intensity 0, which a model "
-                   "trained with intensity has not seen")
+        found["no-intensity"] = ("has no intensity channel: every point gets intensity 0, "
+                                 "which a model trained with intensity has not seen")
+    return found
+
+
+def warn_if_odd(path: Path, xyz: np.ndarray, intensity: np.ndarray | None) -> None:
+    """Warn (:func:`pcal.errors.warn`) of each of the scan's :func:`oddities`."""
+    for message in oddities(xyz, intensity).values():
+        warn(path, message)
 
 
 def _read_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None]:

@@ -58,6 +58,11 @@ class UnifiedDataset:
             raise BadFileError(self.root, f"has no scan {scan_id} (no file {points})")
         return points, kitti.label_path(self.root, sequence, index)
 
+    def hard_linked_scans(self) -> int:
+        """The scans whose point file has other names too (``pcal convert``'s hard links to
+        the source's files)."""
+        return sum(self.paths(scan_id)[0].stat().st_nlink > 1 for scan_id in self.scan_ids())
+
     def load(self, scan_id: str, with_labels: bool = True) -> Scan:
         """Load one scan: memory-mapped float32 (N, 4) points and int64 unified labels, checked
         (finite, in range; labels 0..C)."""

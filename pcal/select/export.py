@@ -23,13 +23,16 @@ def export_queries(dataset: UnifiedDataset, store: LabelStore, out: Path,
     The JSON holds ``scan``, ``voxel_size`` and ``queries``: objects with ``round``,
     ``voxel_key`` [i, j, k], ``bounds`` [[x, y, z] min, max] in metres, ``point_indices`` and
     ``num_points``. The PLY is the scan with the queried points red, the rest grey. Returns the
-    number of scans written.
+    number of scans written; writes nothing where a record of the store is spoiled.
     """
     import open3d as o3d  # heavy: loaded on first use
 
     store.check(dataset)
+    scan_ids = dataset.scan_ids(store.split)
+    for scan_id in scan_ids:  # a spoiled record stops the export before it writes a file
+        store.load_scan(scan_id, dataset.load(scan_id, with_labels=False).num_points)
     written = 0
-    for scan_id in dataset.scan_ids(store.split):
+    for scan_id in scan_ids:
         scan = dataset.load(scan_id, with_labels=False)
         queries = store.open_query_points(scan)
         if len(queries):

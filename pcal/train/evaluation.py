@@ -12,27 +12,29 @@ from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
-from pcal.train.metrics import confusion_matrix, iou_per_class, mean_iou
+from pcal.train.metrics import confusion_matrix, ignored_predictions, iou_per_class, mean_iou
 from pcal.train.predictor import Predictor
 
 
 @dataclass
 class Evaluation:
-    """The confusion matrix of a split and what follows from it."""
+    """The confusion matrix of a split and what follows from it; ``ignored`` counts the points
+    of each true class predicted as an ignored class (native raw id 0, say): false negatives."""
 
     class_names: list[str]
     confusion: np.ndarray
     scans: int
+    ignored: np.ndarray | None = None
 
     @property
     def ious(self) -> np.ndarray:
         """IoU per class (NaN: n/a, the class is in neither ground truth nor predictions)."""
-        return iou_per_class(self.confusion)
+        return iou_per_class(self.confusion, self.ignored)
 
     @property
     def miou(self) -> float:
         """mIoU over the classes that are not n/a."""
-        return mean_iou(self.confusion)
+        return mean_iou(self.confusion, self.ignored)
 
     @property
     def miou_absent_as_zero(self) -> float:
@@ -48,7 +50,9 @@ class Evaluation:
                 "scans": self.scans,
                 "iou": {n: (None if np.isnan(v) else float(v))
                         for n, v in zip(self.class_names, self.ious)},
-                "confusion": self.confusion.tolist()}
+                "confusion": self.confusion.tolist(),
+                **({} if self.ignored is None else
+                   {"predicted_ignored": dict(zip(self.class_names, self.ignored.tolist()))})}
 
 
 def evaluate_split(predictor: Predictor, dataset: UnifiedDataset, split: str,
@@ -105,15 +109,18 @@ def evaluate_predictions(data: str | Path, split: str, predictions: str | Path,
 def _as_unified(path: Path, pred: np.ndarray, raw_to_unified: dict[int, int] | None,
                 num_classes: int) -> np.ndarray:
     """Unified ids 1..C of predictions in unified ids, or in raw ids (through the map; the
-    lower 16 bits, as KITTI labels)."""
+    lower 16 bits, as KITTI labels), where raw id 0 and the raw ids the map sends to 0 (the
+    ignored classes, such as SemanticKITTI's "unlabeled") become 0."""
     if raw_to_unified is not None:
         raw = pred & 0xFFFF
         table = np.full(int(raw.max(initial=0)) + 1, -1, dtype=np.int64)
+        table[0] = 0  # "unlabeled" (SemanticKITTI), "noise" (nuScenes): an ignored class
         for r, u in raw_to_unified.items():
             if r < len(table):
                 table[r] = u
         pred = table[raw]
-    bad = (pred < 1) | (pred > num_classes)
+    lowest = 0 if raw_to_unified is not None else 1
+    bad = (pred < lowest) | (pred > num_classes)
     if bad.any():
         first = int(np.flatnonzero(bad)[0])
         kind = "raw ids of the dataset's classes" if raw_to_unified is not None else \
@@ -131,12 +138,16 @@ def _evaluate(dataset: UnifiedDataset, split: str, predicted: Callable[[Scan], n
         raise OptionError("--split", f"{dataset.root} has no scans in split {split!r}")
     num_classes = dataset.manifest.num_classes
     confusion = np.zeros((num_classes, num_classes), dtype=np.int64)
+    ignored = np.zeros(num_classes, dtype=np.int64)
     for scan_id in scan_ids:
         scan = dataset.load(scan_id)
-        confusion += confusion_matrix(scan.labels, predicted(scan), num_classes)
+        pred = predicted(scan)
+        confusion += confusion_matrix(scan.labels, pred, num_classes)
+        ignored += ignored_predictions(scan.labels, pred, num_classes)
         if on_scan is not None:
             on_scan()
-    return Evaluation(dataset.manifest.class_names, confusion, len(scan_ids))
+    return Evaluation(dataset.manifest.class_names, confusion, len(scan_ids),
+                      ignored if ignored.any() else None)
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data: str | Path, split: str = "val",
