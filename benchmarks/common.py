@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+from pcal.threads import cpu_name
+
+__all__ = ["REAL_DATA", "REAL_SEQUENCE", "cpu_name", "median_time"]
 
 #: The real sample scans: ``PCAL_REAL_DATA``, or ``../shared/data/real`` beside the repository.
 REAL_DATA = Path(os.environ.get("PCAL_REAL_DATA",
@@ -25,21 +28,3 @@ def median_time(fn: Callable[[], object], runs: int) -> float:
         fn()
         times.append(time.perf_counter() - start)
     return statistics.median(times)
-
-
-def cpu_name(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """The CPU's model name with its family and model numbers (``AMD EPYC (family 26, model
-    2)``), else the architecture: runs on two CPU models round floats differently, so their
-    models differ slightly, and one name (``AMD EPYC``) covers several generations."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        text = ""
-    fields = {}  # the first processor's: every processor repeats the same keys
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        fields.setdefault(key.strip(), value.strip())
-    name = fields.get("model name") or platform.processor() or platform.machine()
-    numbers = [f"{label} {fields[key]}" for key, label in (("cpu family", "family"),
-                                                            ("model", "model")) if fields.get(key)]
-    return f"{name} ({', '.join(numbers)})" if numbers else name

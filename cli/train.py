@@ -122,6 +122,10 @@ def train_cmd(
     lr_per_sample: Annotated[float | None, _opt("The official rule's learning rate per scan "
                                                 "of a step (default 0.01: 0.16 at batch 16). "
                                                 "E.g. --lr-per-sample 0.005.")] = None,
+    finetune_lr_factor: Annotated[float | None, _opt(
+        "ASFDA / ADA: a factor on the peak learning rate of the fine-tuning of the source "
+        "model (default 1, the official rule; pcal's experiments use 0.1). E.g. "
+        "--finetune-lr-factor 0.1.")] = None,
     schedule: Annotated[str | None, _opt(f"{listed(SCHEDULES)}: one warm-up epoch, then "
                                          "cosine (official, the default: from and down to "
                                          "0.001 x lr). E.g. --schedule cosine-to-zero.")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import os
+import platform
 import statistics
 import sys
 import time
@@ -61,6 +62,24 @@ def physical_cores(cpuinfo: Path = Path("/proc/cpuinfo")) -> int:
         if fields.get("processor", "").isdigit() and int(fields["processor"]) in allowed:
             cores.add((fields.get("physical id"), fields.get("core id", fields["processor"])))
     return len(cores) or len(allowed)
+
+
+def cpu_name(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's model name with its family and model numbers (``AMD EPYC (family 26, model
+    2)``), else the architecture: runs on two CPU models round floats differently, so their
+    models differ slightly, and one name (``AMD EPYC``) covers several generations."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        text = ""
+    fields: dict[str, str] = {}  # the first processor's: every processor repeats the keys
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or platform.processor() or platform.machine()
+    numbers = [f"{label} {fields[key]}" for key, label in (("cpu family", "family"),
+                                                            ("model", "model")) if fields.get(key)]
+    return f"{name} ({', '.join(numbers)})" if numbers else name
 
 
 def busy_elsewhere(proc: Path = Path("/proc"), samples: int = 3,

@@ -67,13 +67,16 @@ class ModelOptions:
 @dataclass(frozen=True)
 class ScheduleOptions:
     """Epochs (None: :data:`DEFAULT_EPOCHS`), scans per step (None: 16, ADA 8), the peak
-    learning rate (None: ``lr_per_sample`` x scans per step x processes) and its schedule."""
+    learning rate (None: ``lr_per_sample`` x scans per step x processes), its schedule, and
+    the factor on that peak of a run that fine-tunes a source model (ASFDA, ADA; 1: the
+    official code, which re-warms the source model to the from-scratch peak)."""
 
     epochs: int | None = None
     batch_size: int | None = None
     lr: float | None = None
     lr_per_sample: float = 0.01
     name: str = "official"
+    finetune_lr_factor: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -133,7 +136,7 @@ OPTIONS: dict[str, tuple[str | None, str]] = {
     "outputs": ("model", "outputs"),
     "epochs": ("schedule", "epochs"), "batch_size": ("schedule", "batch_size"),
     "lr": ("schedule", "lr"), "lr_per_sample": ("schedule", "lr_per_sample"),
-    "schedule": ("schedule", "name"),
+    "schedule": ("schedule", "name"), "finetune_lr_factor": ("schedule", "finetune_lr_factor"),
     "loss": ("loss", "name"), "label_smoothing": ("loss", "label_smoothing"),
     "clip_grad_norm": ("loss", "clip_grad_norm"), "loss_on": ("loss", "over"),
     "strategy": ("selection", "strategy"), "budget": ("selection", "budget"),
@@ -236,16 +239,26 @@ class TrainConfig:
         return 8 if self.setting == "ada" else 16
 
     def peak_lr(self, processes: int = 1) -> float:
-        """``schedule.lr``, or the official rule: lr per sample x scans per step x processes.
+        """``schedule.lr``, or the official rule: lr per sample x scans per step x processes;
+        times ``finetune_lr_factor`` where the setting fine-tunes a source model.
 
         Examples
         --------
         >>> TrainConfig("al", "o").peak_lr(), TrainConfig("ada", "o").peak_lr()
         (0.16, 0.08)
+        >>> TrainConfig.of("asfda", "d", "o", finetune_lr_factor=0.1).peak_lr()
+        0.016
         """
-        if self.schedule.lr is not None:
-            return self.schedule.lr
-        return round(self.schedule.lr_per_sample * self.scans_per_step * processes, 12)
+        lr = self.schedule.lr
+        if lr is None:
+            lr = self.schedule.lr_per_sample * self.scans_per_step * processes
+        factor = self.schedule.finetune_lr_factor if self.fine_tunes else 1.0
+        return round(lr * factor, 12)
+
+    @property
+    def fine_tunes(self) -> bool:
+        """Whether the setting starts from a source model (ASFDA, ADA)."""
+        return self.setting in ("asfda", "ada")
 
     @property
     def active(self) -> bool:
@@ -292,6 +305,8 @@ class TrainConfig:
         for where, value in ((("model", "width"), self.model.width),
                              (("schedule", "lr"), self.peak_lr()),
                              (("schedule", "lr_per_sample"), self.schedule.lr_per_sample),
+                             (("schedule", "finetune_lr_factor"),
+                              self.schedule.finetune_lr_factor),
                              (("loss", "clip_grad_norm"), self.loss.clip_grad_norm or 1.0)):
             if not 0 < value < float("inf"):
                 raise OptionError(_option(*where), f"must be a positive number, got {value}")
@@ -324,7 +339,7 @@ class TrainConfig:
                 raise OptionError(option, f"must be at least 1, got {value}")
         if self.ada.epochs is not None and self.ada.epochs < 0:
             raise OptionError("--source-epochs", f"must be 0 or more, got {self.ada.epochs}")
-        if self.setting in ("asfda", "ada") and self.model.init is None:
+        if self.fine_tunes and self.model.init is None:
             raise OptionError("--init", f"--setting {self.setting} starts from a source "
                                         "checkpoint: give --init SOURCE_CKPT")
         if self.setting == "ada" and self.ada.source is None:

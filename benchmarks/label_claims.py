@@ -1,0 +1,176 @@
+"""The label-efficiency campaign's claims table: each of the paper's claims, the paper's
+figure, pcal's figure with its 95% interval over paired seeds, and a verdict; as Markdown and
+JSON, and copied into the README between its markers.
+
+Verdicts: an ordering claim ("A above B") is *reproduced* where the paired interval of A - B
+lies above 0, *not reproduced* where it lies below, *inconclusive* where it holds 0 (or one
+seed gives no interval). A share claim is reproduced where its interval lies at or above the
+low end of the paper's range, not reproduced where it lies below, inconclusive where it holds
+it. A budget claim is reproduced where the
+budget that reaches 90% of Target-only may be the paper's 5 voxels per scan (the interval's
+low end at most 5), not reproduced where it lies above, inconclusive where fewer than two
+seeds reach 90% within the budgets run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from pcal.experiments.report import budget_rows, cell_rows
+from pcal.experiments.results import (
+    RunResult,
+    Table,
+    by_cell,
+    difference,
+    fmt,
+    gain_of_longer,
+    mious,
+)
+from pcal.experiments.simulated import SIMULATED_TASKS
+from pcal.fileio import atomic_write_text
+from pcal.stats import Interval
+
+_TASKS = {task.replace("->", "-"): task for task in SIMULATED_TASKS}
+
+README_START, README_END = "<!-- label-efficiency claims: start -->", \
+    "<!-- label-efficiency claims: end -->"
+#: The paper's Table 1: VCD with 5 voxels per scan as % of fully supervised.
+PAPER_SHARE = (79.0, 98.0)
+PAPER_BUDGET = 5
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One row: what is claimed, where, the paper's figure, pcal's, and the verdict."""
+
+    claim: str
+    task: str
+    paper: str
+    value: Interval | None
+    verdict: str
+
+    def to_dict(self) -> dict:
+        return {"claim": self.claim, "task": self.task, "paper": self.paper,
+                "value": None if self.value is None else self.value.to_dict(),
+                "verdict": self.verdict}
+
+
+def load_tables(results: Path) -> dict[str, Table]:
+    """task folder (e.g. ``base/synthetic-kitti64``) -> its results by cell."""
+    tables: dict[str, list[RunResult]] = {}
+    for path in sorted(results.glob("*/*/*/seed*.json")):
+        key = f"{path.parents[2].name}/{path.parents[1].name}"
+        tables.setdefault(key, []).append(RunResult.read(path))
+    return {key: by_cell(rows) for key, rows in tables.items()}
+
+
+def ordering(value: Interval | None) -> str:
+    if value is None:
+        return "not run yet"
+    if value.n < 2 or math.isnan(value.low):
+        return "inconclusive (one seed)"
+    if value.low > 0:
+        return "reproduced"
+    return "not reproduced" if value.high < 0 else "inconclusive"
+
+
+def reaches(value: Interval | None, low: float) -> str:
+    if value is None:
+        return "not run yet"
+    if value.n < 2 or math.isnan(value.low):
+        return "inconclusive (one seed)"
+    if value.low >= low:
+        return "reproduced"
+    return "not reproduced" if value.high < low else "inconclusive"
+
+
+def claims_of(task: str, table: Table) -> list[Claim]:
+    """The claims one task's results test."""
+    def diff(a: str, b: str) -> Interval | None:
+        return difference(mious(table, a), mious(table, b))
+
+    rows = {row["cell"]: row for row in cell_rows(table)}
+    found = []
+    for a, b, claim in (("asfda-vcd", "source-only", "ASFDA above Source-only"),
+                        ("ada-vcd", "asfda-vcd", "ADA above ASFDA"),
+                        ("asfda-vcd", "al-vcd", "ASFDA above AL")):
+        value = diff(a, b)
+        found.append(Claim(f"{claim} (VCD, points)", task, "> 0", value, ordering(value)))
+    for setting in ("al", "asfda", "ada"):
+        value = diff(f"{setting}-vcd", f"{setting}-random")
+        found.append(Claim(f"VCD above Random, {setting.upper()}, 5 voxels/scan (points)", task,
+                           "> 0", value, ordering(value)))
+    for setting in ("al", "asfda", "ada"):
+        value = rows.get(f"{setting}-vcd", {}).get("of_target_only")
+        found.append(Claim(f"{setting.upper()}-VCD, % of Target-only (equal steps)", task,
+                           f"{PAPER_SHARE[0]:.0f}-{PAPER_SHARE[1]:.0f}%", value,
+                           reaches(value, PAPER_SHARE[0])))
+    return found
+
+
+def budget_claims(task: str, table: Table) -> list[Claim]:
+    """Voxels per scan to reach 90% of Target-only, per setting and strategy with a curve."""
+    found = []
+    for name, _, by_level in budget_rows(table):
+        value, missed = by_level[90.0]
+        verdict = ("inconclusive (fewer than two seeds reach 90%)" if value is None or
+                   value.n < 2 else "reproduced" if value.low <= PAPER_BUDGET
+                   else "not reproduced")
+        found.append(Claim(f"voxels per scan for 90% of Target-only, {name}"
+                           + (f" ({missed} seeds never)" if missed else ""), task,
+                           f"{PAPER_BUDGET}", value, verdict))
+    return found
+
+
+def protocol_rows(task: str, table: Table) -> list[Claim]:
+    """What the protocol's choices do: the longer Target-only's gain (how far the equal-step
+    run is from converged) and the fine-tuning rate against the official rule."""
+    found = []
+    gain = gain_of_longer(table, "target-only", "target-only+long")
+    if gain is not None:
+        found.append(Claim("Target-only: 2x steps minus equal steps (points)", task, "-",
+                           gain, "a measure, no claim"))
+    for setting in ("asfda", "ada"):
+        value = difference(mious(table, f"{setting}-vcd"),
+                           mious(table, f"{setting}-vcd+official-lr"))
+        if value is not None:
+            found.append(Claim(f"{setting.upper()}-VCD: fine-tuning rate minus the official "
+                               "rule (points)", task, "-", value, "a measure, no claim"))
+    return found
+
+
+def write_claims(results: Path, stem: Path, readme: Path | None) -> list[Claim]:
+    """Write ``STEM.md`` and ``STEM.json`` from the result files under ``results``; with
+    ``readme``, replace its claims section by the table."""
+    claims = []
+    for key, table in load_tables(results).items():
+        sizes, slug = key.split("/")
+        task = _TASKS.get(slug, slug) + ("" if sizes == "base" else f" ({sizes})")
+        claims += [*claims_of(task, table), *budget_claims(task, table),
+                   *protocol_rows(task, table)]
+    table_md = markdown(claims)
+    atomic_write_text(stem.with_suffix(".json"),
+                      json.dumps([c.to_dict() for c in claims], indent=1))
+    atomic_write_text(stem.with_suffix(".md"), "# Label efficiency: the paper's claims\n\n"
+                      + (__doc__ or "").split("\n\n", 1)[1] + "\n" + table_md)
+    if readme is not None:
+        copy_into_readme(readme, table_md)
+    return claims
+
+
+def markdown(claims: list[Claim]) -> str:
+    lines = ["| claim | task | paper | pcal [95% interval] | verdict |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {c.claim} | {c.task} | {c.paper} | {fmt(c.value)} | {c.verdict} |"
+              for c in claims]
+    return "\n".join(lines) + "\n"
+
+
+def copy_into_readme(readme: Path, table_md: str) -> None:
+    """Replace the text between the README's claims markers by ``table_md``."""
+    text = readme.read_text()
+    start, end = text.index(README_START) + len(README_START), text.index(README_END)
+    atomic_write_text(readme, text[:start] + "\n" + table_md + text[end:])

@@ -1,0 +1,182 @@
+"""Running an experiment: each run trained (or resumed) in its folder and written as a
+:class:`~pcal.experiments.results.RunResult`; a run whose result file is there is skipped, a
+killed run resumes from its checkpoint, and ``nproc`` runs go side by side (a cell after the
+cell it starts from).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import shutil
+import statistics
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+
+from pcal import threads
+from pcal.experiments.experiment import Experiment, Run
+from pcal.experiments.results import RunResult
+from pcal.fileio import atomic_write_text
+from pcal.train.config import TrainConfig
+from pcal.train.loop import CONFIG_NAME, METRICS_NAME, fit
+
+#: Seconds a run spent in earlier invocations, kept in its folder until it finishes.
+SECONDS_NAME = "seconds.txt"
+
+
+class OutOfTimeError(Exception):
+    """The invocation reached its deadline; the run in progress resumes next time."""
+
+
+def metrics_of(out: Path) -> list[dict]:
+    """The metrics lines (one per epoch) of the run in ``out`` (none where it has not run)."""
+    path = out / METRICS_NAME
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def pending(experiment: Experiment) -> list[Run]:
+    """The runs whose result file is not there yet, in order."""
+    return [run for run in experiment.runs() if not experiment.result_path(run).is_file()]
+
+
+def start_over_if_resized(cfg: TrainConfig) -> None:
+    """Remove a run folder made for a schedule of another length, so that the run trains
+    from epoch 0 on its own schedule (resuming would go on from the old schedule's end)."""
+    made = Path(cfg.out) / CONFIG_NAME
+    if made.is_file() and json.loads(made.read_text())["schedule"]["epochs"] != cfg.num_epochs:
+        shutil.rmtree(cfg.out)
+
+
+def run_one(experiment: Experiment, run: Run, deadline: float | None = None,
+            on_epoch: Callable[[dict], None] | None = None) -> RunResult:
+    """Train (or finish) ``run`` and write its result file; raises :class:`OutOfTimeError`
+    at the first epoch end past ``deadline`` (a ``time.time()``) before the last."""
+    cfg = experiment.train_config(run)
+    start_over_if_resized(cfg)
+    out = Path(cfg.out)
+    spent_file = out / SECONDS_NAME
+    spent = float(spent_file.read_text()) if spent_file.is_file() else 0.0
+    started = time.perf_counter()
+
+    def epoch_done(metrics: dict) -> None:
+        atomic_write_text(spent_file, str(spent + time.perf_counter() - started))
+        if on_epoch is not None:
+            on_epoch(metrics)
+        if deadline is not None and time.time() > deadline and metrics["epoch"] < cfg.num_epochs:
+            raise OutOfTimeError(run.title)
+
+    fit(cfg, resume=True, on_epoch=epoch_done)
+    result = result_of(run, cfg, metrics_of(out), spent + time.perf_counter() - started)
+    path = experiment.result_path(run)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    result.write(path)
+    spent_file.unlink(missing_ok=True)
+    return result
+
+
+def result_of(run: Run, cfg: TrainConfig, lines: list[dict], seconds: float) -> RunResult:
+    """The result of a finished run from its metrics lines."""
+    last_round = next((line["round"] for line in reversed(lines) if "round" in line), {})
+    start = metrics_of(Path(cfg.model.init).parent)[-1] if cfg.model.init else {}
+    return RunResult(
+        cell=run.cell.name, seed=run.seed, val_miou=lines[-1].get("val_miou"),
+        curve=[line.get("val_miou") for line in lines],
+        loss_curve=[line.get("loss") for line in lines], epochs=len(lines),
+        steps=lines[-1]["step"], seconds=round(seconds, 1),
+        threads=sorted({line["threads"] for line in lines if "threads" in line}),
+        config=cfg.to_dict(), labelled_voxels=last_round.get("annotated_voxels"),
+        labelled_points=last_round.get("labelled_points"),
+        labelled_share=last_round.get("labelled_share"), start_miou=start.get("val_miou"),
+        machine={"cpu": threads.cpu_name(), "date": time.strftime("%Y-%m-%d")})
+
+
+def run_experiment(experiment: Experiment, nproc: int = 1, deadline: float | None = None,
+                   on_event: Callable[[str], None] = print) -> list[RunResult]:
+    """Run every pending run of ``experiment`` (``nproc`` side by side, each on its share of
+    this process's threads) and return every result there is; ``on_event`` hears of each
+    start and end. Raises :class:`OutOfTimeError` where ``deadline`` stopped it."""
+    experiment.check()
+    todo = pending(experiment)
+    if nproc <= 1:
+        for run in todo:
+            on_event(f"{run.title} ...")
+            result = run_one(experiment, run, deadline)
+            on_event(f"{run.title}: val mIoU {_percent(result.val_miou)}")
+    elif todo:
+        _run_side_by_side(experiment, todo, nproc, deadline, on_event)
+    return load_results(experiment)
+
+
+def _run_side_by_side(experiment: Experiment, todo: list[Run], nproc: int,
+                      deadline: float | None, on_event: Callable[[str], None]) -> None:
+    """:func:`run_one` of ``todo`` in ``nproc`` processes, a run once its start cell is done."""
+    per_process = max(1, threads.current() // nproc)
+    context = multiprocessing.get_context("spawn")
+    running: dict[Future, Run] = {}
+    with ProcessPoolExecutor(nproc, mp_context=context, initializer=threads.use,
+                             initargs=(str(per_process),)) as pool:
+        while todo or running:
+            for run in [r for r in todo if _ready(experiment, r, running.values())]:
+                if len(running) >= nproc:
+                    break
+                todo.remove(run)
+                on_event(f"{run.title} ...")
+                running[pool.submit(run_one, experiment, run, deadline)] = run
+            if not running:  # what is left waits on a run that failed
+                raise RuntimeError(f"{todo[0].title}: its start model was not made")
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                run = running.pop(future)
+                result = future.result()  # a failure (or OutOfTimeError) stops the rest
+                on_event(f"{run.title}: val mIoU {_percent(result.val_miou)}")
+
+
+def _ready(experiment: Experiment, run: Run, running) -> bool:
+    """Whether ``run``'s start cell (if any) has its result and is not running."""
+    start = run.cell.start
+    if start is None:
+        return True
+    before = Run(run.seed, start)
+    return before not in running and experiment.result_path(before).is_file()
+
+
+def load_results(experiment: Experiment) -> list[RunResult]:
+    """The results of the experiment's runs that are there."""
+    return [RunResult.read(path) for run in experiment.runs()
+            if (path := experiment.result_path(run)).is_file()]
+
+
+def estimate_seconds(experiment: Experiment, run: Run) -> float | None:
+    """The seconds ``run`` may take: its steps x the median seconds per step of the
+    experiment's finished runs (ADA counted twice: two forward passes a step), less what its
+    folder holds already; None before any run has finished."""
+    finished = load_results(experiment)
+    rates = [r.seconds / (r.steps * _forwards(r.config["setting"])) for r in finished if r.steps]
+    if not rates:
+        return None
+    cfg = experiment.train_config(run)
+    done = metrics_of(Path(cfg.out))
+    return (statistics.median(rates) * planned_steps(experiment, run)
+            * _forwards(run.cell.setting) * (1 - len(done) / cfg.num_epochs))
+
+
+def planned_steps(experiment: Experiment, run: Run) -> int:
+    """The optimizer steps of ``run``: epochs x steps per epoch (its train scans over the
+    scans per step)."""
+    from pcal.datasets.unified import UnifiedDataset
+
+    cfg = experiment.train_config(run)
+    scans = len(UnifiedDataset(cfg.data.root).scan_ids("train"))
+    return cfg.num_epochs * -(-scans // cfg.scans_per_step)
+
+
+def _forwards(setting: str) -> int:
+    return 2 if setting == "ada" else 1
+
+
+def _percent(miou: float | None) -> str:
+    return "-" if miou is None else f"{100 * miou:.1f}%"
