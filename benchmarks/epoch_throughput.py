@@ -20,14 +20,15 @@ import torch
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
-from pcal.experiments import RECORDED_RECIPE
 from pcal.sim.simulate import simulate
 from pcal.train.checkpoint import build_model
 from pcal.train.config import TrainConfig
 from pcal.train.data import ScanDataset, collate
 from pcal.train.loop import METRICS_NAME, _loss, fit
 
-SCALE = dict(width=0.25, voxel_size=0.2, batch_size=2, lr=0.05, **RECORDED_RECIPE)
+#: The recorded figures' options: plain cross-entropy, no clipping, cosine to zero.
+SCALE = dict(width=0.25, voxel_size=0.2, batch_size=2, lr=0.05, loss="ce", label_smoothing=0.0,
+             clip_grad_norm=None, schedule="cosine-to-zero")
 
 
 def bare_steps(cfg: TrainConfig, data: UnifiedDataset, epochs: int) -> float:

@@ -21,17 +21,30 @@ from pathlib import Path
 import numpy as np
 
 from pcal.datasets.unified import UnifiedDataset
-from pcal.experiments import BUDGET, Scale, cell_config, make_task_data, run_cell
+from pcal.experiments import (
+    Cell,
+    Experiment,
+    ExperimentConfig,
+    Run,
+    parse_cells,
+    run_experiment,
+)
+from pcal.experiments.simulated import SIMULATED_TASKS, SimulatedSizes, make_task_data
 from pcal.fileio import atomic_write_text
 from pcal.select.rounds import SELECT_MODES
 from pcal.select.store import LabelStore
 
-#: The scale of the recorded label-efficiency `mini` run (its Source-only and schedule).
-MINI = Scale(6, 8, 0.25, 0.2, source_epochs=16, target_epochs=30, active_epochs=2 * BUDGET,
-             rounds_every=2, batch_size=2)
+#: The ``mini`` scale: 6 source and 8 target scans, the official recipe at width 0.25 on a
+#: 0.2 m grid, 2 scans a step, active runs of 10 epochs with a round every 2.
+SIZES = SimulatedSizes(6, 8)
+MINI = ExperimentConfig(
+    options={"width": 0.25, "voxel_size": 0.2, "batch_size": 2},
+    settings={"source-only": {"epochs": 16}, "al": {"epochs": 10, "rounds_every": 2},
+              "asfda": {"epochs": 10, "rounds_every": 2}},
+    variants={mode: {"select_mode": mode} for mode in SELECT_MODES})
 
 RESULTS = Path(__file__).resolve().parent / "results" / "select_modes"
-TASK, CELLS = "synthetic->kitti64", ("AL-vcd", "ASFDA-vcd")
+TASK, CELLS = "synthetic->kitti64", ("al-vcd", "asfda-vcd")
 
 
 def queried_voxels(store: LabelStore, dataset: UnifiedDataset,
@@ -52,21 +65,20 @@ def overlap(a: set, b: set) -> float:
 
 def run_seed(work: Path, seed: int, device: str) -> dict:
     """Both modes of both cells on one seed's data and source model."""
-    scale = MINI
-    data = make_task_data(work / "data", TASK, scale, seed)
-    run_cell(cell_config("Source-only", data, work / "runs", scale, seed, device), "Source-only")
+    data = make_task_data(work / "data", TASK, SIZES, seed)
+    cells = parse_cells(",".join(f"{c}+{m}" for c in CELLS for m in SELECT_MODES))
+    exp = Experiment(SIMULATED_TASKS[TASK].class_map, data.target, data.source, work,
+                     tuple(cells), (seed,), MINI, device)
+    results = {r.cell: r for r in run_experiment(exp)}
     target = UnifiedDataset(data.target)
     result = {}
     for cell in CELLS:
-        runs = {}
-        for mode in SELECT_MODES:
-            cfg = cell_config(cell, data, work / "runs", scale, seed, device).with_options(
-                select_mode=mode, out=str(work / "runs" / f"{cell.lower()}-{mode}"))
-            runs[mode] = (cfg, run_cell(cfg, f"{cell} ({mode})")[-1])
-        stores = {mode: LabelStore(Path(cfg.out) / "labels") for mode, (cfg, _) in runs.items()}
+        stores = {mode: LabelStore(exp.run_folder(Run(seed, Cell.parse(f"{cell}+{mode}")))
+                                   / "labels") for mode in SELECT_MODES}
         picked = {mode: queried_voxels(store, target) for mode, store in stores.items()}
         first = {mode: queried_voxels(store, target, 1) for mode, store in stores.items()}
-        result[cell] = {"val_miou": {mode: m["val_miou"] for mode, (_, m) in runs.items()},
+        result[cell] = {"val_miou": {mode: results[f"{cell}+{mode}"].val_miou
+                                     for mode in SELECT_MODES},
                         "queried": len(picked["eval"]),
                         "shared": len(picked["eval"] & picked["online"]),
                         "overlap": overlap(picked["eval"], picked["online"]),

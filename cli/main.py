@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 import pcal
-from cli import data, demo, render, select, sim, train
+from cli import data, demo, experiment, render, select, sim, train
 from cli.common import OneLineErrors, fail
 from pcal import threads
 from pcal.errors import PcalError
@@ -52,6 +52,7 @@ app.add_typer(train.app)
 app.add_typer(select.app)
 app.add_typer(render.app)
 app.add_typer(demo.app)
+app.add_typer(experiment.app)
 
 if __name__ == "__main__":
     app()

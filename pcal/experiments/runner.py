@@ -150,18 +150,41 @@ def load_results(experiment: Experiment) -> list[RunResult]:
             if (path := experiment.result_path(run)).is_file()]
 
 
-def estimate_seconds(experiment: Experiment, run: Run) -> float | None:
-    """The seconds ``run`` may take: its steps x the median seconds per step of the
-    experiment's finished runs (ADA counted twice: two forward passes a step), less what its
-    folder holds already; None before any run has finished."""
+def estimate_seconds(experiment: Experiment, run: Run,
+                     step_seconds: float | None = None) -> float | None:
+    """The seconds ``run`` may take, less what its folder holds already: its steps x the
+    median seconds per step of the experiment's finished runs (ADA counted twice: two
+    forward passes a step), or else x ``step_seconds`` (a measured step, see
+    :func:`time_a_step`); None where neither is known."""
     finished = load_results(experiment)
     rates = [r.seconds / (r.steps * _forwards(r.config["setting"])) for r in finished if r.steps]
-    if not rates:
+    rate = statistics.median(rates) if rates else step_seconds
+    if rate is None:
         return None
     cfg = experiment.train_config(run)
     done = metrics_of(Path(cfg.out))
-    return (statistics.median(rates) * planned_steps(experiment, run)
-            * _forwards(run.cell.setting) * (1 - len(done) / cfg.num_epochs))
+    return (rate * planned_steps(experiment, run) * _forwards(run.cell.setting)
+            * (1 - len(done) / cfg.num_epochs))
+
+
+def time_a_step(cfg: TrainConfig, repeats: int = 2) -> float:
+    """The median seconds of a training step (forward and backward) of ``cfg``'s network on
+    its first train scan, times its scans per step: the cost of one optimizer step, without
+    data loading or validation."""
+
+    from pcal.datasets.unified import UnifiedDataset
+    from pcal.train.checkpoint import build_model
+    from pcal.train.data import ScanDataset, collate
+
+    dataset = UnifiedDataset(cfg.data.root)
+    batch = collate([ScanDataset(dataset, dataset.scan_ids("train")[:1], cfg.data.voxel_size)[0]])
+    net = build_model(cfg, dataset.manifest.num_classes).train()
+    times = []
+    for _ in range(repeats + 1):  # the first warms up
+        start = time.perf_counter()
+        net(batch.inputs).square().mean().backward()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times[1:]) * cfg.scans_per_step
 
 
 def planned_steps(experiment: Experiment, run: Run) -> int:
