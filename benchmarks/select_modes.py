@@ -44,7 +44,7 @@ MINI = ExperimentConfig(
     variants={mode: {"select_mode": mode} for mode in SELECT_MODES})
 
 RESULTS = Path(__file__).resolve().parent / "results" / "select_modes"
-TASK, CELLS = "synthetic->kitti64", ("al-vcd", "asfda-vcd")
+TASK, CELLS = "synthetic->kitti64", ("AL-vcd", "ASFDA-vcd")
 
 
 def queried_voxels(store: LabelStore, dataset: UnifiedDataset,
@@ -77,7 +77,7 @@ def run_seed(work: Path, seed: int, device: str) -> dict:
                                    / "labels") for mode in SELECT_MODES}
         picked = {mode: queried_voxels(store, target) for mode, store in stores.items()}
         first = {mode: queried_voxels(store, target, 1) for mode, store in stores.items()}
-        result[cell] = {"val_miou": {mode: results[f"{cell}+{mode}"].val_miou
+        result[cell] = {"val_miou": {mode: results[f"{cell.lower()}+{mode}"].val_miou
                                      for mode in SELECT_MODES},
                         "queried": len(picked["eval"]),
                         "shared": len(picked["eval"] & picked["online"]),

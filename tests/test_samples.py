@@ -59,8 +59,11 @@ def test_demo_quick_runs_every_stage(tmp_path, run_cli):
     result = run_cli("demo", "--quick", "--out", tmp_path / "demo")
     assert result.exit_code == 0, result.output
     results = json.loads((tmp_path / "demo/results.json").read_text())
-    assert set(results["settings"]) == {"Source-only", "ASFDA-VCD", "Target-only"}
+    assert set(results["settings"]) == {"Source-only", "ASFDA-vcd", "Target-only"}
+    steps = {cell: row["steps"] for cell, row in results["settings"].items()}
+    assert steps["Target-only"] == steps["ASFDA-vcd"]  # the reference of its share
     assert results["voxels_per_scan"] == 5 and 0 < results["labelled_share"] < 0.01
     for image in ("error_map.png", "frequency.png"):
         assert (tmp_path / "demo/images" / image).stat().st_size > 1000
-    assert "ASFDA-VCD" in result.stdout and "Everything the demo made is in" in result.stdout
+    assert "ASFDA-vcd" in result.stdout and "Everything the demo made is in" in result.stdout
+    assert "% of Target-only (same" in result.stdout

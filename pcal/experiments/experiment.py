@@ -60,8 +60,6 @@ class ExperimentConfig:
         for where, options in (("options", self.options),
                                *((f"settings.{k}", v) for k, v in self.settings.items()),
                                *((f"variants.{k}", v) for k, v in self.variants.items())):
-            if not isinstance(options, dict):
-                raise BadFileError(path, f"{where}: expected a mapping of training options")
             for name in options:
                 if name not in OPTIONS or name in RUN_OPTIONS:
                     raise BadFileError(path, f"{where}: {name!r} is not a training option "
