@@ -40,6 +40,8 @@ README_START, README_END = "<!-- label-efficiency claims: start -->", \
 #: The paper's Table 1: VCD with 5 voxels per scan as % of fully supervised.
 PAPER_SHARE = (79.0, 98.0)
 PAPER_BUDGET = 5
+#: The verdict of a row that measures the protocol rather than testing a claim.
+MEASURE = "a measure, no claim"
 
 
 @dataclass(frozen=True)
@@ -132,32 +134,36 @@ def protocol_rows(task: str, table: Table) -> list[Claim]:
     gain = gain_of_longer(table, "target-only", "target-only+long")
     if gain is not None:
         found.append(Claim("Target-only: 2x steps minus equal steps (points)", task, "-",
-                           gain, "a measure, no claim"))
+                           gain, MEASURE))
     for setting in ("asfda", "ada"):
         value = difference(mious(table, f"{setting}-vcd"),
                            mious(table, f"{setting}-vcd+official-lr"))
         if value is not None:
             found.append(Claim(f"{setting.upper()}-VCD: fine-tuning rate minus the official "
-                               "rule (points)", task, "-", value, "a measure, no claim"))
+                               "rule (points)", task, "-", value, MEASURE))
     return found
 
 
-def write_claims(results: Path, stem: Path, readme: Path | None) -> list[Claim]:
-    """Write ``STEM.md`` and ``STEM.json`` from the result files under ``results``; with
-    ``readme``, replace its claims section by the table."""
+def write_claims(results: Path, readme: Path | None = None,
+                 planned: tuple[str, ...] = ()) -> list[Claim]:
+    """Write ``RESULTS.md`` and ``RESULTS.json`` (beside the folder ``results``) from its
+    result files, with rows "not run yet" for the ``planned`` task folders (``base/TASK``)
+    that have none; with ``readme``, replace its claims section by the table's claims."""
+    tables = load_tables(results)
     claims = []
-    for key, table in load_tables(results).items():
+    for key in dict.fromkeys([*planned, *tables]):
+        table = tables.get(key, {})
         sizes, slug = key.split("/")
         task = _TASKS.get(slug, slug) + ("" if sizes == "base" else f" ({sizes})")
         claims += [*claims_of(task, table), *budget_claims(task, table),
                    *protocol_rows(task, table)]
     table_md = markdown(claims)
-    atomic_write_text(stem.with_suffix(".json"),
+    atomic_write_text(results.with_suffix(".json"),
                       json.dumps([c.to_dict() for c in claims], indent=1))
-    atomic_write_text(stem.with_suffix(".md"), "# Label efficiency: the paper's claims\n\n"
+    atomic_write_text(results.with_suffix(".md"), "# Label efficiency: the paper's claims\n\n"
                       + (__doc__ or "").split("\n\n", 1)[1] + "\n" + table_md)
-    if readme is not None:
-        copy_into_readme(readme, table_md)
+    if readme is not None:  # the claims; the measures stay in the report
+        copy_into_readme(readme, markdown([c for c in claims if c.verdict != MEASURE]))
     return claims
 
 

@@ -176,11 +176,11 @@ def main() -> None:
     preset = PRESETS[args.preset]
     results = args.results or RESULTS / f"label_efficiency_{args.preset}"
     work = args.work or RESULTS / "tmp" / args.preset
+    planned = tuple(f"{s.sizes}/{task_slug(t)}" for s in preset.stages for t in s.tasks)
     if args.report:
         from benchmarks.label_claims import write_claims
 
-        write_claims(results, RESULTS / f"label_efficiency_{args.preset}",
-                     ROOT / "README.md" if args.preset == "fair" else None)
+        write_claims(results, ROOT / "README.md" if args.preset == "fair" else None, planned)
         return
     stages = [s for i, s in enumerate(preset.stages, 1) if not args.stages or i in args.stages]
     wanted = set(parse_cells(args.cells)) if args.cells else None
@@ -219,7 +219,7 @@ def main() -> None:
                 raise SystemExit(130) from None
     from benchmarks.label_claims import write_claims  # the table of what is done so far
 
-    write_claims(results, RESULTS / f"label_efficiency_{args.preset}", None)
+    write_claims(results, None, planned)
 
 
 def _only(exp: Experiment, wanted: set[Cell]) -> Experiment:

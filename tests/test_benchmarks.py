@@ -72,8 +72,8 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
                    + (0.02 * seed if cell == "al-vcd" else 0))
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{README_START}\nold\n{README_END}\nafter\n")
-    write_claims(results, tmp_path / "claims", readme)
-    text = (tmp_path / "claims.md").read_text()
+    write_claims(results, readme, ("base/synthetic-kitti64", "base/synthetic-poss40"))
+    text = (tmp_path / "results.md").read_text()
     assert "| ASFDA above Source-only (VCD, points) | synthetic->kitti64 | > 0 | 20.0 [20.0, " \
            "20.0] | reproduced |" in text
     assert "| VCD above Random, AL, 5 voxels/scan (points) | synthetic->kitti64 | > 0 | 1.0 " \
@@ -84,7 +84,9 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
     copied = readme.read_text()
     assert copied.startswith("intro\n") and copied.endswith(f"{README_END}\nafter\n")
     assert "old" not in copied and "| ADA above ASFDA (VCD, points) |" in copied
-    doc = json.loads((tmp_path / "claims.json").read_text())
+    assert "| ASFDA above Source-only (VCD, points) | synthetic->poss40 | > 0 | - | not run " \
+           "yet |" in text
+    doc = json.loads((tmp_path / "results.json").read_text())
     assert {c["verdict"] for c in doc} >= {"reproduced", "not reproduced", "inconclusive"}
 
 
