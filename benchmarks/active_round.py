@@ -23,6 +23,7 @@ from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.nn.models import MinkUNet
+from pcal.select.options import RoundOptions
 from pcal.select.rounds import annotate_round, oracle, select_round
 from pcal.select.store import LabelStore
 from pcal.sim.simulate import simulate
@@ -50,7 +51,7 @@ def main() -> None:
         rounds, inference = [], []
         for r in range(args.rounds + 1):
             start = time.perf_counter()
-            select_round(dataset, store, "vcd", probabilities, seed=r)
+            select_round(dataset, store, RoundOptions("vcd", seed=r), probabilities)
             annotate_round(dataset, store, oracle)
             elapsed = time.perf_counter() - start
             start = time.perf_counter()

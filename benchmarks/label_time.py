@@ -33,6 +33,7 @@ from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.fileio import atomic_write_text
 from pcal.select import rounds
+from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
 from pcal.select.strategies import STRATEGIES
 from pcal.serve.page import class_key
@@ -63,7 +64,8 @@ def prepare(work: Path, checkpoint: Path, strategy: str = "vcd"
     scan = dataset.load(scan_id)
     probabilities = predictor.probabilities(scan)  # the model runs once: selection and pre-fill
     store = LabelStore(work / "labels")
-    rounds.select_round(dataset, store, strategy, lambda _: probabilities, per_round=5)
+    rounds.select_round(dataset, store, RoundOptions(strategy, per_round=5),
+                        lambda _: probabilities)
     predicted = predicted_ids(probabilities)
     queries = store.reload().query_points(scan)
     voxels = []

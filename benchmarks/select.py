@@ -28,6 +28,7 @@ from pcal.datasets import kitti
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
+from pcal.select.options import RoundOptions
 from pcal.select.rounds import select_round
 from pcal.select.store import LabelStore
 from pcal.select.strategies import STRATEGIES, select_top_k
@@ -77,7 +78,8 @@ def pool_rate(points: np.ndarray, labels: np.ndarray, probs: np.ndarray, scans: 
         convert(Path(tmp) / "native", Path(tmp) / "u", "semantickitti", TASKS["syn2kitti"])
         dataset = UnifiedDataset(Path(tmp) / "u")
         start = time.perf_counter()
-        select_round(dataset, LabelStore(Path(tmp) / "store"), strategy, lambda scan: probs)
+        select_round(dataset, LabelStore(Path(tmp) / "store"), RoundOptions(strategy),
+                     lambda scan: probs)
         return scans / (time.perf_counter() - start)
 
 

@@ -31,7 +31,7 @@ from pcal.experiments import (
 )
 from pcal.experiments.simulated import SIMULATED_TASKS, SimulatedSizes, make_task_data
 from pcal.fileio import atomic_write_text
-from pcal.select.rounds import SELECT_MODES
+from pcal.select.options import SELECT_MODES
 from pcal.select.store import LabelStore
 
 #: The ``mini`` scale: 6 source and 8 target scans, the official recipe at width 0.25 on a

@@ -85,6 +85,7 @@ def select_cmd(
                                         "--device cuda.")] = "auto",
 ) -> None:
     """Score every scan's voxels and record a new round of queries (one voxel per scan by default) in the label store."""  # noqa: E501
+    from pcal.select.options import RoundOptions, SelectionGrid
     from pcal.select.rounds import probabilities_from_dir, select_round
 
     if checkpoint is not None and probs is not None:
@@ -99,10 +100,11 @@ def select_cmd(
         source = Predictor.load(checkpoint, device, dataset.manifest.class_names).probabilities
     progress, advance = counting_progress("selecting", len(dataset.scan_ids(split)))
     with progress:
-        entry = select_round(dataset, LabelStore(store), strategy, source, per_round,
-                             select_voxel_size, reduce, split, seed, on_scan=advance,
-                             rounding=select_rounding, cap=check_point_cap("--point-cap",
-                                                                           point_cap))
+        entry = select_round(dataset, LabelStore(store),
+                             RoundOptions(strategy, per_round, reduce, seed), source,
+                             SelectionGrid(select_voxel_size, select_rounding,
+                                           check_point_cap("--point-cap", point_cap)),
+                             split, on_scan=advance)
     console.print(f"Round {entry.round} ({strategy_label(strategy, reduce)}): "
                   f"{entry.queried_voxels:,} voxels queried, "
                   f"{entry.queried_points:,} points, in {entry.seconds:.1f} s. "

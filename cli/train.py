@@ -16,7 +16,7 @@ from rich.table import Table
 from cli.common import console, counted, counting_progress, listed, reports_errors
 from pcal.errors import OptionError
 from pcal.nn import MODELS
-from pcal.select.rounds import SELECT_MODES
+from pcal.select.options import SELECT_MODES
 from pcal.select.strategies import REDUCTIONS, STRATEGIES, strategy_label
 from pcal.train.config import (
     ACTIVE,

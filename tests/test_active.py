@@ -222,6 +222,7 @@ import sys, time
 from pathlib import Path
 import numpy as np
 from pcal.datasets.unified import UnifiedDataset
+from pcal.select.options import RoundOptions
 from pcal.select.rounds import select_round
 from pcal.select.store import LabelStore
 
@@ -232,7 +233,7 @@ def slow(scan):  # a model pass that takes a while, marking each scan it starts
     rng = np.random.default_rng(len(scan.points))
     p = rng.random((scan.num_points, 19)).astype(np.float32)
     return p / p.sum(1, keepdims=True)
-select_round(UnifiedDataset(target), LabelStore(store), "entropy", slow, per_round=2)
+select_round(UnifiedDataset(target), LabelStore(store), RoundOptions("entropy", per_round=2), slow)
 """
 
 

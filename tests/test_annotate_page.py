@@ -16,6 +16,7 @@ from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.select import rounds
+from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
 from tests.browser import (
     CHROMIUM,
@@ -57,7 +58,7 @@ def sample(tmp_path):
             TASKS["syn2kitti"], side="target")
     dataset = UnifiedDataset(tmp_path / "u")
     store = LabelStore(tmp_path / "labels")
-    rounds.select_round(dataset, store, "random", None, per_round=5)
+    rounds.select_round(dataset, store, RoundOptions("random", per_round=5), None)
     return dataset, store
 
 
@@ -177,7 +178,7 @@ def two_scans(tmp_path):
     convert(native, tmp_path / "u", "semantickitti", TASKS["syn2kitti"], side="target")
     dataset = UnifiedDataset(tmp_path / "u")
     store = LabelStore(tmp_path / "labels")
-    rounds.select_round(dataset, store, "random", None, per_round=2)
+    rounds.select_round(dataset, store, RoundOptions("random", per_round=2), None)
     return dataset, store
 
 

@@ -12,6 +12,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.select import rounds
 from pcal.select.labelling import UNLABELLED, LabellingSession
+from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
 from pcal.serve import view
 from tests.helpers import REPO, assert_one_line_error
@@ -30,7 +31,7 @@ def sample(tmp_path_factory):
 def store(sample, tmp_path):
     """A store with one open round of 5 random voxels per scan."""
     store = LabelStore(tmp_path / "labels")
-    rounds.select_round(sample, store, "random", None, per_round=5)
+    rounds.select_round(sample, store, RoundOptions("random", per_round=5), None)
     return store
 
 
@@ -80,7 +81,7 @@ def test_labelling_every_voxel_annotates_the_round_and_counts_the_totals(sample,
     with pytest.raises(OptionError, match="no open queries"):
         LabellingSession(sample, store)
     # the next round can be selected: the store is as --oracle would leave it
-    rounds.select_round(sample, store, "random", None, per_round=2)
+    rounds.select_round(sample, store, RoundOptions("random", per_round=2), None)
 
 
 def test_undo_takes_back_a_save_and_reopens_the_round(sample, store):
@@ -137,7 +138,7 @@ def test_a_class_outside_the_task_is_refused(sample, store):
 
 def test_a_store_without_an_open_round_is_refused(sample, tmp_path):
     store = LabelStore(tmp_path / "labels")
-    rounds.select_round(sample, store, "random", None, per_round=1)
+    rounds.select_round(sample, store, RoundOptions("random", per_round=1), None)
     rounds.annotate_round(sample, store, rounds.oracle)
     with pytest.raises(OptionError, match="no open queries"):
         LabellingSession(sample, store)

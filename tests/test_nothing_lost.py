@@ -23,6 +23,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BusyError, OptionError, PcalError, WriteError
 from pcal.fileio import atomic_write_text, exclusive, exclusive_beside, lock_path
 from pcal.select import rounds
+from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
 from pcal.train import loop
 from pcal.train.checkpoint import BEST, LAST
@@ -48,7 +49,8 @@ def _slow_select(data, store, started, release):  # in another process
         release.wait(60)
         return _uniform(scan)
 
-    rounds.select_round(UnifiedDataset(data), LabelStore(store), "vcd", probabilities, seed=1)
+    rounds.select_round(UnifiedDataset(data), LabelStore(store), RoundOptions("vcd", seed=1),
+                        probabilities)
 
 
 def _slow_annotate(data, store, started, release):  # in another process
@@ -79,7 +81,7 @@ def _while_another_process_holds_the_store(target, data, store, attempt):
 def test_a_second_select_is_refused_while_one_runs(data, tmp_path):
     store = tmp_path / "s"
     _while_another_process_holds_the_store(_slow_select, data, store, lambda: rounds.select_round(
-        UnifiedDataset(data), LabelStore(store), "random", None, seed=2))
+        UnifiedDataset(data), LabelStore(store), RoundOptions("random", seed=2), None))
     kept = LabelStore(store)
     assert [r.strategy for r in kept.rounds] == ["vcd"]  # the first round, whole
     assert not lock_path(store).exists()
@@ -87,9 +89,9 @@ def test_a_second_select_is_refused_while_one_runs(data, tmp_path):
 
 def test_select_is_refused_while_annotate_runs(data, tmp_path):
     dataset, store = UnifiedDataset(data), tmp_path / "s"
-    rounds.select_round(dataset, LabelStore(store), "random", None)
+    rounds.select_round(dataset, LabelStore(store), RoundOptions("random"), None)
     _while_another_process_holds_the_store(_slow_annotate, data, store, lambda: rounds.select_round(
-        dataset, LabelStore(store), "random", None, seed=3))
+        dataset, LabelStore(store), RoundOptions("random", seed=3), None))
     kept = LabelStore(store)
     assert len(kept.rounds) == 1 and kept.rounds[0].annotated
     assert kept.totals["annotated_voxels"] == 2
@@ -192,7 +194,7 @@ def test_an_interrupted_annotation_leaves_no_stale_totals(data, tmp_path, monkey
     dataset = UnifiedDataset(data)
     clean, cut = LabelStore(tmp_path / "clean"), LabelStore(tmp_path / "cut")
     for store in (clean, cut):
-        rounds.select_round(dataset, store, "random", None, per_round=2)
+        rounds.select_round(dataset, store, RoundOptions("random", per_round=2), None)
     rounds.annotate_round(dataset, clean, rounds.oracle)
     real_save = LabelStore.save_scan
 
@@ -287,7 +289,7 @@ def test_documents_fail_only_with_pcal_errors(tmp_path_factory, text, encoding):
 @given(body=st.binary(max_size=600))
 def test_store_records_fail_only_with_pcal_errors(data, tmp_path_factory, body):
     store = LabelStore(tmp_path_factory.mktemp("fuzz") / "s")
-    rounds.select_round(UnifiedDataset(data), store, "random", None)
+    rounds.select_round(UnifiedDataset(data), store, RoundOptions("random"), None)
     store.scan_path("00/000000").write_bytes(_NPZ_HEAD + body)
     with contextlib.suppress(PcalError):
         store.load_scan("00/000000", 1_500)
@@ -300,4 +302,5 @@ def test_nan_probabilities_name_the_scan_instead_of_skipping_it(data, tmp_path):
         return probs
 
     with pytest.raises(PcalError, match=r"00/000000: probabilities hold NaN or inf at 1 of 1500"):
-        rounds.select_round(UnifiedDataset(data), LabelStore(tmp_path / "s"), "vcd", diverged)
+        rounds.select_round(UnifiedDataset(data), LabelStore(tmp_path / "s"),
+                            RoundOptions("vcd"), diverged)

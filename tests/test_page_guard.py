@@ -18,6 +18,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.select import rounds
 from pcal.select.labelling import LabellingSession
+from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
 from pcal.serve import guard
 from tests.helpers import REPO
@@ -87,7 +88,7 @@ def page(tmp_path_factory):
             side="target")
     dataset = UnifiedDataset(root / "u")
     store = LabelStore(root / "labels")
-    rounds.select_round(dataset, store, "random", None, per_round=5)
+    rounds.select_round(dataset, store, RoundOptions("random", per_round=5), None)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     with store.locked():
         yield LabellingPage(server, LabellingSession(dataset, store), threading.Lock(), TOKEN)

@@ -120,7 +120,8 @@ def test_train_cli_takes_a_config_and_overrides(tmp_path, run_cli):
     assert result.exit_code == 0, result.output
     written = json.loads((tmp_path / "run" / CONFIG_NAME).read_text())
     assert written["schedule"] == {"epochs": 1, "batch_size": 1, "lr": 0.05,
-                                   "lr_per_sample": 0.01, "name": "official"}
+                                   "lr_per_sample": 0.01, "name": "official",
+                                   "finetune_lr_factor": 1.0}
     assert written["data"]["root"] == str(data) and written["model"]["width"] == 0.25
     result = run_cli("train", "--config", tmp_path / "nope.yaml", "--out", tmp_path / "x")
     assert result.exit_code == 2 and "nope.yaml: no such run config" in result.output

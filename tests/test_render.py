@@ -23,6 +23,7 @@ from pcal.render.scans import (
     selection_panel,
 )
 from pcal.select import rounds
+from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
 from tests.helpers import SAMPLE, assert_one_line_error
 
@@ -34,7 +35,7 @@ def sample(tmp_path_factory):
     convert(SAMPLE.parents[1], root / "u", "semantickitti", TASKS["syn2kitti"])
     dataset = UnifiedDataset(root / "u")
     store = LabelStore(root / "store")
-    rounds.select_round(dataset, store, "random", None, per_round=3)
+    rounds.select_round(dataset, store, RoundOptions("random", per_round=3), None)
     rounds.annotate_round(dataset, store, rounds.oracle)
     return dataset, store
 

@@ -14,6 +14,7 @@ from pcal.datasets import kitti
 from pcal.datasets.classmaps import get_task
 from pcal.datasets.unified import UnifiedDataset
 from pcal.select import rounds
+from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
 from pcal.train.checkpoint import LAST, load_checkpoint
 from pcal.train.config import TrainConfig
@@ -28,7 +29,7 @@ def made(tmp_path_factory):
     root = tmp_path_factory.mktemp("made")
     data = small_dataset(root, 1_500, sequences=("00", "01", "08"))
     store = LabelStore(root / "store")
-    rounds.select_round(UnifiedDataset(data), store, "random", None)
+    rounds.select_round(UnifiedDataset(data), store, RoundOptions("random"), None)
     fit(TrainConfig.of("target-only", data, str(root / "run"), width=0.25, epochs=1,
                     batch_size=1, voxel_size=0.2, augment=False))
     return data, store.root, root / "run" / LAST
@@ -147,7 +148,8 @@ CASES = [
      ["words.npy", "expected numbers"], ["o"]),
     ("predict a truncated PLY",
      lambda t, u, s, c: (t / "cut.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\n"
-                                                  "property float x\nend_header\n1\n") and
+                                                  "property float x\nproperty float y\n"
+                                                  "property float z\nend_header\n1\n") and
      ["predict", t / "cut.ply", "--checkpoint", c, "--out", t / "o"],
      ["cut.ply", "Open3D could not read it (RPly"], ["o"]),
     ("predict a PCD of TYPE B",

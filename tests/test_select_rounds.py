@@ -14,6 +14,7 @@ from pcal.datasets.convert import convert
 from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import OptionError
 from pcal.select import rounds
+from pcal.select.options import RoundOptions, SelectionGrid
 from pcal.select.store import LabelStore, voxels_of_queries
 from pcal.voxel import voxelize
 from tests.helpers import assert_one_line_error
@@ -53,7 +54,7 @@ def random_probs(dataset):
 
 def run_rounds(dataset, store, strategy, rounds_, k, probs=None, seed=0):
     for _ in range(rounds_):
-        rounds.select_round(dataset, store, strategy, probs, per_round=k, seed=seed)
+        rounds.select_round(dataset, store, RoundOptions(strategy, per_round=k, seed=seed), probs)
         rounds.annotate_round(dataset, store, rounds.oracle)
 
 
@@ -78,7 +79,8 @@ def test_rounds_spend_exactly_the_budget_and_label_whole_voxels(pool, tmp_path):
 
 def test_a_point_cap_labels_only_each_voxels_first_points(pool, tmp_path):
     store = LabelStore(tmp_path / "store")
-    rounds.select_round(pool, store, "vcd", random_probs(pool), per_round=5, cap=8)
+    rounds.select_round(pool, store, RoundOptions("vcd", per_round=5), random_probs(pool),
+                        grid=SelectionGrid(point_cap=8))
     rounds.annotate_round(pool, store, rounds.oracle)
     assert store.point_cap == 8
     capped = 0
@@ -95,7 +97,8 @@ def test_a_point_cap_labels_only_each_voxels_first_points(pool, tmp_path):
             vm, record.queries)], 8).sum()
     assert capped > 0 and store.totals["labelled_points"] == store.rounds[0].queried_points
     with pytest.raises(OptionError, match="was made with --point-cap 8, not auto"):
-        rounds.select_round(pool, store, "random", None, cap="auto")
+        rounds.select_round(pool, store, RoundOptions("random"), None,
+                            grid=SelectionGrid(point_cap="auto"))
 
 
 @settings(max_examples=8, deadline=None,
@@ -119,11 +122,11 @@ def test_selection_is_reproducible_and_interrupted_rounds_leave_no_trace(pool, t
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):  # round 2 dies after its first scan
-        rounds.select_round(pool, b, "random", None, seed=1, on_scan=crash_after_one)
+        rounds.select_round(pool, b, RoundOptions("random", seed=1), None, on_scan=crash_after_one)
     b = LabelStore(tmp_path / "b")
     assert len(b.rounds) == 1
-    rounds.select_round(pool, b, "random", None, seed=1)
-    rounds.select_round(pool, a, "random", None, seed=1)
+    rounds.select_round(pool, b, RoundOptions("random", seed=1), None)
+    rounds.select_round(pool, a, RoundOptions("random", seed=1), None)
     for scan_id in pool.scan_ids("train"):
         n = pool.load(scan_id).num_points
         assert np.array_equal(a.load_scan(scan_id, n).queries, b.load_scan(scan_id, n).queries)
@@ -131,11 +134,12 @@ def test_selection_is_reproducible_and_interrupted_rounds_leave_no_trace(pool, t
 
 def test_store_refuses_another_dataset_or_voxel_size(pool, tmp_path):
     store = LabelStore(tmp_path / "s")
-    rounds.select_round(pool, store, "random", None)
+    rounds.select_round(pool, store, RoundOptions("random"), None)
     with pytest.raises(OptionError, match=r"voxel size 0\.25, not 0\.5"):
-        rounds.select_round(pool, LabelStore(tmp_path / "s"), "random", None, voxel_size=0.5)
+        rounds.select_round(pool, LabelStore(tmp_path / "s"), RoundOptions("random"), None,
+                            grid=SelectionGrid(voxel_size=0.5))
     with pytest.raises(OptionError, match="round 1 has open queries"):
-        rounds.select_round(pool, LabelStore(tmp_path / "s"), "random", None)
+        rounds.select_round(pool, LabelStore(tmp_path / "s"), RoundOptions("random"), None)
     other = kitti.write_scan(tmp_path / "n", "00", 0, np.ones((5, 4), np.float32),
                              np.full(5, 10, np.uint32)).parents[3]
     convert(other, tmp_path / "o", "semantickitti", TASKS["syn2kitti"])
@@ -148,7 +152,7 @@ def test_export_then_import_equals_the_oracle(pool, tmp_path, run_cli):
 
     human, machine = LabelStore(tmp_path / "human"), LabelStore(tmp_path / "machine")
     for store in (human, machine):
-        rounds.select_round(pool, store, "random", None, per_round=2, seed=4)
+        rounds.select_round(pool, store, RoundOptions("random", per_round=2, seed=4), None)
     written = export_queries(pool, human, tmp_path / "queries")
     assert written == 3
     for scan_id in pool.scan_ids("train"):
@@ -180,7 +184,7 @@ def test_export_then_import_equals_the_oracle(pool, tmp_path, run_cli):
 
 def test_import_refuses_labels_outside_the_queries(pool, tmp_path, run_cli):
     store = LabelStore(tmp_path / "s")
-    rounds.select_round(pool, store, "random", None)
+    rounds.select_round(pool, store, RoundOptions("random"), None)
     scan_id = pool.scan_ids("train")[0]
     scan = pool.load(scan_id)
     kitti.write_labels(tmp_path / "answers" / f"{scan_id}.label", scan.labels.astype(np.uint32))
@@ -229,7 +233,7 @@ def test_select_cli_errors(pool, tmp_path, run_cli):
 
 def test_store_api_commits_marks_and_reloads(pool, tmp_path):
     store = LabelStore(tmp_path / "s")
-    rounds.select_round(pool, store, "random", None, per_round=2)
+    rounds.select_round(pool, store, RoundOptions("random", per_round=2), None)
     entry = store.open_round()
     assert entry.round == 1 and entry.queried_voxels == 6 and not entry.annotated
     other = LabelStore(tmp_path / "s")  # another process's view of the same store
@@ -248,7 +252,7 @@ def test_store_api_commits_marks_and_reloads(pool, tmp_path):
 
 def test_open_query_points_are_the_points_of_the_open_voxels(pool, tmp_path):
     store = LabelStore(tmp_path / "s")
-    rounds.select_round(pool, store, "random", None, per_round=2, seed=3)
+    rounds.select_round(pool, store, RoundOptions("random", per_round=2, seed=3), None)
     scan = pool.load(pool.scan_ids("train")[0])
     queries = store.open_query_points(scan)
     assert len(queries) == 2
@@ -269,7 +273,7 @@ def test_store_index_with_a_missing_key_is_one_error(pool, tmp_path):
     from pcal.errors import ManifestError
 
     store = LabelStore(tmp_path / "s")
-    rounds.select_round(pool, store, "random", None)
+    rounds.select_round(pool, store, RoundOptions("random"), None)
     index = json.loads(store.index_path.read_text())
     del index["rounds"][0]["strategy"]
     store.index_path.write_text(json.dumps(index))
@@ -279,7 +283,8 @@ def test_store_index_with_a_missing_key_is_one_error(pool, tmp_path):
 
 def test_truncated_selection_grid_is_recorded_and_kept(pool, tmp_path):
     store = LabelStore(tmp_path / "s")
-    rounds.select_round(pool, store, "random", None, per_round=2, rounding="trunc")
+    rounds.select_round(pool, store, RoundOptions("random", per_round=2), None,
+                        grid=SelectionGrid(rounding="trunc"))
     assert LabelStore(store.root).rounding == "trunc"
     scan = pool.load(pool.scan_ids("train")[0])
     queries = store.query_points(scan)
@@ -288,9 +293,10 @@ def test_truncated_selection_grid_is_recorded_and_kept(pool, tmp_path):
         assert np.array_equal(np.flatnonzero((keys == row[1:4]).all(axis=1)), queries.points(q))
     rounds.annotate_round(pool, store, rounds.oracle)
     with pytest.raises(OptionError, match="made with --select-rounding trunc, not floor"):
-        rounds.select_round(pool, LabelStore(store.root), "random", None)
+        rounds.select_round(pool, LabelStore(store.root), RoundOptions("random"), None)
     with pytest.raises(OptionError, match="unknown rounding 'round'"):
-        rounds.select_round(pool, LabelStore(store.root), "random", None, rounding="round")
+        rounds.select_round(pool, LabelStore(store.root), RoundOptions("random"), None,
+                            grid=SelectionGrid(rounding="round"))
 
 
 def test_a_failed_first_round_leaves_no_store(pool, tmp_path, run_cli):

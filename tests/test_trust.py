@@ -19,6 +19,7 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, BusyError, PcalError, WriteError
 from pcal.fileio import exclusive, lock_path
 from pcal.select import rounds
+from pcal.select.options import RoundOptions, SelectionGrid
 from pcal.select.store import LabelStore
 from pcal.train.checkpoint import LAST, convert_legacy, load_checkpoint
 from pcal.train.config import TrainConfig
@@ -247,7 +248,7 @@ def test_a_run_resumed_on_the_store_of_another_dataset_is_refused(made, tmp_path
     shutil.copytree(run, tmp_path / "run")
     shutil.rmtree(tmp_path / "run" / "labels")
     rounds.select_round(UnifiedDataset(other), LabelStore(tmp_path / "run" / "labels"),
-                        "random", None, voxel_size=0.25)
+                        RoundOptions("random"), None, grid=SelectionGrid(voxel_size=0.25))
     result = run_cli("train", "--config", tmp_path / "run" / "config.json", "--out",
                      tmp_path / "run", "--resume", "--epochs", "3")
     assert_one_line_error(result, "labels", "was made for another dataset")

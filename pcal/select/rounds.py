@@ -13,8 +13,9 @@ import numpy as np
 from pcal.datasets import kitti
 from pcal.datasets.scan import Scan
 from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import BadFileError, OptionError, check_seed
+from pcal.errors import BadFileError, OptionError
 from pcal.fileio import NUMPY_READ_ERRORS
+from pcal.select.options import DEFAULT_GRID, RoundOptions, SelectionGrid
 from pcal.select.store import (
     LabelStore,
     Round,
@@ -24,8 +25,8 @@ from pcal.select.store import (
     Totals,
     voxels_of_queries,
 )
-from pcal.select.strategies import NEEDS_NO_PROBS, REDUCTIONS, STRATEGIES, select_top_k
-from pcal.voxel import ROUNDINGS, VoxelMap, capped, check_point_cap, check_voxel_size
+from pcal.select.strategies import STRATEGIES, select_top_k
+from pcal.voxel import VoxelMap, capped
 
 #: scan -> (N, C) probabilities (unified classes 1..C in column order).
 ProbabilitySource = Callable[[Scan], np.ndarray]
@@ -44,43 +45,13 @@ def taken_voxels(voxels: VoxelMap, record: ScanLabels) -> np.ndarray:
     return taken
 
 
-#: Which forward pass scores the voxels in a training run: ``eval`` (pcal's default: the
-#: model in eval mode on each un-augmented scan, between epochs) or ``online`` (the official
-#: code: each scan's own training forward of the selection epoch, in train mode, augmented).
-SELECT_MODES = ("eval", "online")
-
-
-def check_selection(strategy: str, reduce: str, per_round: int, voxel_size: float = 0.25,
-                    rounding: str = "floor", cap: int | str = "all") -> None:
-    """Raise :class:`OptionError` for options a selection round cannot run with."""
-    if strategy not in STRATEGIES:
-        raise OptionError("--strategy", f"unknown strategy {strategy!r} (choose from "
-                                        f"{', '.join(STRATEGIES)})")
-    if reduce not in REDUCTIONS:
-        raise OptionError("--reduce", f"unknown reduction {reduce!r} (choose max or mean)")
-    if per_round < 1:
-        raise OptionError("--per-round", f"must be at least 1, got {per_round}")
-    check_voxel_size("--select-voxel-size", voxel_size)
-    if rounding not in ROUNDINGS:
-        raise OptionError("--select-rounding", f"unknown rounding {rounding!r} (choose "
-                                               f"{' or '.join(ROUNDINGS)})")
-    check_point_cap("--point-cap", cap)
-
-
-def check_probability_source(strategy: str, probabilities) -> None:
-    """Raise :class:`OptionError` where ``strategy`` needs probabilities and has none."""
-    if probabilities is None and strategy not in NEEDS_NO_PROBS:
-        raise OptionError("--strategy", f"{strategy} needs --checkpoint or --probs")
-
-
-def open_store(dataset: UnifiedDataset, store: LabelStore, split: str,
-               voxel_size: float, rounding: str = "floor", cap: int | str = "all",
+def open_store(dataset: UnifiedDataset, store: LabelStore, split: str, grid: SelectionGrid,
                run: RunBudget | None = None) -> int:
-    """Create or check the store (of training run ``run``, or of none) for a new round;
-    returns that round's number."""
+    """Create or check the store (on ``grid``, of training run ``run`` or of none) for a new
+    round; returns that round's number."""
     if not dataset.scan_ids(split):
         raise OptionError("--split", f"{dataset.root} has no scans in split {split!r}")
-    store.create_or_check(dataset, split, voxel_size, rounding, cap, run)
+    store.create_or_check(dataset, split, grid, run)
     if store.open_round() is not None:
         raise OptionError(store.root, f"round {store.open_round().round} has open queries: "
                                       "annotate them (pcal annotate) before the next round")
@@ -88,9 +59,8 @@ def open_store(dataset: UnifiedDataset, store: LabelStore, split: str,
 
 
 def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_ids: list[str],
-                 strategy: str, probabilities: ProbabilitySource | None, per_round: int,
-                 reduce: str, seed: int, on_scan: Callable[[], None] | None = None
-                 ) -> tuple[int, int]:
+                 options: RoundOptions, probabilities: ProbabilitySource | None,
+                 on_scan: Callable[[], None] | None = None) -> tuple[int, int]:
     """Choose and record round ``round_``'s queries in ``scan_ids`` (not committed yet).
 
     Returns (voxels, points) queried. Each scan's choice depends only on (seed, round, scan),
@@ -99,9 +69,8 @@ def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_i
     queried, queried_points = 0, 0
     for scan_id in scan_ids:
         scan = dataset.load(scan_id, with_labels=False)
-        probs = None if strategy in NEEDS_NO_PROBS else probabilities(scan)
-        queries, points = select_scan(store, scan, dataset, round_, strategy, probs, per_round,
-                                      reduce, seed)
+        probs = None if options.needs_no_model else probabilities(scan)
+        queries, points = select_scan(store, scan, dataset, round_, options, probs)
         store.save_scan(queries.record)
         queried += len(queries)
         queried_points += points
@@ -111,61 +80,59 @@ def select_scans(dataset: UnifiedDataset, store: LabelStore, round_: int, scan_i
 
 
 def select_scan(store: LabelStore, scan: Scan, dataset: UnifiedDataset, round_: int,
-                strategy: str, probs: np.ndarray | None, per_round: int, reduce: str,
-                seed: int) -> tuple[ScanQueries, int]:
+                options: RoundOptions, probs: np.ndarray | None) -> tuple[ScanQueries, int]:
     """Round ``round_``'s new queries of one scan, chosen from its (N, C) ``probs`` and added
     to its record (not saved), located among its points; and the number of points they query.
 
     Only the first points of each voxel (the store's point cap) are scored and queried.
     """
-    voxels, kept = store.grid(scan)
+    voxels, kept = store.voxels_of(scan)
     record = store.load_scan(scan.scan_id, scan.num_points)
     scored = capped(voxels, kept)
     if probs is not None:
         probs = _checked(probs, scan, dataset)[kept]
-    rng = scan_rng(seed, round_, scan.scan_id)
-    scores = STRATEGIES[strategy](scored, probs, record.labelled[kept], rng, reduce)
-    chosen = select_top_k(scores, ~taken_voxels(voxels, record), per_round, rng)
+    rng = scan_rng(options.seed, round_, scan.scan_id)
+    scores = STRATEGIES[options.strategy](scored, probs, record.labelled[kept], rng,
+                                          options.reduce)
+    chosen = select_top_k(scores, ~taken_voxels(voxels, record), options.per_round, rng)
     record.add_queries(round_, voxels.coords[chosen])
     queries = ScanQueries(record, record.queries[len(record.queries) - len(chosen):], voxels,
                           chosen, kept)
     return queries, int(scored.counts[chosen].sum())
 
 
-def select_round(dataset: UnifiedDataset, store: LabelStore, strategy: str,
-                 probabilities: ProbabilitySource | None, per_round: int = 1,
-                 voxel_size: float = 0.25, reduce: str = "max", split: str = "train",
-                 seed: int = 0, on_scan: Callable[[], None] | None = None,
-                 rounding: str = "floor", cap: int | str = "all") -> Round:
-    """Choose ``per_round`` new voxels in every scan of ``split`` and commit them as a round.
+def select_round(dataset: UnifiedDataset, store: LabelStore, options: RoundOptions,
+                 probabilities: ProbabilitySource | None,
+                 grid: SelectionGrid = DEFAULT_GRID, split: str = "train",
+                 on_scan: Callable[[], None] | None = None) -> Round:
+    """Choose ``options.per_round`` new voxels of ``grid`` in every scan of ``split`` and
+    commit them as a round.
 
     Returns the round's record (also appended to the store's index). Holds the store's lock
     throughout: a second writer is refused, naming this process.
     """
-    check_selection(strategy, reduce, per_round, voxel_size, rounding, cap)
-    check_probability_source(strategy, probabilities)
-    check_seed(seed)
+    options.check(probabilities)
+    grid.check()
     made_here = not store.root.exists()
     with store.locked():
         try:
-            round_ = open_store(dataset, store, split, voxel_size, rounding, cap)
+            round_ = open_store(dataset, store, split, grid)
             start = time.perf_counter()
             queried, points = select_scans(dataset, store, round_, dataset.scan_ids(split),
-                                           strategy, probabilities, per_round, reduce, seed,
-                                           on_scan)
-            return store.commit_round(dataset, round_entry(round_, strategy, per_round, reduce,
-                                                           seed, queried, points, start))
+                                           options, probabilities, on_scan)
+            return store.commit_round(dataset, round_entry(round_, options, queried, points,
+                                                           start))
         except BaseException:
             if made_here:  # a first round that failed leaves no empty store behind
                 shutil.rmtree(store.root, ignore_errors=True)
             raise
 
 
-def round_entry(round_: int, strategy: str, per_round: int, reduce: str, seed: int,
-                queried: int, points: int, start: float) -> Round:
+def round_entry(round_: int, options: RoundOptions, queried: int, points: int,
+                start: float) -> Round:
     """The index's record of a round selected since ``start`` (a perf_counter time)."""
-    return Round(round_, strategy, per_round, reduce, seed, queried, points,
-                 seconds=round(time.perf_counter() - start, 3))
+    return Round(round_, options.strategy, options.per_round, options.reduce, options.seed,
+                 queried, points, seconds=round(time.perf_counter() - start, 3))
 
 
 def _checked(probs: np.ndarray, scan: Scan, dataset: UnifiedDataset) -> np.ndarray:

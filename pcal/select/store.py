@@ -33,6 +33,7 @@ from pcal.fileio import (
     read_text,
 )
 from pcal.schema import from_dict
+from pcal.select.options import SelectionGrid
 from pcal.voxel import (
     COORD_LIMIT,
     ROUNDINGS,
@@ -332,20 +333,20 @@ class LabelStore:
         return asdict(StoreDataset(m.task, m.source_path, split, len(dataset.scan_ids(split)),
                                    m.class_names))
 
-    def create_or_check(self, dataset: UnifiedDataset, split: str, voxel_size: float,
-                        rounding: str = "floor", cap: int | str = "all",
+    def create_or_check(self, dataset: UnifiedDataset, split: str, grid: SelectionGrid,
                         run: RunBudget | None = None) -> None:
-        """Create the index for this dataset split, selection grid, point cap and owning
-        ``run`` (None: a store of ``pcal select``), or check it matches."""
+        """Create the index for this dataset split, selection grid and owning ``run`` (None:
+        a store of ``pcal select``), or check it matches."""
         if not self.exists():
             if self.root.is_dir() and any(self.root.iterdir()):
                 raise OptionError(self.root, "is not empty and is not a label store")
-            self.__dict__["index"] = StoreIndex(self.identity(dataset, split), voxel_size,
-                                                rounding, cap, data=str(dataset.root),
+            self.__dict__["index"] = StoreIndex(self.identity(dataset, split),
+                                                grid.voxel_size, grid.rounding,
+                                                grid.point_cap, data=str(dataset.root),
                                                 run=run)
             self._write_index()
             return
-        self.check(dataset, split, voxel_size, rounding, cap)
+        self.check(dataset, split, grid)
         self.check_owner(run)
 
     def check_owner(self, run: RunBudget | None) -> None:
@@ -373,9 +374,8 @@ class LabelStore:
             self._write_index()
 
     def check(self, dataset: UnifiedDataset, split: str | None = None,
-              voxel_size: float | None = None, rounding: str | None = None,
-              cap: int | str | None = None) -> None:
-        """Refuse a store made for another dataset (or split, or selection grid)."""
+              grid: SelectionGrid | None = None) -> None:
+        """Refuse a store made for another dataset (or split, or selection ``grid``)."""
         index = self.index
         identity = self.identity(dataset, split or index.split)
         made_for = index.dataset
@@ -384,15 +384,23 @@ class LabelStore:
             raise OptionError(self.root, f"was made for another dataset ({', '.join(changed)} "
                                          f"differ: {made_for.get('source_path')}, split "
                                          f"{made_for.get('split')})")
-        if voxel_size is not None and index.voxel_size != voxel_size:
+        if grid is None:
+            return
+        if index.voxel_size != grid.voxel_size:
             raise OptionError(self.root, f"was made with voxel size {index.voxel_size}, not "
-                                         f"{voxel_size}")
-        if rounding is not None and index.rounding != rounding:
+                                         f"{grid.voxel_size}")
+        if index.rounding != grid.rounding:
             raise OptionError(self.root, f"was made with --select-rounding {index.rounding}, "
-                                         f"not {rounding}")
-        if cap is not None and index.point_cap != cap:
+                                         f"not {grid.rounding}")
+        if index.point_cap != grid.point_cap:
             raise OptionError(self.root, f"was made with --point-cap {index.point_cap}, not "
-                                         f"{cap}")
+                                         f"{grid.point_cap}")
+
+    @property
+    def selection_grid(self) -> SelectionGrid:
+        """The grid the store's rounds select on."""
+        index = self.index
+        return SelectionGrid(float(index.voxel_size), index.rounding, index.point_cap)
 
     @property
     def voxel_size(self) -> float:
@@ -507,10 +515,10 @@ class LabelStore:
         rows = record.open_queries if open_only else record.queries
         if len(rows) == 0:
             return ScanQueries(record, rows, None, np.zeros(0, np.int64))
-        voxels, kept = self.grid(scan)
+        voxels, kept = self.voxels_of(scan)
         return ScanQueries(record, rows, voxels, voxels_of_queries(voxels, rows), kept)
 
-    def grid(self, scan: Scan) -> tuple[VoxelMap, np.ndarray]:
+    def voxels_of(self, scan: Scan) -> tuple[VoxelMap, np.ndarray]:
         """The scan's voxels on the store's selection grid, and (N,) the points a query of
         them covers (each voxel's first points up to the store's point cap)."""
         voxels = voxelize(scan.points[:, :3], self.voxel_size, self.rounding)

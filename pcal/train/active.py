@@ -23,7 +23,6 @@ from pcal.select.rounds import (
     select_scans,
 )
 from pcal.select.store import LabelStore, Round, RunBudget
-from pcal.select.strategies import NEEDS_NO_PROBS
 from pcal.train.config import TrainConfig
 from pcal.train.data import Batch
 from pcal.train.distributed import ALONE, Ranks
@@ -53,73 +52,79 @@ def run_budget(cfg: TrainConfig) -> RunBudget:
 def check_run_store(cfg: TrainConfig, data: UnifiedDataset, store: LabelStore) -> None:
     """Refuse to resume with a store made for another dataset, selection grid or budget."""
     if store.exists():
-        s = cfg.selection
-        store.check(data, "train", s.voxel_size, s.rounding, s.point_cap)
+        store.check(data, "train", cfg.selection.grid)
         store.check_owner(run_budget(cfg))
 
 
+@dataclass(frozen=True)
+class SelectionStep:
+    """What the selection step before an epoch did: nothing (no round due), a round labelled
+    (``stats`` for the epoch's metrics line), a pause for a person (``paused``), or a round
+    left for the epoch's training steps to select (``online``)."""
+
+    stats: dict | None = None
+    paused: Paused | None = None
+    online: OnlineRound | None = None
+
+
 def selection_step(cfg: TrainConfig, epoch: int, predictor: Predictor, data: UnifiedDataset,
-                   store: LabelStore, ranks: Ranks = ALONE
-                   ) -> dict | Paused | OnlineRound | None:
-    """Select and annotate the round due before ``epoch`` in ``store``; None where no round
-    is due.
+                   store: LabelStore, ranks: Ranks = ALONE) -> SelectionStep:
+    """Select and annotate the round due before ``epoch`` in ``store`` (nothing where no
+    round is due).
 
     Idempotent, so a resumed run repeats nothing: a round already committed is not selected
     again, and only its open queries are annotated. With several processes the scans are
     shared out for selection (each scan's choice depends only on seed, round and scan, so the
     queries are those of one process) and rank 0 commits and annotates; every rank then reads
-    the index again. With ``pause_for_annotation`` the open queries are exported and
-    :class:`Paused` returned. In the ``online`` mode a round not selected yet is returned as
-    an :class:`OnlineRound` for the epoch's training steps to select.
+    the index again. With ``pause_for_annotation`` the open queries are exported and the step
+    is ``paused``. In the ``online`` mode a round not selected yet is left to the epoch's
+    training steps (``online``).
     """
     round_ = cfg.round_at(epoch)
     if round_ is None:
-        return None
+        return SelectionStep()
     s = cfg.selection
     with store.locked() if ranks.main else contextlib.nullcontext():
         if not store.exists() or len(store.rounds) < round_:
             if ranks.main:
-                open_store(data, store, "train", s.voxel_size, s.rounding, s.point_cap,
-                           run_budget(cfg))
+                open_store(data, store, "train", s.grid, run_budget(cfg))
             ranks.barrier()
             store.reload()
             if s.mode == "online":
-                return OnlineRound(cfg, round_, data, store, ranks)
+                return SelectionStep(online=OnlineRound(cfg, round_, data, store, ranks))
             _select(cfg, round_, predictor, data, store, ranks)
         return _annotate(cfg, round_, data, store, ranks)
 
 
 def _select(cfg: TrainConfig, round_: int, predictor: Predictor, data: UnifiedDataset,
             store: LabelStore, ranks: Ranks) -> None:
-    s = cfg.selection
-    probabilities = None if s.strategy in NEEDS_NO_PROBS else predictor.probabilities
-    per_round = cfg.voxels_in_round(round_)
+    options = cfg.selection.round_options(round_, cfg.seed)
+    probabilities = None if options.needs_no_model else predictor.probabilities
     start = time.perf_counter()
-    counts = select_scans(data, store, round_, ranks.shard(data.scan_ids("train")),
-                          s.strategy, probabilities, per_round, s.reduce, cfg.seed)
+    counts = select_scans(data, store, round_, ranks.shard(data.scan_ids("train")), options,
+                          probabilities)
     queried, points = (int(v) for v in ranks.total(list(counts)))
     ranks.barrier()
     if ranks.main:
-        store.commit_round(data, round_entry(round_, s.strategy, per_round, s.reduce,
-                                             cfg.seed, queried, points, start))
+        store.commit_round(data, round_entry(round_, options, queried, points, start))
     ranks.barrier()
     store.reload()
 
 
 def _annotate(cfg: TrainConfig, round_: int, data: UnifiedDataset, store: LabelStore,
-              ranks: Ranks) -> dict | Paused:
+              ranks: Ranks) -> SelectionStep:
     if store.open_round() is not None:
         if cfg.selection.pause_for_annotation:
             queries = Path(cfg.out) / "queries" / f"round_{round_}"
             if ranks.main:
                 export_queries(data, store, queries)
             ranks.barrier()
-            return Paused(round_, queries)
+            return SelectionStep(paused=Paused(round_, queries))
         if ranks.main:
             annotate_round(data, store, oracle)
         ranks.barrier()
         store.reload()
-    return round_stats(store, round_)
+    return SelectionStep(stats=round_stats(store, round_))
 
 
 def round_stats(store: LabelStore, round_: int) -> dict:
@@ -150,7 +155,7 @@ class OnlineRound:
     def select(self, batch: Batch, logits: torch.Tensor) -> None:
         """Select and label the batch's scans (of ``self.owned``) from the step's ``logits``;
         their rows of ``batch.labels`` become the labels with the new ones."""
-        s = self.cfg.selection
+        options = self.cfg.selection.round_options(self.round, self.cfg.seed)
         start = time.perf_counter()
         num_classes = self.data.manifest.num_classes
         for b, scan_id in enumerate(batch.scan_ids):
@@ -160,12 +165,10 @@ class OnlineRound:
             rows = slice(batch.point_offsets[b], batch.point_offsets[b + 1])
             scan = self.data.load(scan_id)
             probs = None
-            if s.strategy not in NEEDS_NO_PROBS:
+            if not options.needs_no_model:
                 probs = torch.softmax(class_logits(logits[rows], num_classes), 1).cpu().numpy()
-            queries, points = select_scan(self.store, scan, self.data, self.round,
-                                          s.strategy, probs,
-                                          self.cfg.voxels_in_round(self.round), s.reduce,
-                                          self.cfg.seed)
+            queries, points = select_scan(self.store, scan, self.data, self.round, options,
+                                          probs)
             answer_queries(queries, oracle(scan, queries.record, queries.mask))
             self.store.save_scan(queries.record)
             batch.labels[rows] = torch.from_numpy(queries.record.labels.astype(np.int64))
@@ -178,12 +181,11 @@ class OnlineRound:
         voxels, points, seconds = self.ranks.total(self.queried)
         self.ranks.barrier()
         if self.ranks.main:
-            s = self.cfg.selection
+            o = self.cfg.selection.round_options(self.round, self.cfg.seed)
             with self.store.locked():
                 self.store.commit_round(self.data, Round(
-                    self.round, s.strategy, self.cfg.voxels_in_round(self.round), s.reduce,
-                    self.cfg.seed, int(voxels), int(points), seconds=round(seconds, 3),
-                    mode="online"))
+                    self.round, o.strategy, o.per_round, o.reduce, o.seed, int(voxels),
+                    int(points), seconds=round(seconds, 3), mode="online"))
         self.ranks.barrier()
         self.store.reload()
         return round_stats(self.store, self.round)

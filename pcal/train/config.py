@@ -17,6 +17,7 @@ from pcal.errors import BadFileError, OptionError, check_seed
 from pcal.fileio import parse_json, parse_yaml, read_text
 from pcal.nn import MODELS
 from pcal.schema import from_dict
+from pcal.select.options import SelectionOptions
 from pcal.voxel import check_voxel_size
 
 SUPERVISED = ("source-only", "target-only")
@@ -88,29 +89,6 @@ class LossOptions:
     label_smoothing: float = 0.1
     clip_grad_norm: float | None = 10.0
     over: str = "points"
-
-
-@dataclass(frozen=True)
-class SelectionOptions:
-    """Active settings: ``strategy`` picks ``per_round`` voxels of ``voxel_size`` per scan
-    before epoch 0 and every ``rounds_every`` epochs until ``budget`` per scan are spent.
-
-    ``mode`` (see :data:`pcal.select.rounds.SELECT_MODES`) says which forward pass scores,
-    ``point_cap`` how many points of a voxel are scored and labelled (see
-    :func:`pcal.voxel.point_cap`), ``pause_for_annotation`` whether a person labels
-    (else the ground truth does).
-    """
-
-    strategy: str = "vcd"
-    budget: int = 5
-    per_round: int = 1
-    rounds_every: int = 3
-    voxel_size: float = 0.25
-    rounding: str = "floor"
-    reduce: str = "max"
-    mode: str = "eval"
-    point_cap: int | str = "all"
-    pause_for_annotation: bool = False
 
 
 @dataclass(frozen=True)
@@ -268,7 +246,7 @@ class TrainConfig:
     @property
     def rounds(self) -> int:
         """Selection rounds needed to spend the budget."""
-        return -(-self.selection.budget // self.selection.per_round)
+        return self.selection.rounds
 
     def round_at(self, epoch: int) -> int | None:
         """The round (1, 2, ...) that selects before ``epoch``, if any."""
@@ -277,10 +255,6 @@ class TrainConfig:
         round_ = epoch // self.selection.rounds_every + 1
         return round_ if round_ <= self.rounds else None
 
-    def voxels_in_round(self, round_: int) -> int:
-        """Voxels per scan chosen in ``round_`` (the last round takes what is left)."""
-        s = self.selection
-        return min(s.per_round, s.budget - s.per_round * (round_ - 1))
 
     def check(self) -> TrainConfig:
         """Raise :class:`OptionError` (naming the command-line option) for a value pcal does
@@ -322,21 +296,7 @@ class TrainConfig:
         return self
 
     def _check_active(self) -> None:
-        from pcal.select.rounds import SELECT_MODES, check_selection
-
-        s = self.selection
-        check_selection(s.strategy, s.reduce, s.per_round, s.voxel_size, s.rounding,
-                        s.point_cap)
-        if s.mode not in SELECT_MODES:
-            raise OptionError("--select-mode", f"unknown value {s.mode!r} (choose from "
-                                               f"{', '.join(SELECT_MODES)})")
-        if s.mode == "online" and s.pause_for_annotation:
-            raise OptionError("--select-mode", "online selection labels each scan inside its "
-                                               "training step: it needs --oracle, not "
-                                               "--pause-for-annotation")
-        for option, value in (("--budget", s.budget), ("--rounds-every", s.rounds_every)):
-            if value < 1:
-                raise OptionError(option, f"must be at least 1, got {value}")
+        s = self.selection.check()
         if self.ada.epochs is not None and self.ada.epochs < 0:
             raise OptionError("--source-epochs", f"must be 0 or more, got {self.ada.epochs}")
         if self.fine_tunes and self.model.init is None:

@@ -11,12 +11,14 @@ written atomically, and one JSON line of metrics per epoch in ``metrics.jsonl``.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import json
 import math
 import random
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +30,7 @@ from pcal.fileio import atomic_write_text, exclusive, read_text
 from pcal.select.store import LabelStore
 from pcal.train.active import (
     OnlineRound,
-    Paused,
+    SelectionStep,
     check_run_store,
     label_store,
     selection_step,
@@ -85,6 +87,24 @@ def learning_rate(step: int, steps_per_epoch: int, epochs: int, base_lr: float,
         return base_lr * (step + 1) / warm
     total = max(1, steps_per_epoch * epochs - warm)
     return base_lr * 0.5 * (1 + math.cos(math.pi * (step - warm) / total))
+
+
+@dataclass
+class RunProgress:
+    """Where a run stands: epochs and optimizer steps done, the score of its ``best.pt``,
+    and (active runs) the round-0 model's val mIoU; a checkpoint holds it."""
+
+    epoch: int = 0
+    step: int = 0
+    best_score: float = -math.inf
+    initial_val_miou: float | None = None
+
+    def to_checkpoint(self) -> dict:
+        """The checkpoint's keys of the progress (``initial_val_miou`` where there is one)."""
+        data = dataclasses.asdict(self)
+        if self.initial_val_miou is None:
+            del data["initial_val_miou"]
+        return data
 
 
 def _rng_state() -> dict:
@@ -205,7 +225,7 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     peak_lr = cfg.peak_lr(ranks.world)  # the official rule counts every process's scans
     optimizer = torch.optim.SGD(net.parameters(), lr=peak_lr, momentum=0.9, weight_decay=1e-4)
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
-    state = _start(out, cfg, resume, net, optimizer, scaler, device, ranks)
+    run = _start(out, cfg, resume, net, optimizer, scaler, device, ranks)
     scans = ScanDataset(data, train_ids, cfg.data.voxel_size,
                         augment_seed=cfg.seed if cfg.data.augment else None, label_store=store)
     ranks.barrier()
@@ -213,42 +233,41 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
         atomic_write_text(out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
     predictor = Predictor(net, Task.of(data.manifest), cfg.data.voxel_size, device)
     steps_per_epoch = math.ceil(math.ceil(len(scans) / ranks.world) / cfg.scans_per_step)
-    if (ranks.main and cfg.active and val is not None and state["epoch"] == 0
-            and "initial_val_miou" not in state):
-        state["initial_val_miou"] = evaluate_split(predictor, val, "val").miou  # round 0
+    if (ranks.main and cfg.active and val is not None and run.epoch == 0
+            and run.initial_val_miou is None):
+        run.initial_val_miou = evaluate_split(predictor, val, "val").miou  # round 0
     metrics: dict = {}
-    for epoch in range(state["epoch"], cfg.num_epochs):
-        round_stats = (selection_step(cfg, epoch, predictor, data, store, ranks)
-                       if store is not None else None)  # between epochs
-        if isinstance(round_stats, Paused):
+    for epoch in range(run.epoch, cfg.num_epochs):
+        step = (selection_step(cfg, epoch, predictor, data, store, ranks)
+                if store is not None else SelectionStep())  # between epochs
+        if step.paused is not None:
             if ranks.main:
                 save_checkpoint(out / LAST, _checkpoint(cfg, predictor, optimizer, scaler, {},
-                                                        state, store))
+                                                        run, store))
             ranks.barrier()
-            return {**metrics, "paused": round_stats.round, "queries": str(round_stats.queries)}
-        online = round_stats if isinstance(round_stats, OnlineRound) else None
+            return {**metrics, "paused": step.paused.round, "queries": str(step.paused.queries)}
+        online = step.online
         if online is not None:
             online.owned = _first_visits(scans, cfg, epoch, ranks)
         start_time = time.perf_counter()
         loss, lr = _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans,
-                                state, steps_per_epoch, ranks, device, on_step, online)
-        if online is not None:
-            round_stats = online.commit()
-        metrics = {"epoch": epoch + 1, "step": state["step"], "loss": loss, "lr": lr,
+                                run, steps_per_epoch, ranks, device, on_step, online)
+        round_stats = online.commit() if online is not None else step.stats
+        metrics = {"epoch": epoch + 1, "step": run.step, "loss": loss, "lr": lr,
                    "scans_per_s": len(scans) / (time.perf_counter() - start_time),
                    "threads": torch.get_num_threads()}
         if round_stats is not None:
             metrics["round"] = round_stats
         if ranks.main:
-            _end_epoch(cfg, val, predictor, optimizer, scaler, metrics, state, store)
-        state["epoch"] = epoch + 1
+            _end_epoch(cfg, val, predictor, optimizer, scaler, metrics, run, store)
+        run.epoch = epoch + 1
         ranks.barrier()
         if on_epoch is not None:
             on_epoch(metrics)
     return metrics
 
 
-def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, state: dict,
+def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, run: RunProgress,
                  steps_per_epoch: int, ranks: Ranks, device, on_step,
                  online: OnlineRound | None = None) -> tuple[float, float]:
     """One epoch of steps (selecting ``online``'s round in them); returns the mean loss over
@@ -259,7 +278,7 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, stat
     model.train()
     losses, lr = [], peak_lr
     for batch in _batches(scans, cfg, epoch, cfg.scans_per_step, ranks=ranks):
-        lr = learning_rate(state["step"], steps_per_epoch, cfg.num_epochs, peak_lr,
+        lr = learning_rate(run.step, steps_per_epoch, cfg.num_epochs, peak_lr,
                            cfg.schedule.name)
         for group in optimizer.param_groups:
             group["lr"] = lr
@@ -282,10 +301,10 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, stat
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.loss.clip_grad_norm)
         scaler.step(optimizer)
         scaler.update()
-        state["step"] += 1
+        run.step += 1
         losses.append(loss.item())
         if on_step is not None:
-            on_step({"epoch": epoch, "step": state["step"], "loss": losses[-1], "lr": lr,
+            on_step({"epoch": epoch, "step": run.step, "loss": losses[-1], "lr": lr,
                      "total_steps": steps_per_epoch * cfg.num_epochs})
     total, count = ranks.total([float(np.sum(losses)), float(len(losses))])
     return total / max(count, 1), lr
@@ -301,22 +320,22 @@ def _loss(cfg: TrainConfig, logits: torch.Tensor, batch: Batch, device) -> torch
                              class_zero=cfg.model.outputs == "k+1")
 
 
-def _end_epoch(cfg, val, predictor: Predictor, optimizer, scaler, metrics: dict, state: dict,
-               store: LabelStore | None) -> None:
+def _end_epoch(cfg, val, predictor: Predictor, optimizer, scaler, metrics: dict,
+               run: RunProgress, store: LabelStore | None) -> None:
     """Rank 0's end of an epoch: validation, the metrics line, best.pt and last.pt."""
-    if "initial_val_miou" in state:
-        metrics["initial_val_miou"] = state["initial_val_miou"]
+    if run.initial_val_miou is not None:
+        metrics["initial_val_miou"] = run.initial_val_miou
     if val is not None:
         miou = evaluate_split(predictor, val, "val").miou
         metrics["val_miou"] = miou if math.isfinite(miou) else None  # None: no labelled point
     # best.pt: the best val mIoU where it is defined, else the lowest training loss
     metrics["best_by"] = "val_miou" if metrics.get("val_miou") is not None else "loss"
     score = metrics["val_miou"] if metrics["best_by"] == "val_miou" else -metrics["loss"]
-    improved = not (Path(cfg.out) / BEST).exists() or score > state["best_score"]
+    improved = not (Path(cfg.out) / BEST).exists() or score > run.best_score
     if improved:
-        state["best_score"] = score
+        run.best_score = score
     checkpoint = _checkpoint(cfg, predictor, optimizer, scaler, metrics,
-                             {**state, "epoch": metrics["epoch"]}, store)
+                             dataclasses.replace(run, epoch=metrics["epoch"]), store)
     with open(Path(cfg.out) / METRICS_NAME, "a") as f:  # before last.pt: see _truncate_metrics
         f.write(json.dumps(_strict_json(metrics), allow_nan=False) + "\n")
     if improved:
@@ -324,13 +343,14 @@ def _end_epoch(cfg, val, predictor: Predictor, optimizer, scaler, metrics: dict,
     save_checkpoint(Path(cfg.out) / LAST, checkpoint)
 
 
-def _checkpoint(cfg, predictor: Predictor, optimizer, scaler, metrics: dict, state: dict,
-                store: LabelStore | None) -> dict:
+def _checkpoint(cfg, predictor: Predictor, optimizer, scaler, metrics: dict,
+                run: RunProgress, store: LabelStore | None) -> dict:
     rounds = len(store.rounds) if store is not None and store.exists() else 0
     return {"config": cfg.to_dict(), "task": predictor.task.to_dict(),
             "model": predictor.model.state_dict(),
             "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
-            "rng": _rng_state(), "metrics": metrics, "label_rounds": rounds, **state}
+            "rng": _rng_state(), "metrics": metrics, "label_rounds": rounds,
+            **run.to_checkpoint()}
 
 
 def _strict_json(value):
@@ -343,7 +363,7 @@ def _strict_json(value):
 
 
 def _start(out: Path, cfg: TrainConfig, resume: bool, model, optimizer, scaler, device,
-           ranks: Ranks) -> dict:
+           ranks: Ranks) -> RunProgress:
     """Where the run starts: from ``last.pt`` (``resume``), else from epoch 0, in a new folder
     or, with ``resume``, in one whose run stopped before its first checkpoint."""
     if resume and (out / LAST).exists():
@@ -355,7 +375,7 @@ def _start(out: Path, cfg: TrainConfig, resume: bool, model, optimizer, scaler, 
         _check_config(out / CONFIG_NAME, _read_config(out / CONFIG_NAME), cfg)
     if ranks.main:
         _truncate_metrics(out / METRICS_NAME, 0)
-    return {"epoch": 0, "step": 0, "best_score": -math.inf}
+    return RunProgress()
 
 
 def _read_config(path: Path) -> dict:
@@ -394,7 +414,7 @@ def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 
 
 def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device,
-            ranks: Ranks = ALONE) -> dict:
+            ranks: Ranks = ALONE) -> RunProgress:
     """Load ``last.pt`` into the run (every part checked before anything changes)."""
     checkpoint = load_checkpoint(path, device=str(device))
     check_progress(checkpoint, path)
@@ -412,8 +432,8 @@ def _resume(path: Path, cfg: TrainConfig, model, optimizer, scaler, device,
                                  f"cannot be restored ({first_line(e)[:120]})") from None
     if ranks.main:
         _truncate_metrics(path.parent / METRICS_NAME, checkpoint["epoch"])
-    return {k: checkpoint[k] for k in ("epoch", "step", "best_score", "initial_val_miou")
-            if k in checkpoint}
+    return RunProgress(checkpoint["epoch"], checkpoint["step"], checkpoint["best_score"],
+                       checkpoint.get("initial_val_miou"))
 
 
 def _truncate_metrics(path: Path, epochs: int) -> None:
