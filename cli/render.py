@@ -9,10 +9,8 @@ import numpy as np
 import typer
 
 from cli.common import DATA, SCAN, console, listed, reports_errors
-from pcal.datasets import kitti
-from pcal.datasets.scan import check_label_count
-from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import BadFileError, OptionError
+from pcal.datasets.unified import UnifiedDataset, read_unified_labels
+from pcal.errors import OptionError
 from pcal.render.scans import VIEWS, check_png
 from pcal.train.config import DEVICES
 
@@ -36,22 +34,10 @@ def predictions(dataset: UnifiedDataset, scan, checkpoint: Path | None, pred: Pa
     if (checkpoint is None) == (pred is None):
         raise OptionError("--pred", "give --checkpoint CKPT or --pred FILE.label for each panel")
     if pred is not None:
-        return saved_labels(pred, scan.num_points, dataset.manifest.num_classes)
+        return read_unified_labels(pred, scan.num_points, dataset.manifest.num_classes)
     from pcal.train.predictor import Predictor
 
     return Predictor.load(checkpoint, device, dataset.manifest.class_names).labels(scan)
-
-
-def saved_labels(pred: Path, num_points: int, num_classes: int) -> np.ndarray:
-    """The semantic ids of a ``.label`` file, which must hold one per point of its scan and
-    only unified ids 0..``num_classes``."""
-    labels = kitti.semantic(kitti.read_labels(pred)).astype(np.int64)
-    check_label_count(pred, len(labels), num_points)
-    if labels.max(initial=0) > num_classes:
-        raise BadFileError(pred, f"holds id {int(labels.max())}; the task has {num_classes} "
-                                 "classes (unified ids, as pcal predict writes without "
-                                 "--native)")
-    return labels
 
 
 def _render(panels, out, view, size, point_size, extent) -> None:
@@ -219,7 +205,7 @@ def _predicted_classes(scan: np.ndarray, checkpoint: Path | None, pred: Path | N
     from pcal.datasets.classmaps import get_task
 
     cm = get_task(task)
-    labels = saved_labels(pred, len(scan), cm.num_classes)
+    labels = read_unified_labels(pred, len(scan), cm.num_classes)
     return list(cm.classes), [list(c) for c in cm.colors], labels
 
 

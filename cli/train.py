@@ -164,7 +164,7 @@ def train_cmd(
                                        "--nproc 2.")] = 1,
 ) -> None:
     """Train a MinkUNet / SPVCNN: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling), from options or a run config."""  # noqa: E501
-    from pcal.train.config import TrainConfig, load_config
+    from pcal.train.config import run_config
     from pcal.train.loop import fit
 
     if nproc > 1 and "WORLD_SIZE" not in os.environ:
@@ -172,19 +172,7 @@ def train_cmd(
     options = {k: v for k, v in locals().items() if k in OPTIONS and v is not None}
     if point_cap is not None:
         options["point_cap"] = check_point_cap("--point-cap", point_cap)
-    if config is None and resume and "out" in options and "setting" not in options:
-        config = Path(options["out"]) / "config.json"  # resume a run from its own record
-        if not config.is_file():
-            raise OptionError(options["out"], "holds no run to resume (no config.json); give "
-                                              "--setting and --data to start one")
-    if config is not None:
-        cfg = load_config(config, **options)
-    else:
-        for name in ("setting", "data", "out"):
-            if name not in options:
-                raise OptionError(f"--{name}", "is required (or give --config FILE)")
-        cfg = TrainConfig.of(options.pop("setting"), options.pop("data"), options.pop("out"),
-                             **options)
+    cfg = run_config(config, resume, options)
     out = Path(cfg.out)
     if os.environ.get("RANK", "0") != "0":  # another process of a torchrun: rank 0 reports
         fit(cfg, resume=resume)

@@ -267,11 +267,11 @@ CASES = [
     ("render-errors --pred with ids above C",
      lambda t, u, s, c: kitti.write_labels(t / "p.label", np.full(1_500, 99, np.uint32)) or
      ["render-errors", "--data", u, "--scan", "00/000000", "--pred", t / "p.label", "--out",
-      t / "e.png"], ["p.label", "holds id 99; the task has 19 classes"], ["e.png"]),
+      t / "e.png"], ["p.label", "holds label 99 outside the task's 0..19"], ["e.png"]),
     ("render-scan --color-by pred with ids above C",
      lambda t, u, s, c: kitti.write_labels(t / "p.label", np.full(1_500, 99, np.uint32)) or
      ["render-scan", "--data", u, "--scan", "00/000000", "--color-by", "pred", "--pred",
-      t / "p.label", "--out", t / "e.png"], ["p.label", "holds id 99"], ["e.png"]),
+      t / "p.label", "--out", t / "e.png"], ["p.label", "holds label 99 outside"], ["e.png"]),
     ("--json into a folder",
      lambda t, u, s, c: (t / "e.json").mkdir() or
      ["evaluate", "--checkpoint", c, "--data", u, "--json", t / "e.json"],

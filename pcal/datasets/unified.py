@@ -79,3 +79,13 @@ class UnifiedDataset:
 
     def __len__(self) -> int:
         return len(self.scan_ids())
+
+
+def read_unified_labels(path: str | Path, num_points: int, num_classes: int) -> np.ndarray:
+    """The semantic ids of a ``.label`` file of unified ids (``pcal predict``'s, say),
+    checked: one per point of its scan, each in 0..``num_classes``."""
+    labels = kitti.semantic(kitti.read_labels(path)).astype(np.int64)
+    check_label_count(path, len(labels), num_points)
+    check_labels(path, labels, num_classes)
+    return labels
+

@@ -352,3 +352,23 @@ def load_config(path: str | Path, **options) -> TrainConfig:
     base = TrainConfig.from_dict({**data, "setting": partial.setting or given["setting"],
                                   "out": partial.out or given["out"]}, path)
     return base.with_options(**given)
+
+
+def run_config(config: str | Path | None, resume: bool, options: dict) -> TrainConfig:
+    """The run a ``pcal train`` command asks for: the run config file ``config`` with flat
+    ``options`` over it; with ``resume`` and no setting given, the run folder's own
+    ``config.json``; else the options alone (``setting``, ``data`` and ``out`` required)."""
+    options = dict(options)
+    if config is None and resume and "out" in options and "setting" not in options:
+        config = Path(options["out"]) / "config.json"  # resume a run from its own record
+        if not config.is_file():
+            raise OptionError(options["out"], "holds no run to resume (no config.json); give "
+                                              "--setting and --data to start one")
+    if config is not None:
+        return load_config(config, **options)
+    for name in ("setting", "data", "out"):
+        if name not in options:
+            raise OptionError(f"--{name}", "is required (or give --config FILE)")
+    return TrainConfig.of(options.pop("setting"), options.pop("data"), options.pop("out"),
+                          **options)
+
