@@ -27,6 +27,7 @@ from pcal.train.config import (
     OUTPUTS,
     SCHEDULES,
     SUPERVISED,
+    VOXEL_FEATURES,
 )
 from pcal.voxel import ROUNDINGS, check_point_cap
 
@@ -98,6 +99,10 @@ def train_cmd(
     source_epochs: Annotated[int | None, _opt("ada: stop the source term after this many "
                                               "epochs (default: the official 30). E.g. "
                                               "--source-epochs 10.")] = None,
+    keep_source_forward: Annotated[bool | None, _opt(
+        "ADA: after --source-epochs, still pass a source batch through the network each step "
+        "(no loss; its batch-norm statistics), as the official code (default: stop).",
+        "--keep-source-forward/--stop-source-forward")] = None,
     pause_for_annotation: Annotated[bool | None, _opt(
         "Active: stop after exporting each round's queries for a person (then pcal annotate "
         "--import, then --resume), or label them from the ground truth (--oracle, the "
@@ -152,6 +157,10 @@ def train_cmd(
                                      "E.g. --seed 1.")] = None,
     workers: Annotated[int | None, _opt("Data-loader processes (default 0). E.g. --workers "
                                         "2.")] = None,
+    voxel_features: Annotated[str | None, _opt(f"{listed(VOXEL_FEATURES)}: a training "
+                                               "voxel's features are its points' mean "
+                                               "(default) or its first point's (the official "
+                                               "code). E.g. --voxel-features first.")] = None,
     augment: Annotated[bool | None, _opt("Random rotation, scaling, flips and translation of "
                                          "training scans (default on).",
                                          "--augment/--no-augment")] = None,
@@ -164,7 +173,7 @@ def train_cmd(
                                        "--nproc 2.")] = 1,
 ) -> None:
     """Train a MinkUNet / SPVCNN: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling), from options or a run config."""  # noqa: E501
-    from pcal.train.config import run_config
+    from pcal.train.config import command_config
     from pcal.train.loop import fit
 
     if nproc > 1 and "WORLD_SIZE" not in os.environ:
@@ -172,7 +181,7 @@ def train_cmd(
     options = {k: v for k, v in locals().items() if k in OPTIONS and v is not None}
     if point_cap is not None:
         options["point_cap"] = check_point_cap("--point-cap", point_cap)
-    cfg = run_config(config, resume, options)
+    cfg = command_config(config, resume, options)
     out = Path(cfg.out)
     if os.environ.get("RANK", "0") != "0":  # another process of a torchrun: rank 0 reports
         fit(cfg, resume=resume)

@@ -54,6 +54,8 @@ def test_every_recipe_in_configs_loads_and_builds_its_model():
             assert [cfg.round_at(e) for e in (0, 3, 6, 9, 12, 15)] == [1, 2, 3, 4, 5, None]
         assert cfg.peak_lr() == (0.08 if setting == "ada" else 0.16)
         assert cfg.num_epochs == (10 if setting in ("source-only", "target-only") else 50)
+        assert cfg.data.voxel_features == "first"
+        assert cfg.ada.keep_source_forward == (setting == "ada")
 
 
 def test_a_config_file_and_the_command_line_combine(tmp_path):
@@ -183,3 +185,37 @@ def test_the_point_cap_keeps_each_voxels_first_points(voxel_of_point, cap):
     assert first_points(voxels, None).all()
     assert point_cap(voxels, "auto") == min(np.sort(voxels.counts)[::-1][
         max(1, int(0.01 * voxels.num_voxels)) - 1], 100)
+
+
+def test_first_point_features_train_and_predict_alike(tmp_path):
+    """A model trained on its voxels' first points' features is evaluated on them too."""
+    from pcal.train.checkpoint import LAST
+    from pcal.train.predictor import Predictor
+
+    data = small_dataset(tmp_path, 2_000)
+    fit(tiny(data, tmp_path / "first", voxel_features="first", epochs=1))
+    predictor = Predictor.load(tmp_path / "first" / LAST, "cpu")
+    assert predictor.voxel_features == "first"
+    sample = ScanDataset(UnifiedDataset(data), ["00/000000"], 0.1, voxel_features="first")[0]
+    firsts = np.unique(sample.inverse, return_index=True)[1]
+    assert np.array_equal(sample.feats, sample.point_feats[firsts])
+    with pytest.raises(OptionError, match="--voxel-features: unknown value 'median'"):
+        tiny(data, tmp_path / "x", voxel_features="median").check()
+
+
+def test_ada_can_keep_the_source_forward_after_its_source_epochs(tmp_path):
+    """After the source epochs the source batch still moves the batch-norm statistics (as the
+    official code), or does not reach the network at all."""
+    data = small_dataset(tmp_path, 1_500, sequences=("00", "08"))
+    fit(TrainConfig.of("source-only", data, tmp_path / "src", width=0.25, epochs=1,
+                       batch_size=1, voxel_size=0.2, augment=False))
+    stats = {}
+    for keep in (True, False):
+        out = tmp_path / f"ada-{keep}"
+        fit(TrainConfig.of("ada", data, out, width=0.25, epochs=2, batch_size=1,
+                           voxel_size=0.2, augment=False, source=str(data),
+                           init=str(tmp_path / "src" / "last.pt"), source_epochs=0,
+                           keep_source_forward=keep, budget=1, strategy="random"))
+        model = torch.load(out / "last.pt", weights_only=True)["model"]
+        stats[keep] = {k: v for k, v in model.items() if k.endswith("running_mean")}
+    assert any(not torch.equal(stats[True][k], stats[False][k]) for k in stats[True])

@@ -31,6 +31,9 @@ LOSS_ON = ("points", "voxels")
 #: 0.001 x lr, then cosine decay with a 0.001 floor, ``linear_warmup_with_cosdecay``), and
 #: pcal's earlier one (warm-up from lr / steps, cosine to 0 at the last step).
 SCHEDULES = ("official", "cosine-to-zero")
+#: A training voxel's input features: the mean of its points' x, y, z, intensity (pcal's), or
+#: its first point's (the official code's ``sparse_quantize`` indices).
+VOXEL_FEATURES = ("mean", "first")
 #: Network outputs: one logit per class (K), or K + 1 with class 0 (ignored) as the official
 #: code (never a target; dropped from every prediction).
 OUTPUTS = ("k", "k+1")
@@ -45,11 +48,13 @@ DEVICES = ("auto", "cpu", "cuda")
 class DataOptions:
     """``root``: the converted dataset trained on (its train split; the target in the active
     settings); ``val``: the dataset whose val split is evaluated each epoch (default: root's
-    own); the training grid; augmentation; data-loader processes."""
+    own); the training grid and its voxels' features (:data:`VOXEL_FEATURES`); augmentation;
+    data-loader processes."""
 
     root: str | None = None
     val: str | None = None
     voxel_size: float = 0.05
+    voxel_features: str = "mean"
     augment: bool = True
     workers: int = 0
 
@@ -93,12 +98,15 @@ class LossOptions:
 
 @dataclass(frozen=True)
 class AdaOptions:
-    """ADA: the labelled ``source`` dataset, its scans per step (None: the target's), and the
-    epochs its loss is added for (None: all)."""
+    """ADA: the labelled ``source`` dataset, its scans per step (None: the target's), the
+    epochs its loss is added for (None: all), and whether a source batch still goes through
+    the network after them (no loss: only the batch-norm statistics see it, as the official
+    code, which forwards it every step)."""
 
     source: str | None = None
     batch_size: int | None = None
     epochs: int | None = 30
+    keep_source_forward: bool = False
 
 
 SECTIONS = {"data": DataOptions, "model": ModelOptions, "schedule": ScheduleOptions,
@@ -109,6 +117,7 @@ OPTIONS: dict[str, tuple[str | None, str]] = {
     "setting": (None, "setting"), "out": (None, "out"), "device": (None, "device"),
     "amp": (None, "amp"), "seed": (None, "seed"),
     "data": ("data", "root"), "val": ("data", "val"), "voxel_size": ("data", "voxel_size"),
+    "voxel_features": ("data", "voxel_features"),
     "augment": ("data", "augment"), "workers": ("data", "workers"),
     "model": ("model", "name"), "width": ("model", "width"), "init": ("model", "init"),
     "outputs": ("model", "outputs"),
@@ -124,7 +133,7 @@ OPTIONS: dict[str, tuple[str | None, str]] = {
     "select_mode": ("selection", "mode"), "point_cap": ("selection", "point_cap"),
     "pause_for_annotation": ("selection", "pause_for_annotation"),
     "source": ("ada", "source"), "source_batch_size": ("ada", "batch_size"),
-    "source_epochs": ("ada", "epochs"),
+    "source_epochs": ("ada", "epochs"), "keep_source_forward": ("ada", "keep_source_forward"),
 }
 
 
@@ -267,7 +276,8 @@ class TrainConfig:
                    ("model", "outputs"): (self.model.outputs, OUTPUTS),
                    ("schedule", "name"): (self.schedule.name, SCHEDULES),
                    ("loss", "name"): (self.loss.name, LOSSES),
-                   ("loss", "over"): (self.loss.over, LOSS_ON)}
+                   ("loss", "over"): (self.loss.over, LOSS_ON),
+                   ("data", "voxel_features"): (self.data.voxel_features, VOXEL_FEATURES)}
         for where, (value, allowed) in choices.items():
             if value not in allowed:
                 raise OptionError(_option(*where), f"unknown value {value!r} (choose from "
@@ -354,7 +364,7 @@ def load_config(path: str | Path, **options) -> TrainConfig:
     return base.with_options(**given)
 
 
-def run_config(config: str | Path | None, resume: bool, options: dict) -> TrainConfig:
+def command_config(config: str | Path | None, resume: bool, options: dict) -> TrainConfig:
     """The run a ``pcal train`` command asks for: the run config file ``config`` with flat
     ``options`` over it; with ``resume`` and no setting given, the run folder's own
     ``config.json``; else the options alone (``setting``, ``data`` and ``out`` required)."""

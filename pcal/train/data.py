@@ -40,10 +40,24 @@ class Sample:
 
 
 def voxelize_scan(scan_id: str, points: np.ndarray, labels: np.ndarray | None,
-                  voxel_size: float) -> Sample:
-    """Quantize a scan to the training grid; voxel features = mean of its points' x, y, z, i."""
+                  voxel_size: float, features: str = "mean") -> Sample:
+    """Quantize a scan to the training grid; a voxel's features are the mean of its points'
+    x, y, z, i (``mean``) or its first point's (``first``, the official code).
+
+    Examples
+    --------
+    >>> points = np.array([[0.1, 0, 0, 1], [0.3, 0, 0, 0], [1.5, 0, 0, 0.5]], np.float32)
+    >>> voxelize_scan("s", points, None, 1.0).feats[:, [0, 3]].tolist()
+    [[0.20000000298023224, 0.5], [1.5, 0.5]]
+    >>> voxelize_scan("s", points, None, 1.0, "first").feats[:, [0, 3]].tolist()
+    [[0.10000000149011612, 1.0], [1.5, 0.5]]
+    """
     vm = voxelize(points[:, :3], voxel_size)
-    return Sample(scan_id, vm.coords, vm.mean(points).astype(np.float32), vm.inverse,
+    if features == "first":
+        feats = np.asarray(points, dtype=np.float32)[np.unique(vm.inverse, return_index=True)[1]]
+    else:
+        feats = vm.mean(points).astype(np.float32)
+    return Sample(scan_id, vm.coords, feats, vm.inverse,
                   np.ascontiguousarray(points, dtype=np.float32), labels,
                   np.flatnonzero(first_points(vm, 1)))
 
@@ -58,10 +72,12 @@ class ScanDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, dataset: UnifiedDataset, scan_ids: list[str], voxel_size: float,
-                 augment_seed: int | None = None, label_store: LabelStore | None = None) -> None:
+                 augment_seed: int | None = None, label_store: LabelStore | None = None,
+                 voxel_features: str = "mean") -> None:
         self.dataset = dataset
         self.scan_ids = scan_ids
         self.voxel_size = voxel_size
+        self.voxel_features = voxel_features
         self.augment_seed = augment_seed
         self.label_store = label_store
         self.epoch = 0
@@ -78,7 +94,8 @@ class ScanDataset(torch.utils.data.Dataset):
         points = np.asarray(scan.points)
         if self.augment_seed is not None:
             points = augment(points, np.random.default_rng([self.augment_seed, self.epoch, i]))
-        return voxelize_scan(scan.scan_id, points, labels, self.voxel_size)
+        return voxelize_scan(scan.scan_id, points, labels, self.voxel_size,
+                             self.voxel_features)
 
 
 @dataclass

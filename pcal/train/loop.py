@@ -144,7 +144,8 @@ def _source_scans(cfg: TrainConfig, data: UnifiedDataset) -> ScanDataset | None:
     if not ids:
         raise OptionError("--source", f"{cfg.ada.source} has no scans in split 'train'")
     return ScanDataset(source, ids, cfg.data.voxel_size,
-                       cfg.seed + 1 if cfg.data.augment else None)
+                       cfg.seed + 1 if cfg.data.augment else None,
+                       voxel_features=cfg.data.voxel_features)
 
 
 def _order(cfg: TrainConfig, epoch: int, count: int, salt: int = 0) -> list[int]:
@@ -227,11 +228,13 @@ def _fit(cfg: TrainConfig, resume: bool, ranks: Ranks, device: torch.device,
     scaler = torch.amp.GradScaler(device.type, enabled=cfg.amp and device.type == "cuda")
     run = _start(out, cfg, resume, net, optimizer, scaler, device, ranks)
     scans = ScanDataset(data, train_ids, cfg.data.voxel_size,
-                        augment_seed=cfg.seed if cfg.data.augment else None, label_store=store)
+                        augment_seed=cfg.seed if cfg.data.augment else None, label_store=store,
+                        voxel_features=cfg.data.voxel_features)
     ranks.barrier()
     if ranks.main:  # once every input is known good
         atomic_write_text(out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
-    predictor = Predictor(net, Task.of(data.manifest), cfg.data.voxel_size, device)
+    predictor = Predictor(net, Task.of(data.manifest), cfg.data.voxel_size, device,
+                          cfg.data.voxel_features)
     steps_per_epoch = math.ceil(math.ceil(len(scans) / ranks.world) / cfg.scans_per_step)
     if (ranks.main and cfg.active and val is not None and run.epoch == 0
             and run.initial_val_miou is None):
@@ -273,8 +276,9 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, run:
     """One epoch of steps (selecting ``online``'s round in them); returns the mean loss over
     every process's steps and the last lr."""
     peak_lr = cfg.peak_lr(ranks.world)
+    source_loss = cfg.ada.epochs is None or epoch < cfg.ada.epochs
     source_batches = (_cycle(source_scans, cfg, epoch, ranks) if source_scans is not None and
-                      (cfg.ada.epochs is None or epoch < cfg.ada.epochs) else None)
+                      (source_loss or cfg.ada.keep_source_forward) else None)
     model.train()
     losses, lr = [], peak_lr
     for batch in _batches(scans, cfg, epoch, cfg.scans_per_step, ranks=ranks):
@@ -288,7 +292,9 @@ def _train_epoch(cfg, epoch, model, optimizer, scaler, scans, source_scans, run:
             source_logits = None
             if source_batches is not None:  # ADA: source loss + target loss
                 source = next(source_batches)
-                source_logits = model(source.inputs.to(device))
+                with contextlib.nullcontext() if source_loss else torch.no_grad():
+                    source_logits = model(source.inputs.to(device))  # (its statistics only)
+                source_logits = source_logits if source_loss else None
         if online is not None:
             online.select(batch, logits.detach())
         loss = _loss(cfg, logits, batch, device)

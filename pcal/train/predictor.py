@@ -48,18 +48,20 @@ def predicted_ids(scores: torch.Tensor | np.ndarray) -> np.ndarray:
 
 
 class Predictor:
-    """``model`` (predicting ``task``'s classes 1..C) on its training grid ``voxel_size``.
+    """``model`` (predicting ``task``'s classes 1..C) on its training grid ``voxel_size``
+    with its voxel features (``mean`` or ``first``, as it was trained).
 
     Every call runs the model in eval mode on one scan, without augmentation; a scan is a
     :class:`Scan` or raw (N, 4) points.
     """
 
     def __init__(self, model: torch.nn.Module, task: Task, voxel_size: float,
-                 device: torch.device) -> None:
+                 device: torch.device, voxel_features: str = "mean") -> None:
         self.model = model
         self.task = task
         self.voxel_size = voxel_size
         self.device = device
+        self.voxel_features = voxel_features
 
     @classmethod
     def load(cls, path: str | Path, device: str = "auto",
@@ -74,13 +76,15 @@ class Predictor:
         config = run_config(checkpoint, path)
         model = build_model(config, task.num_classes)
         load_weights(model, checkpoint, path)
-        return cls(model.to(torch_device).eval(), task, config.data.voxel_size, torch_device)
+        return cls(model.to(torch_device).eval(), task, config.data.voxel_size, torch_device,
+                   config.data.voxel_features)
 
     @torch.no_grad()
     def logits(self, scan: Scan | np.ndarray) -> torch.Tensor:
         """(N, C) float32 logits, on the predictor's device."""
         points = scan.points if isinstance(scan, Scan) else scan
-        batch = collate([voxelize_scan("scan", np.asarray(points), None, self.voxel_size)])
+        batch = collate([voxelize_scan("scan", np.asarray(points), None, self.voxel_size,
+                                       self.voxel_features)])
         self.model.eval()
         return class_logits(self.model(batch.inputs.to(self.device)), self.task.num_classes)
 

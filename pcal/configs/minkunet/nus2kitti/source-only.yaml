@@ -6,10 +6,12 @@
 #     (num_class = NUM_CLASSES + 1, IGNORE_LABEL 0), the loss on the 0.05 m voxels;
 #   annotator/optim/__init__.py: linear_warmup_with_cosdecay, min_scale 0.001;
 #   annotator/model/segmentor/voxel/*: CELoss (LABEL_SMOOTHING) + LovLoss, weights 1, 1.
+#   *_voxel.py: a training voxel's features are its first point's (sparse_quantize's indices).
 # The whole command: pcal train --config configs/minkunet/nus2kitti/source-only.yaml --data SOURCE --out RUN --val TARGET
 setting: source-only
 data:
   voxel_size: 0.05
+  voxel_features: first
   augment: true
 model:
   name: minkunet

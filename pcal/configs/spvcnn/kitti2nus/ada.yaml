@@ -10,10 +10,14 @@
 #     (ACTIVE_FREQUENCY 3, ACTIVE_TIMES 5, SELECT_NUM 1), train-mode augmented forward;
 #   annotator/active/sampler.py: get_point_in_voxel, (xyz / ACTIVE_VOXEL_SIZE).int()
 #     (truncation), M = min(count of the top-1% voxel, MAX_POINT_PER_VOXEL 100).
+#   *_voxel.py: a training voxel's features are its first point's (sparse_quantize's indices).
+#   train_active_da.py: the source batch goes through the network every step; its loss
+#     only for epochs < SOURCE_EPOCH (30).
 # The whole command: pcal train --config configs/spvcnn/kitti2nus/ada.yaml --target TARGET --out RUN --init SOURCE_RUN/last.pt --source SOURCE
 setting: ada
 data:
   voxel_size: 0.05
+  voxel_features: first
   augment: true
 model:
   name: spvcnn
@@ -42,3 +46,4 @@ selection:
 ada:
   batch_size: 8
   epochs: 30
+  keep_source_forward: true

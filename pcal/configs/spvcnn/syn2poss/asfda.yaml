@@ -10,10 +10,12 @@
 #     (ACTIVE_FREQUENCY 3, ACTIVE_TIMES 5, SELECT_NUM 1), train-mode augmented forward;
 #   annotator/active/sampler.py: get_point_in_voxel, (xyz / ACTIVE_VOXEL_SIZE).int()
 #     (truncation), M = min(count of the top-1% voxel, MAX_POINT_PER_VOXEL 100).
+#   *_voxel.py: a training voxel's features are its first point's (sparse_quantize's indices).
 # The whole command: pcal train --config configs/spvcnn/syn2poss/asfda.yaml --target TARGET --out RUN --init SOURCE_RUN/last.pt
 setting: asfda
 data:
   voxel_size: 0.05
+  voxel_features: first
   augment: true
 model:
   name: spvcnn
