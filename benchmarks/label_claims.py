@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from pcal.experiments.report import budget_rows, cell_rows
+from pcal.experiments.report import budget_rows, cell_rows, share_by_seed
 from pcal.experiments.results import (
     RunResult,
     Table,
@@ -144,6 +144,26 @@ def protocol_rows(task: str, table: Table) -> list[Claim]:
     return found
 
 
+def many_scans_claims(tables: dict[str, Table]) -> list[Claim]:
+    """Whether a setting's VCD reaches a larger share of Target-only with 480 target scans
+    than with 48 at the same scale and budget per scan, seed by seed."""
+    found = []
+    for key in tables:
+        scale, slug = key.split("/")
+        reference = tables.get(f"{scale}-48/{slug}")
+        if scale != "many" or reference is None:
+            continue
+        many = tables[key]
+        for setting in ("al", "asfda", "ada"):
+            shares = [share_by_seed(mious(t, f"{setting}-vcd"), mious(t, "target-only"))
+                      for t in (many, reference)]
+            value = difference(*shares)
+            found.append(Claim(f"{setting.upper()}-VCD % of Target-only: 480 minus 48 target "
+                               "scans (points of %)", _TASKS.get(slug, slug), "> 0", value,
+                               ordering(value)))
+    return found
+
+
 def write_claims(results: Path, readme: Path | None = None,
                  planned: tuple[str, ...] = ()) -> list[Claim]:
     """Write ``RESULTS.md`` and ``RESULTS.json`` (beside the folder ``results``) from its
@@ -157,6 +177,7 @@ def write_claims(results: Path, readme: Path | None = None,
         task = _TASKS.get(slug, slug) + ("" if sizes == "base" else f" ({sizes})")
         claims += [*claims_of(task, table), *budget_claims(task, table),
                    *protocol_rows(task, table)]
+    claims += many_scans_claims(tables)
     table_md = markdown(claims)
     atomic_write_text(results.with_suffix(".json"),
                       json.dumps([c.to_dict() for c in claims], indent=1))

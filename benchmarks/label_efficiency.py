@@ -8,8 +8,10 @@ with a Target-only run of the same optimizer steps (``target-only``) and one of 
 (``target-only+long``). ASFDA and ADA fine-tune the Source-only model at a tenth of the
 official rule's peak learning rate (:data:`FINETUNE_LR_FACTOR`); the official rule is the
 ablation ``+official-lr``. The stages run in the order that answers the most if stopped
-early: (1) every task's cells at 5 voxels per scan, (2) the budget curve on
-synthetic->kitti64, (3) the many-scans regime, (4) the second task's budget curve.
+early: (1) every task's cells at 5 voxels per scan, (2) the fine-tuning rate's ablation and
+sensitivity, (3) the budget curve on synthetic->kitti64, (4, 5) the many-scans regime (480
+target train scans) and its 48-scan reference at the same scale, (6) the second task's
+budget curve.
 
 Each finished run is a result file under ``results/label_efficiency_PRESET/TASK/CELL/``
 (commit them as they come); a rerun skips them, and a run stopped part-way (``--minutes``,
@@ -56,27 +58,36 @@ MAIN_CELLS = ("source-only,target-only,target-only+long,al-vcd,al-random,asfda-v
 #: synthetic->kitti64's further cells: the official rule's ablation and the fine-tuning
 #: rate's sensitivity (a third and three times the chosen factor).
 LR_CELLS = "asfda-vcd+official-lr,ada-vcd+official-lr,asfda-vcd+lr-low,asfda-vcd+lr-high"
+MANY_CELLS = ("source-only,target-only,al-vcd,al-random,asfda-vcd,asfda-random,ada-vcd,"
+              "ada-random")
 BUDGET_CELLS = ("al-entropy,asfda-entropy,al-vcd@20,al-random@20,asfda-vcd@20,"
                 "asfda-random@20,al-vcd@80,al-random@80,asfda-vcd@80,asfda-random@80")
 
 
 @dataclass(frozen=True)
 class Stage:
-    """Cells of some tasks at some seeds, on a preset's data."""
+    """Cells of some tasks at some seeds, at one of the preset's scales."""
 
     name: str
     tasks: tuple[str, ...]
     cells: str
     seeds: tuple[int, ...] = (0, 1, 2)
-    sizes: str = "base"
+    scale: str = "base"
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Simulated data and the options over the recipes that fit them."""
+
+    sizes: SimulatedSizes
+    config: ExperimentConfig
 
 
 @dataclass(frozen=True)
 class Preset:
-    """Data sizes by name, the experiments' config, and the stages in the order run."""
+    """Scales by name and the stages in the order run."""
 
-    sizes: dict[str, SimulatedSizes]
-    config: ExperimentConfig
+    scales: dict[str, Scale]
     stages: tuple[Stage, ...]
 
 
@@ -99,18 +110,29 @@ def _config(width: float, voxel_size: float, batch_size: int, source_epochs: int
 
 ALL_TASKS = tuple(SIMULATED_TASKS)
 PAIRED_TASK, SECOND_TASK = "synthetic->kitti64", "kitti64->nuscenes32"
+#: The many-scans regime: 480 target train scans (5 sequences of 120, the last val), out to
+#: 10 m on a 0.3 m grid; and its reference, 48 train scans at the same scale.
+MANY = Scale(SimulatedSizes(64, 600, sequences=5, range_max=10.0),
+             _config(0.25, 0.3, 2, source_epochs=60, epochs=50, long_epochs=100))
+MANY_48 = Scale(SimulatedSizes(64, 60, sequences=5, range_max=10.0), MANY.config)
 PRESETS = {
     # 48 target train + 16 val scans (4 sequences of 16), out to 15 m, a 0.2 m grid
     "fair": Preset(
-        sizes={"base": SimulatedSizes(64, 64, sequences=4, range_max=15.0)},
-        config=_config(0.25, 0.2, 2, source_epochs=60, epochs=50, long_epochs=100),
+        scales={"base": Scale(SimulatedSizes(64, 64, sequences=4, range_max=15.0),
+                              _config(0.25, 0.2, 2, source_epochs=60, epochs=50,
+                                      long_epochs=100)),
+                "many": MANY, "many-48": MANY_48},
         stages=(Stage("5 voxels per scan", ALL_TASKS, MAIN_CELLS),
                 Stage("fine-tuning rate", (PAIRED_TASK,), LR_CELLS),
                 Stage("budget curve", (PAIRED_TASK,), BUDGET_CELLS),
+                Stage("many scans, the 48-scan reference", (PAIRED_TASK,), MANY_CELLS,
+                      scale="many-48"),
+                Stage("many scans", (PAIRED_TASK,), MANY_CELLS, scale="many"),
                 Stage("second budget curve", (SECOND_TASK,), BUDGET_CELLS))),
     "tiny": Preset(
-        sizes={"base": SimulatedSizes(4, 6, sequences=2, range_max=15.0)},
-        config=_config(0.25, 0.3, 1, source_epochs=2, epochs=13, long_epochs=14),
+        scales={"base": Scale(SimulatedSizes(4, 6, sequences=2, range_max=15.0),
+                              _config(0.25, 0.3, 1, source_epochs=2, epochs=13,
+                                      long_epochs=14))},
         stages=(Stage("5 voxels per scan", (PAIRED_TASK,), "source-only,target-only,"
                       "target-only+long,al-vcd,asfda-vcd,ada-vcd", seeds=(0, 1)),
                 Stage("budget curve", (PAIRED_TASK,), "asfda-vcd@10", seeds=(0, 1)))),
@@ -129,13 +151,13 @@ def experiments(preset_name: str, work: Path, results: Path, device: str,
     for stage in stages:
         for task in stage.tasks:
             for seed in stage.seeds:
-                folder = work / stage.sizes / task_slug(task) / f"seed{seed}"
+                folder = work / stage.scale / task_slug(task) / f"seed{seed}"
                 data = task_data(folder / "data", task)
                 made.append(Experiment(
                     SIMULATED_TASKS[task].class_map, target=data.target, source=data.source,
                     out=folder, cells=tuple(parse_cells(stage.cells)), seeds=(seed,),
-                    config=preset.config, device=device,
-                    results=results / stage.sizes / task_slug(task)))
+                    config=preset.scales[stage.scale].config, device=device,
+                    results=results / stage.scale / task_slug(task)))
     return made
 
 
@@ -176,7 +198,7 @@ def main() -> None:
     preset = PRESETS[args.preset]
     results = args.results or RESULTS / f"label_efficiency_{args.preset}"
     work = args.work or RESULTS / "tmp" / args.preset
-    planned = tuple(f"{s.sizes}/{task_slug(t)}" for s in preset.stages for t in s.tasks)
+    planned = tuple(f"{s.scale}/{task_slug(t)}" for s in preset.stages for t in s.tasks)
     if args.report:
         from benchmarks.label_claims import write_claims
 
@@ -207,7 +229,8 @@ def main() -> None:
         for task, stage, exp in chosen:
             if not pending(exp):
                 continue
-            make_task_data(exp.out / "data", task, preset.sizes[stage.sizes], exp.seeds[0])
+            make_task_data(exp.out / "data", task, preset.scales[stage.scale].sizes,
+                           exp.seeds[0])
             try:
                 run_experiment(exp, deadline=deadline,
                                on_event=lambda text, t=task: print(f"{t} {text}", flush=True))

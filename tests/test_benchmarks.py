@@ -70,6 +70,13 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
         for seed in range(3):
             _write(results, "synthetic-kitti64", cell, seed, miou + 0.01 * seed
                    + (0.02 * seed if cell == "al-vcd" else 0))
+    for scale, share in (("many", 0.9), ("many-48", 0.6)):
+        for seed in range(3):
+            for cell, miou in (("target-only", 0.5), ("al-vcd", 0.5 * share + 0.01 * seed)):
+                path = results / scale / "synthetic-kitti64" / cell / f"seed{seed}.json"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                RunResult(cell=cell, seed=seed, val_miou=miou, curve=[miou], loss_curve=[1.0],
+                          epochs=1, steps=1, seconds=1.0, threads=[1], config={}).write(path)
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{README_START}\nold\n{README_END}\nafter\n")
     write_claims(results, readme, ("base/synthetic-kitti64", "base/synthetic-poss40"))
@@ -86,6 +93,9 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
     assert "old" not in copied and "| ADA above ASFDA (VCD, points) |" in copied
     assert "| ASFDA above Source-only (VCD, points) | synthetic->poss40 | > 0 | - | not run " \
            "yet |" in text
+    assert "| AL-VCD % of Target-only: 480 minus 48 target scans (points of %) | " \
+           "synthetic->kitti64 | > 0 | 30.0 [30.0, 30.0] | reproduced |" in text
+    assert "synthetic->kitti64 (many-48)" in text  # its own rows, at its own scale
     doc = json.loads((tmp_path / "results.json").read_text())
     assert {c["verdict"] for c in doc} >= {"reproduced", "not reproduced", "inconclusive"}
 
