@@ -65,9 +65,9 @@ def physical_cores(cpuinfo: Path = Path("/proc/cpuinfo")) -> int:
 
 
 def cpu_name(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """The CPU's model name with its family and model numbers (``AMD EPYC (family 26, model
-    2)``), else the architecture: runs on two CPU models round floats differently, so their
-    models differ slightly, and one name (``AMD EPYC``) covers several generations."""
+    """The CPU's model name with its family and model numbers (``NAME (family 26, model 2)``),
+    else the architecture: runs on two CPU models round floats differently, so their models
+    differ slightly, and one model name can cover several generations."""
     try:
         text = cpuinfo.read_text()
     except OSError:

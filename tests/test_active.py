@@ -81,8 +81,7 @@ def test_setting_spends_the_budget_and_beats_its_round_0_model(domains, tmp_path
     extra = {"al": {}, "asfda": {"init": str(init)},
              "ada": {"init": str(init), "source": str(source)}}[setting]
     # 8 of the 10 epochs after the last round, like the official schedule's 76%: fine-tuning
-    # a source model at lr 0.02 first drops below it (ASFDA on an Intel Xeon: 12.4% -> 7.8%
-    # after round 2, 9.5% at epoch 6) and climbs back later
+    # a source model at the from-scratch rate first drops below it and climbs back later
     metrics = fit(config(target, tmp_path / "run", setting, epochs=10, **extra))
     check_budget(target, tmp_path / "run", 40)
     assert metrics["val_miou"] > metrics["initial_val_miou"], metrics

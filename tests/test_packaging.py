@@ -83,3 +83,13 @@ def test_the_wheel_holds_the_recipes_and_an_installed_pcal_finds_them(tmp_path):
     assert found.returncode == 0, found.stderr
     where, count = found.stdout.split()
     assert where.startswith(str(tmp_path / "site")) and count == "40"
+
+
+def test_the_readme_is_a_manual_without_run_history():
+    import re
+
+    text = (REPO / "README.md").read_text()
+    assert len(text.splitlines()) < 320
+    assert not re.search(r"\b(Xeon|EPYC|Ryzen|Core i\d)\b", text)  # CPU models
+    assert not re.search(r"\b(?=[0-9a-f]*\d)(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}\b", text)  # hashes
+    assert not re.search(r"\b20\d\d-\d\d-\d\d\b", text)  # dates of runs
