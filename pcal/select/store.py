@@ -397,12 +397,6 @@ class LabelStore:
                                          f"{grid.point_cap}")
 
     @property
-    def selection_grid(self) -> SelectionGrid:
-        """The grid the store's rounds select on."""
-        index = self.index
-        return SelectionGrid(float(index.voxel_size), index.rounding, index.point_cap)
-
-    @property
     def voxel_size(self) -> float:
         """The selection voxel size."""
         return float(self.index.voxel_size)
