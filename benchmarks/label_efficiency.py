@@ -34,7 +34,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pcal import threads
-from pcal.experiments import Cell, Experiment, ExperimentConfig, OutOfTimeError, parse_cells
+from pcal.experiments import (
+    Cell,
+    Experiment,
+    ExperimentConfig,
+    OutOfTimeError,
+    RunResult,
+    parse_cells,
+)
 from pcal.experiments.runner import estimate_seconds, pending, run_experiment
 from pcal.experiments.simulated import (
     SIMULATED_TASKS,
@@ -163,17 +170,31 @@ def experiments(preset_name: str, work: Path, results: Path, device: str,
 
 def print_pending(chosen: list[tuple[str, Stage, Experiment]]) -> None:
     """The runs still to do, each with the minutes to expect (from the finished runs of its
-    experiment) where there are any."""
+    task and scale, seconds per optimizer step) where there are any."""
     total, known = 0, 0.0
     for task, stage, exp in chosen:
+        rate = step_seconds(exp.results) if exp.results is not None else None
         for run in pending(exp):
             total += 1
-            seconds = estimate_seconds(exp, run) if exp.target.is_dir() else None
+            seconds = estimate_seconds(exp, run, rate) if exp.target.is_dir() else None
             known += seconds or 0.0
             guess = "" if seconds is None else f" (about {seconds / 60:.0f} min)"
             print(f"  {stage.name}: {task} {run.title}{guess}")
     print(f"{total} runs to do" + (f"; the estimated ones about {known / 3600:.1f} h"
                                    if known else ""))
+
+
+def step_seconds(results: Path) -> float | None:
+    """The median seconds per optimizer step (ADA's counted as two) of the finished runs
+    under ``results`` (one task at one scale), None before any."""
+    import statistics
+
+    rates = []
+    for path in results.glob("*/seed*.json"):
+        r = RunResult.read(path)
+        if r.steps:
+            rates.append(r.seconds / (r.steps * (2 if r.config.get("setting") == "ada" else 1)))
+    return statistics.median(rates) if rates else None
 
 
 def main() -> None:
