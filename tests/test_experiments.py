@@ -94,6 +94,9 @@ def test_what_an_experiment_lacks_is_refused(tmp_path):
     exp = Experiment("syn2kitti", tmp_path, None, tmp_path, (Cell.parse("ada-vcd"),))
     with pytest.raises(OptionError, match="needs the converted source"):
         exp.check()
+    exp = Experiment("rellis", tmp_path, None, tmp_path, (Cell.parse("al-vcd"),))
+    with pytest.raises(OptionError, match="--task: no recipes for task 'rellis' of minkunet"):
+        exp.check()
 
 
 @pytest.mark.parametrize("text, fragment", [
@@ -210,6 +213,12 @@ def test_pcal_experiment_plans_runs_and_reports(samples, tmp_path, run_cli):
     assert "ASFDA-vcd - Source-only" in report
     again = run_cli(*_command(samples, tmp_path / "exp"), "--plan")
     assert "0 of 4 runs to do" in again.stdout
+    (samples / "changed.yaml").write_text(EXPERIMENT_YAML.replace("target-only: {epochs: 5}",
+                                                                  "target-only: {epochs: 6}"))
+    changed = [*_command(samples, tmp_path / "exp")]
+    changed[changed.index(samples / "exp.yaml")] = samples / "changed.yaml"
+    assert_one_line_error(run_cli(*changed, "--plan"), "target-only/seed0.json",
+                          "was made with other options (epochs)")
     assert_one_line_error(run_cli(*_command(samples, tmp_path / "e2")[:-2], "--cells",
                                   "ada-vcd+fast", "--out", tmp_path / "e2"), "no variant 'fast'")
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from pcal.errors import BadFileError, OptionError
 from pcal.experiments.cells import Cell
-from pcal.experiments.recipes import RUN_OPTIONS, recipe_options
+from pcal.experiments.recipes import RUN_OPTIONS, recipe_names, recipe_options
 from pcal.fileio import parse_yaml, read_text
 from pcal.schema import from_dict
 from pcal.train.checkpoint import LAST
@@ -116,8 +116,13 @@ class Experiment:
         return runs
 
     def check(self) -> None:
-        """Raise :class:`OptionError` where a cell needs a source that is not given, or a
-        variant the config lacks."""
+        """Raise :class:`OptionError` where the task has no recipes, a cell needs a source
+        that is not given, or a variant the config lacks."""
+        names = recipe_names()
+        if not any(n.startswith(f"{self.config.model}/{self.task}/") for n in names):
+            tasks = sorted({n.split("/")[1] for n in names})
+            raise OptionError("--task", f"no recipes for task {self.task!r} of "
+                                        f"{self.config.model} (tasks: {', '.join(tasks)})")
         for cell in self.cells:
             self.config.options_of(cell)
             if self.source is None and (cell.setting in ("source-only", "ada") or cell.start):

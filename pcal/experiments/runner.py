@@ -16,6 +16,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from pathlib import Path
 
 from pcal import threads
+from pcal.errors import OptionError
 from pcal.experiments.experiment import Experiment, Run
 from pcal.experiments.results import RunResult
 from pcal.fileio import atomic_write_text
@@ -38,9 +39,33 @@ def metrics_of(out: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
+#: Options a result may differ in from a rerun of its cell: where the data and runs are.
+WHERE = ("out", "data", "val", "init", "source", "device", "workers")
+
+
 def pending(experiment: Experiment) -> list[Run]:
-    """The runs whose result file is not there yet, in order."""
-    return [run for run in experiment.runs() if not experiment.result_path(run).is_file()]
+    """The runs whose result file is not there yet, in order; raises :class:`OptionError`
+    naming a result file that a run of other options made (the experiment's config changed
+    since)."""
+    todo = []
+    for run in experiment.runs():
+        path = experiment.result_path(run)
+        if path.is_file():
+            check_made_alike(path, experiment.train_config(run))
+        else:
+            todo.append(run)
+    return todo
+
+
+def check_made_alike(path: Path, cfg: TrainConfig) -> None:
+    """Raise :class:`OptionError` where the result in ``path`` was trained with other options
+    than ``cfg`` (where the data and runs are aside)."""
+    made = TrainConfig.from_dict(RunResult.read(path).config, path).options()
+    wanted = cfg.options()
+    changed = sorted(k for k in wanted if k not in WHERE and made[k] != wanted[k])
+    if changed:
+        raise OptionError(path, f"was made with other options ({', '.join(changed)}): give "
+                                "another --out, or remove the results to run them again")
 
 
 def start_over_if_resized(cfg: TrainConfig) -> None:
