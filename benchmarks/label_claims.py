@@ -40,6 +40,18 @@ README_START, README_END = "<!-- label-efficiency claims: start -->", \
 #: The paper's Table 1: VCD with 5 voxels per scan as % of fully supervised.
 PAPER_SHARE = (79.0, 98.0)
 PAPER_BUDGET = 5
+#: What the report says of the protocol (``benchmarks/label_efficiency.py`` sets it).
+PROTOCOL = """Protocol: the simulator's four tasks, 48 target train and 16 val scans each (the
+many-scans rows: 480 and 120), MinkUNet on the official recipe at CPU scale, 3 paired seeds. Every
+active cell trains as many optimizer steps as the Target-only run it is a percentage of (50
+epochs, rounds at epochs 0, 3, 6, 9, 12, as the official schedule); a second Target-only of
+twice the steps measures how far that one is from converged. ASFDA and ADA fine-tune the
+Source-only model at a tenth of the official rule's peak learning rate, a value fixed before the
+runs and not tuned on val: the source model ends its own schedule at 0.1% of its peak, and
+re-warming it to the from-scratch peak on a few hundred labelled voxels undoes what it learnt
+(the earlier protocol's first fine-tuning epoch lost a median 16-18 points); a tenth is the
+usual factor for fine-tuning a trained network. The official rule is the `+official-lr`
+ablation, and a third and three times the factor are the sensitivity rows."""
 #: The verdict of a row that measures the protocol rather than testing a claim.
 MEASURE = "a measure, no claim"
 
@@ -141,6 +153,11 @@ def protocol_rows(task: str, table: Table) -> list[Claim]:
         if value is not None:
             found.append(Claim(f"{setting.upper()}-VCD: fine-tuning rate minus the official "
                                "rule (points)", task, "-", value, MEASURE))
+    for variant, factor in (("lr-low", "a third"), ("lr-high", "three times")):
+        value = difference(mious(table, f"asfda-vcd+{variant}"), mious(table, "asfda-vcd"))
+        if value is not None:
+            found.append(Claim(f"ASFDA-VCD: {factor} the fine-tuning rate minus it (points)",
+                               task, "-", value, MEASURE))
     return found
 
 
@@ -181,8 +198,11 @@ def write_claims(results: Path, readme: Path | None = None,
     table_md = markdown(claims)
     atomic_write_text(results.with_suffix(".json"),
                       json.dumps([c.to_dict() for c in claims], indent=1))
+    runs = [r for table in tables.values() for cell in table.values() for r in cell.values()]
+    hours = sum(r.seconds * max(r.threads or [1]) for r in runs) / 3600
     atomic_write_text(results.with_suffix(".md"), "# Label efficiency: the paper's claims\n\n"
-                      + (__doc__ or "").split("\n\n", 1)[1] + "\n" + table_md)
+                      + PROTOCOL + "\n\n" + (__doc__ or "").split("\n\n", 1)[1] + "\n"
+                      + f"{len(runs)} runs finished, {hours:.1f} core-hours.\n\n" + table_md)
     if readme is not None:  # the claims; the measures stay in the report
         copy_into_readme(readme, markdown([c for c in claims if c.verdict != MEASURE]))
     return claims
