@@ -59,9 +59,10 @@ RESULTS = ROOT / "benchmarks" / "results"
 #: what it learnt (the earlier protocol's first fine-tuning epoch lost a median 16-18 points);
 #: a tenth of the from-scratch rate is the usual choice for fine-tuning a trained network.
 FINETUNE_LR_FACTOR = 0.1
-#: The cells every task runs at 5 voxels per scan.
-MAIN_CELLS = ("source-only,target-only,target-only+long,al-vcd,al-random,asfda-vcd,"
-              "asfda-random,ada-vcd,ada-random")
+#: The cells every task runs at 5 voxels per scan, in the order that answers the most claims
+#: first (the settings' VCD cells, then Random's, then the longer Target-only).
+MAIN_CELLS = ("source-only,target-only,asfda-vcd,al-vcd,ada-vcd,asfda-random,al-random,"
+              "ada-random,target-only+long")
 #: synthetic->kitti64's further cells: the official rule's ablation and the fine-tuning
 #: rate's sensitivity (a third and three times the chosen factor).
 LR_CELLS = "asfda-vcd+official-lr,ada-vcd+official-lr,asfda-vcd+lr-low,asfda-vcd+lr-high"
