@@ -203,9 +203,24 @@ def write_claims(results: Path, readme: Path | None = None,
     atomic_write_text(results.with_suffix(".md"), "# Label efficiency: the paper's claims\n\n"
                       + PROTOCOL + "\n\n" + (__doc__ or "").split("\n\n", 1)[1] + "\n"
                       + f"{len(runs)} runs finished, {hours:.1f} core-hours.\n\n" + table_md)
-    if readme is not None:  # the claims; the measures stay in the report
-        copy_into_readme(readme, markdown([c for c in claims if c.verdict != MEASURE]))
+    if readme is not None:  # the claims, a column per task; the measures stay in the report
+        copy_into_readme(readme, by_task([c for c in claims if c.verdict != MEASURE]))
     return claims
+
+
+def by_task(claims: list[Claim]) -> str:
+    """The claims as a table with a row per claim and a column per task, each cell the
+    figure and its verdict."""
+    tasks = list(dict.fromkeys(c.task for c in claims))
+    rows: dict[str, dict] = {}
+    for c in claims:
+        row = rows.setdefault(c.claim, {"paper": c.paper})
+        row[c.task] = "-" if c.value is None else f"{fmt(c.value)}: {c.verdict}"
+    lines = ["| claim | paper | " + " | ".join(tasks) + " |",
+             "|---|---|" + "---|" * len(tasks)]
+    lines += [f"| {claim} | {row['paper']} | " + " | ".join(row.get(t, "-") for t in tasks)
+              + " |" for claim, row in rows.items()]
+    return "\n".join(lines) + "\n"
 
 
 def markdown(claims: list[Claim]) -> str:
