@@ -42,7 +42,12 @@ from pcal.experiments import (
     RunResult,
     parse_cells,
 )
-from pcal.experiments.runner import estimate_seconds, pending, run_experiment
+from pcal.experiments.runner import (
+    estimate_seconds,
+    pending,
+    run_experiment,
+    seconds_per_step,
+)
 from pcal.experiments.simulated import (
     SIMULATED_TASKS,
     SimulatedSizes,
@@ -186,16 +191,9 @@ def print_pending(chosen: list[tuple[str, Stage, Experiment]]) -> None:
 
 
 def step_seconds(results: Path) -> float | None:
-    """The median seconds per optimizer step (ADA's counted as two) of the finished runs
-    under ``results`` (one task at one scale), None before any."""
-    import statistics
-
-    rates = []
-    for path in results.glob("*/seed*.json"):
-        r = RunResult.read(path)
-        if r.steps:
-            rates.append(r.seconds / (r.steps * (2 if r.config.get("setting") == "ada" else 1)))
-    return statistics.median(rates) if rates else None
+    """The median seconds per optimizer step of the finished runs under ``results`` (one task
+    at one scale), None before any."""
+    return seconds_per_step(RunResult.read(path) for path in results.glob("*/seed*.json"))
 
 
 def main() -> None:

@@ -181,15 +181,22 @@ def estimate_seconds(experiment: Experiment, run: Run,
     median seconds per step of the experiment's finished runs (ADA counted twice: two
     forward passes a step), or else x ``step_seconds`` (a measured step, see
     :func:`time_a_step`); None where neither is known."""
-    finished = load_results(experiment)
-    rates = [r.seconds / (r.steps * _forwards(r.config["setting"])) for r in finished if r.steps]
-    rate = statistics.median(rates) if rates else step_seconds
+    rate = seconds_per_step(load_results(experiment))
+    rate = step_seconds if rate is None else rate
     if rate is None:
         return None
     cfg = experiment.train_config(run)
     done = metrics_of(Path(cfg.out))
     return (rate * planned_steps(experiment, run) * _forwards(run.cell.setting)
             * (1 - len(done) / cfg.num_epochs))
+
+
+def seconds_per_step(results) -> float | None:
+    """The median seconds per optimizer step of finished ``results`` (ADA's counted as two:
+    two forward passes a step); None before any."""
+    rates = [r.seconds / (r.steps * _forwards(r.config.get("setting", ""))) for r in results
+             if r.steps]
+    return statistics.median(rates) if rates else None
 
 
 def time_a_step(cfg: TrainConfig, repeats: int = 2) -> float:
