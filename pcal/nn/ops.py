@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pcal.nn import kernels
 from pcal.nn.sparse import OffsetPairs, PairPlan, SparseTensor
 
 
@@ -30,19 +31,23 @@ class _PairConv(torch.autograd.Function):
     matmul into a shared products buffer; then one sum into the outputs (a product with the
     plan's summing matrix). The backward is the same steps transposed, offset by offset,
     gathering the features again rather than keeping them (faster, and no (P, C) copy held per
-    layer: see benchmarks/README.md). Written as an autograd Function (in torch, no compiled
-    code) to avoid autograd's per-offset copies; the tests hold its gradients against dense
-    ``conv3d``.
+    layer). Written as an autograd Function to avoid autograd's per-offset copies; on the CPU
+    in float32 the forward and the input gradient are the compiled kernel's
+    (:mod:`pcal.nn.kernels`), where it is built. The tests hold both paths against dense
+    ``conv3d`` and against each other.
     """
 
     @staticmethod
     def forward(ctx, feats, weight, base, plan: PairPlan):
         w = weight.to(feats.dtype)  # under autocast, features may be of lower precision
+        ctx.save_for_backward(feats, w)
+        ctx.plan, ctx.weight_dtype = plan, weight.dtype
+        ctx.compiled = _compiled(feats, base)
+        if ctx.compiled:  # tiles of output voxels, the offsets passing over each
+            return kernels.neighbour_sum(feats, w, plan.neighbours(True, len(w)), base)
         products = feats.new_empty(len(plan.inputs), weight.shape[2])
         for k, (lo, hi) in zip(plan.offsets, plan.bounds):
             torch.mm(F.embedding(plan.inputs[lo:hi], feats), w[k], out=products[lo:hi])
-        ctx.save_for_backward(feats, w)
-        ctx.plan, ctx.weight_dtype = plan, weight.dtype
         return _sum_into(plan.to_outputs, products, base.dtype, base)
 
     @staticmethod
@@ -51,14 +56,27 @@ class _PairConv(torch.autograd.Function):
         plan = ctx.plan
         grad_out = grad_out.contiguous()
         grad_weight = torch.zeros_like(w)
-        grad_gathered = feats.new_empty(len(plan.inputs), feats.shape[1])
+        grad_gathered = None if ctx.compiled else feats.new_empty(len(plan.inputs),
+                                                                   feats.shape[1])
         for k, (lo, hi) in zip(plan.offsets, plan.bounds):
             grad_products = F.embedding(plan.outputs[lo:hi], grad_out).to(feats.dtype)
             torch.mm(F.embedding(plan.inputs[lo:hi], feats).T, grad_products,
                      out=grad_weight[k])
-            torch.mm(grad_products, w[k].T, out=grad_gathered[lo:hi])
-        grad_feats = _sum_into(plan.to_inputs, grad_gathered, feats.dtype)
+            if grad_gathered is not None:
+                torch.mm(grad_products, w[k].T, out=grad_gathered[lo:hi])
+        if grad_gathered is None:  # tiles of input voxels, the offsets passing over each
+            grad_feats = kernels.neighbour_sum(grad_out, w.transpose(1, 2).contiguous(),
+                                               plan.neighbours(False, len(w)),
+                                               grad_out.new_zeros(feats.shape))
+        else:
+            grad_feats = _sum_into(plan.to_inputs, grad_gathered, feats.dtype)
         return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
+
+
+def _compiled(feats: torch.Tensor, base: torch.Tensor) -> bool:
+    """Whether the compiled kernel takes this convolution: float32 on the CPU, loaded."""
+    return (feats.device.type == "cpu" and feats.dtype == base.dtype == torch.float32
+            and kernels.loaded())
 
 
 def _sum_into(matrix: torch.Tensor, values: torch.Tensor, dtype: torch.dtype,

@@ -10,6 +10,7 @@ the same stride.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import warnings
 from dataclasses import dataclass, field
@@ -88,6 +89,27 @@ class PairPlan:
     outputs: torch.Tensor
     to_outputs: torch.Tensor
     to_inputs: torch.Tensor
+
+    @functools.cached_property
+    def weight_index(self) -> torch.Tensor:
+        """(P,) the weight (kernel offset) of each pair."""
+        return torch.repeat_interleave(torch.tensor(self.offsets, dtype=torch.int64,
+                                                    device=self.inputs.device),
+                                       torch.tensor(self.sizes, device=self.inputs.device))
+
+    def neighbours(self, of_outputs: bool, offsets: int) -> torch.Tensor:
+        """(``offsets``, rows) int32: per offset, for each output voxel (``of_outputs``; else
+        each input voxel) the voxel it pairs with there, -1 for none (each pairs with at most
+        one per offset); the compiled kernel's table, made once."""
+        key = ("neighbours", of_outputs, offsets)
+        if key not in self.__dict__:
+            rows, other = (self.outputs, self.inputs) if of_outputs else (self.inputs,
+                                                                          self.outputs)
+            count = (self.to_outputs if of_outputs else self.to_inputs).shape[0]
+            table = torch.full((offsets, count), -1, dtype=torch.int32)
+            table[self.weight_index, rows] = other.to(torch.int32)
+            self.__dict__[key] = table
+        return self.__dict__[key]
 
     @classmethod
     def of(cls, pairs: OffsetPairs, offsets: list[int], n_in: int, n_out: int) -> PairPlan:
