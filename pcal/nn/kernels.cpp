@@ -34,11 +34,11 @@ void tile_sum(const float* src, int64_t ci, const float* weight, int64_t offsets
     for (int64_t d = begin; d < end; ++d) {
       const int32_t n = table[k * rows + d];
       if (n < 0) continue;
-      const float* x = src + static_cast<int64_t>(n) * ci;
-      float* a = acc + (d - begin) * co;
+      const float* __restrict__ x = src + static_cast<int64_t>(n) * ci;
+      float* __restrict__ a = acc + (d - begin) * co;
       for (int64_t c = 0; c < ci; ++c) {
         const float v = x[c];
-        const float* row = w + c * co;
+        const float* __restrict__ row = w + c * co;
 #pragma omp simd
         for (int64_t j = 0; j < co; ++j) a[j] += v * row[j];
       }
@@ -93,9 +93,71 @@ at::Tensor neighbour_sum(const at::Tensor& src, const at::Tensor& weight,
   return out;
 }
 
+// grad_weight[k] = sum over d with table[k, d] >= 0 of outer(src[table[k, d]], grad[d]):
+// each offset summed by one thread, its (Ci, Co) block kept in cache.
+template <int64_t CO>
+void offset_grad(const float* src, int64_t ci, const float* grad, const int32_t* table,
+                 int64_t rows, float* out, int64_t co_rt) {
+  const int64_t co = CO > 0 ? CO : co_rt;
+  for (int64_t d = 0; d < rows; ++d) {
+    const int32_t n = table[d];
+    if (n < 0) continue;
+    const float* __restrict__ x = src + static_cast<int64_t>(n) * ci;
+    const float* __restrict__ g = grad + d * co;
+    for (int64_t c = 0; c < ci; ++c) {
+      const float v = x[c];
+      float* __restrict__ row = out + c * co;
+#pragma omp simd
+      for (int64_t j = 0; j < co; ++j) row[j] += v * g[j];
+    }
+  }
+}
+
+using GradFn = void (*)(const float*, int64_t, const float*, const int32_t*, int64_t, float*,
+                        int64_t);
+
+GradFn grad_for(int64_t co) {
+  switch (co) {
+    case 8: return offset_grad<8>;
+    case 16: return offset_grad<16>;
+    case 24: return offset_grad<24>;
+    case 32: return offset_grad<32>;
+    case 48: return offset_grad<48>;
+    case 64: return offset_grad<64>;
+    case 96: return offset_grad<96>;
+    case 128: return offset_grad<128>;
+    case 256: return offset_grad<256>;
+    default: return offset_grad<0>;
+  }
+}
+
+at::Tensor neighbour_weight_grad(const at::Tensor& src, const at::Tensor& grad,
+                                 const at::Tensor& table) {
+  TORCH_CHECK(src.scalar_type() == at::kFloat && grad.scalar_type() == at::kFloat &&
+                  table.scalar_type() == at::kInt,
+              "neighbour_weight_grad: float32 features and gradients, an int32 table");
+  const int64_t ci = src.size(1), co = grad.size(1), offsets = table.size(0);
+  const int64_t rows = grad.size(0);
+  TORCH_CHECK(table.size(1) == rows, "neighbour_weight_grad: shapes do not match");
+  const at::Tensor s = src.contiguous(), g = grad.contiguous(), t = table.contiguous();
+  at::Tensor out = at::zeros({offsets, ci, co}, src.options());
+  const float* sp = s.data_ptr<float>();
+  const float* gp = g.data_ptr<float>();
+  const int32_t* tp = t.data_ptr<int32_t>();
+  float* op = out.data_ptr<float>();
+  const GradFn fn = grad_for(co);
+  at::parallel_for(0, offsets, 1, [&](int64_t first, int64_t last) {
+    for (int64_t k = first; k < last; ++k)
+      fn(sp, ci, gp, tp + k * rows, rows, op + k * ci * co, co);
+  });
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(pcal, m) {
   m.def("neighbour_sum(Tensor src, Tensor weight, Tensor table, Tensor base) -> Tensor");
   m.impl("neighbour_sum", c10::DispatchKey::CPU, TORCH_FN(neighbour_sum));
+  m.def("neighbour_weight_grad(Tensor src, Tensor grad, Tensor table) -> Tensor");
+  m.impl("neighbour_weight_grad", c10::DispatchKey::CPU, TORCH_FN(neighbour_weight_grad));
 }

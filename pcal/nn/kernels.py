@@ -127,6 +127,14 @@ def neighbour_sum(src, weight, table, base):
     return torch.ops.pcal.neighbour_sum(src, weight, table, base)
 
 
+def neighbour_weight_grad(src, grad, table):
+    """Per offset k, the sum of ``outer(src[table[k, d]], grad[d])`` over the rows ``d``
+    (where ``table[k, d] >= 0``): a convolution's weight gradient (see ``kernels.cpp``)."""
+    import torch
+
+    return torch.ops.pcal.neighbour_weight_grad(src, grad, table)
+
+
 def main(argv: list[str]) -> int:
     command = argv[0] if argv else "status"
     if command == "build":

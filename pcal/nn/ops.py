@@ -55,21 +55,21 @@ class _PairConv(torch.autograd.Function):
         feats, w = ctx.saved_tensors
         plan = ctx.plan
         grad_out = grad_out.contiguous()
+        if ctx.compiled:  # tiles of input voxels for the features, an offset a thread for w
+            grad_feats = kernels.neighbour_sum(grad_out, w.transpose(1, 2).contiguous(),
+                                               plan.neighbours(False, len(w)),
+                                               grad_out.new_zeros(feats.shape))
+            grad_weight = kernels.neighbour_weight_grad(feats, grad_out,
+                                                        plan.neighbours(True, len(w)))
+            return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
         grad_weight = torch.zeros_like(w)
-        grad_gathered = None if ctx.compiled else feats.new_empty(len(plan.inputs),
-                                                                   feats.shape[1])
+        grad_gathered = feats.new_empty(len(plan.inputs), feats.shape[1])
         for k, (lo, hi) in zip(plan.offsets, plan.bounds):
             grad_products = F.embedding(plan.outputs[lo:hi], grad_out).to(feats.dtype)
             torch.mm(F.embedding(plan.inputs[lo:hi], feats).T, grad_products,
                      out=grad_weight[k])
-            if grad_gathered is not None:
-                torch.mm(grad_products, w[k].T, out=grad_gathered[lo:hi])
-        if grad_gathered is None:  # tiles of input voxels, the offsets passing over each
-            grad_feats = kernels.neighbour_sum(grad_out, w.transpose(1, 2).contiguous(),
-                                               plan.neighbours(False, len(w)),
-                                               grad_out.new_zeros(feats.shape))
-        else:
-            grad_feats = _sum_into(plan.to_inputs, grad_gathered, feats.dtype)
+            torch.mm(grad_products, w[k].T, out=grad_gathered[lo:hi])
+        grad_feats = _sum_into(plan.to_inputs, grad_gathered, feats.dtype)
         return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
 
 
