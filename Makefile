@@ -12,7 +12,7 @@ REAL_DATA ?= $(wildcard ../shared/data/real)
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml Makefile pcal/nn/kernels.cpp
 	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    echo "installing Debian's libusb-1.0-0 (Open3D needs it)"; \
@@ -28,9 +28,17 @@ $(STAMP): pyproject.toml Makefile
 	  else \
 	    echo "pcal: no chromium: the labelling page's browser tests will be skipped ('sudo apt-get install chromium' runs them)"; \
 	  fi; }
+	@command -v g++ >/dev/null || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing Debian's g++ (pcal's compiled sparse-convolution kernel)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq g++ >/dev/null; \
+	  else \
+	    echo "pcal: no g++: the sparse convolution will use its pure-torch path ('sudo apt-get install g++' builds the faster kernel)"; \
+	  fi; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q $(TORCH)
 	$(BIN)/pip install -q -e '.[dev]'
+	@if command -v g++ >/dev/null; then $(BIN)/python -m pcal.nn.kernels build; fi
 	touch $(STAMP)
 
 test: install

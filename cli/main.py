@@ -25,7 +25,9 @@ app = typer.Typer(
 
 def _print_version(asked: bool) -> None:
     if asked:
-        print(f"pcal {pcal.__version__}")
+        from pcal.nn import kernels
+
+        print(f"pcal {pcal.__version__}; sparse convolution: {kernels.status()[1]}")
         raise typer.Exit()
 
 
@@ -33,7 +35,8 @@ def _print_version(asked: bool) -> None:
 def _every_command(
     version: Annotated[bool, typer.Option(
         "--version", callback=_print_version, is_eager=True,
-        help="Print pcal's version and exit.")] = False,
+        help="Print pcal's version and which sparse-convolution path runs (the compiled "
+             "kernel or pure torch), and exit.")] = False,
     threads_: Annotated[str, typer.Option(
         "--threads", envvar="PCAL_THREADS",
         help="Compute threads: auto (the cores that no other process keeps busy, counted "

@@ -140,7 +140,8 @@ def test_version_and_help_without_bool_types(run_cli):
     import pcal
 
     result = run_cli("--version")
-    assert result.exit_code == 0 and result.stdout.strip() == f"pcal {pcal.__version__}"
+    assert result.exit_code == 0 and result.stdout.startswith(f"pcal {pcal.__version__}; ")
+    assert "sparse convolution: " in result.stdout
     for command in ([], ["train"], ["demo"], ["render-scan"]):
         text = run_cli(*command, "--help").stdout
         assert "--help" in text and "<bool>" not in text

@@ -1,0 +1,120 @@
+"""The compiled sparse-convolution kernel against the pure-torch path it replaces (values and
+gradients within float32 rounding, on random sparse tensors and the real scan), its
+independence from the thread count, and the choice between the two paths."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pcal.nn import build_network, kernels, ops
+from pcal.nn.ops import DownConv3d, SubmanifoldConv3d
+from pcal.nn.sparse import SparseTensor
+
+pytestmark = pytest.mark.skipif(not kernels.loaded(), reason=kernels.status()[1])
+
+
+@pytest.fixture
+def torch_path(monkeypatch):
+    """A context that runs the pure-torch path."""
+    def use(flag: bool):
+        monkeypatch.setattr(ops, "_compiled", (lambda f, b: False) if flag else _COMPILED)
+    yield use
+    monkeypatch.setattr(ops, "_compiled", _COMPILED)
+
+
+_COMPILED = ops._compiled
+
+
+def _forward_backward(layer, coords, feats, seed=0):
+    x = feats.detach().clone().requires_grad_()
+    out = layer(SparseTensor(coords, x)).feats
+    r = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed))
+    grads = torch.autograd.grad((out * r).sum(), (x, layer.weight))
+    return out.detach(), grads
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([1, 3, 8, 16]), st.sampled_from([2, 8, 24, 32]),
+       st.sampled_from(["sub3", "sub5", "down"]), st.floats(0.05, 0.6))
+def test_the_kernel_equals_the_torch_path(seed, cin, cout, kind, density):
+    g = torch.Generator().manual_seed(seed)
+    cells = torch.rand(2, 8, 8, 8, generator=g) < density
+    coords = torch.nonzero(cells).to(torch.int64)
+    feats = torch.randn(len(coords), cin, generator=g)
+    torch.manual_seed(seed)
+    layer = (DownConv3d(cin, cout) if kind == "down" else
+             SubmanifoldConv3d(cin, cout, 3 if kind == "sub3" else 5))
+    compiled = _forward_backward(layer, coords, feats, seed)
+    ops._compiled = lambda f, b: False
+    try:
+        reference = _forward_backward(layer, coords, feats, seed)
+    finally:
+        ops._compiled = _COMPILED
+    assert torch.allclose(compiled[0], reference[0], rtol=1e-4, atol=1e-5)
+    for a, b in zip(compiled[1], reference[1]):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def _step(net, batch):
+    net.zero_grad()
+    logits = net(batch.inputs)
+    logits.square().mean().backward()
+    return logits.detach(), [p.grad.clone() for p in net.parameters()]
+
+
+def _real_batch(real, voxel_size):
+    from pcal.datasets import kitti
+    from pcal.train.data import collate, voxelize_scan
+
+    points = kitti.read_points(real / "semantickitti/sequences/00/velodyne/000000.bin")
+    return collate([voxelize_scan("00/000000", points, None, voxel_size)])
+
+
+def test_a_minkunet_step_on_the_real_scan_matches(real, torch_path):
+    batch = _real_batch(real, 0.1)
+    torch.manual_seed(0)
+    net = build_network("minkunet", 4, 20, 0.25).train()
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    logits, grads = _step(net, batch)
+    net.load_state_dict(state)
+    torch_path(True)
+    logits_ref, grads_ref = _step(net, batch)
+    assert torch.allclose(logits, logits_ref, rtol=1e-3, atol=1e-4)
+    for a, b in zip(grads, grads_ref):
+        assert torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), 0) > 0.9999
+
+
+def test_the_kernel_gives_the_same_bits_on_one_and_two_threads(torch_threads):
+    """Each destination row is summed by one thread in a fixed order: the thread count
+    changes no bit (torch's own matmuls and batch norm may; they are not the kernel's)."""
+    g = torch.Generator().manual_seed(0)
+    coords = torch.nonzero(torch.rand(2, 12, 12, 12, generator=g) < 0.3).to(torch.int64)
+    feats = torch.randn(len(coords), 16, generator=g)
+    plan = SparseTensor(coords, feats).submanifold_pairs(3).plan(13, len(coords), len(coords))
+    weight = torch.randn(27, 16, 32, generator=g)
+    grad = torch.randn(len(coords), 32, generator=g)
+    runs = []
+    for count in (1, 2, 2):
+        torch.set_num_threads(count)
+        runs.append((kernels.neighbour_sum(feats, weight, plan.neighbours(True, 27),
+                                           torch.zeros(len(coords), 32)),
+                     kernels.neighbour_weight_grad(feats, grad, plan.neighbours(True, 27))))
+    for other in runs[1:]:
+        assert torch.equal(runs[0][0], other[0]) and torch.equal(runs[0][1], other[1])
+
+
+def test_the_path_is_chosen_by_the_cpu_the_build_and_the_environment(monkeypatch, tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n")
+    assert kernels.variants_here(kernels.cpu_flags(cpuinfo)) == ["avx2"]
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 fma avx512f avx512vl\n")
+    assert kernels.variants_here(kernels.cpu_flags(cpuinfo)) == ["avx512", "avx2"]
+    assert kernels.variants_here(set()) == []
+    monkeypatch.setenv(kernels.ENV, "torch")
+    assert kernels.status() == (None, "pure torch (PCAL_KERNELS=torch)")
+    monkeypatch.delenv(kernels.ENV)
+    monkeypatch.setattr(kernels, "BUILD", tmp_path / "none")
+    assert "not built" in kernels.status()[1]
