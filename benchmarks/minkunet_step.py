@@ -1,12 +1,14 @@
-"""One MinkUNet training step (forward + cross-entropy on all points + backward + SGD), pcal
-against spconv in the same run.
+"""One MinkUNet training step (forward + cross-entropy on all points + backward + SGD): pcal's
+compiled kernel, pcal's pure-torch path and spconv in the same run.
 
 Scans: the real SemanticKITTI scan at 0.05 m, and the simulated kitti64 sample at the
-label-efficiency benchmark's grid (0.2 m). For each scan and width: pcal at each of
-``--threads``, spconv (``pip install -e '.[bench]'``; without it pcal's figures alone) at one
-thread (its CPU backward is wrong with more), each the median of ``--runs`` steps after a
-warm-up, measured ``--pairs`` times interleaved (pcal, spconv, pcal, spconv); the figure is the
-median over the pairs. Each finished cell goes to ``benchmarks/results/minkunet_step.json``.
+label-efficiency benchmark's grid (0.2 m). For each scan and width: pcal-compiled (where the
+kernel is built) and pcal-torch at each of ``--threads``, spconv (``pip install -e
+'.[bench]'``; without it pcal's figures alone) at one thread (its CPU backward is wrong with
+more), each the median of ``--runs`` steps after a warm-up, measured ``--pairs`` times
+interleaved; the figure is the median over the pairs, with the ratios to spconv and of
+pcal-torch to pcal-compiled. Each finished cell goes to
+``benchmarks/results/minkunet_step.json``.
 
     python -m benchmarks.minkunet_step [--widths 0.25 0.5] [--threads 1 2] [--runs 3]
     python -m benchmarks.minkunet_step --device cuda --widths 0.25 0.5 1.0   # a GPU machine
@@ -26,10 +28,10 @@ import numpy as np
 import torch
 
 from benchmarks import spconv_minkunet
-from benchmarks.common import REAL_SEQUENCE, median_time
+from benchmarks.common import REAL_SEQUENCE, cpu_name, median_time
 from pcal.datasets import kitti
 from pcal.fileio import atomic_write_text
-from pcal.nn import build_network
+from pcal.nn import build_network, kernels
 from pcal.train.data import Batch, collate, voxelize_scan
 
 RESULTS = Path(__file__).resolve().parent / "results" / "minkunet_step.json"
@@ -45,11 +47,21 @@ def load_batch(sequence: Path, voxel_size: float) -> Batch:
     return collate([voxelize_scan("00/000000", points, labels, voxel_size)])
 
 
-def pcal_step(batch: Batch, width: float, device: str = "cpu") -> Callable[[], None]:
-    """One training step of pcal's MinkUNet on ``batch``."""
+def pcal_step(batch: Batch, width: float, device: str = "cpu",
+              path: str = "compiled") -> Callable[[], None]:
+    """One training step of pcal's MinkUNet on ``batch``; ``path`` torch runs the pure-torch
+    sparse convolution even where the compiled kernel is built."""
     torch.manual_seed(0)
     model = build_network("minkunet", 4, 19, width)
-    return _training_step(model, lambda inputs: model(inputs), batch, device)
+    step = _training_step(model, lambda inputs: model(inputs), batch, device)
+    if path == "compiled":
+        return step
+
+    def torch_step() -> None:
+        with kernels.torch_path():
+            step()
+
+    return torch_step
 
 
 def spconv_step(batch: Batch, width: float, device: str = "cpu") -> Callable[[], None]:
@@ -87,6 +99,13 @@ def _name(library: str, device: str, threads: int) -> str:
     return f"{library} {threads} thr" if device == "cpu" else f"{library} cuda"
 
 
+def _pcal_paths(device: str) -> list[str]:
+    """pcal's paths to time: on the CPU the compiled kernel (where built) and pure torch."""
+    if device != "cpu":
+        return ["torch"]
+    return ["compiled", "torch"] if kernels.loaded() else ["torch"]
+
+
 def timed(step: Callable[[], None], threads: int, runs: int) -> float:
     torch.set_num_threads(threads)
     return median_time(step, runs)
@@ -110,6 +129,7 @@ def main() -> None:
     else:
         print(f"no spconv baseline: {missing}")
     results = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+               "cpu": cpu_name(), "kernel": kernels.status()[1],
                "cores": os.cpu_count(), "torch": torch.__version__, "runs": args.runs,
                "pairs": args.pairs, "device": args.device, "cells": []}
     if args.device == "cuda":
@@ -119,8 +139,9 @@ def main() -> None:
         batch = load_batch(sequence, voxel_size)
         for width in args.widths:
             cell = {"scan": scan, "voxels": len(batch.inputs.coords), "width": width}
-            steps = {_name("pcal", args.device, t): (pcal_step(batch, width, args.device), t)
-                     for t in threads}
+            steps = {_name(f"pcal-{path}", args.device, t):
+                     (pcal_step(batch, width, args.device, path), t)
+                     for path in _pcal_paths(args.device) for t in threads}
             baseline = _name("spconv", args.device, 1 if args.device == "cpu" else threads[0])
             if missing is None:
                 steps[baseline] = (spconv_step(batch, width, args.device), threads[0])
@@ -133,6 +154,10 @@ def main() -> None:
                 base = cell["seconds"][baseline]
                 cell["ratio_to_spconv"] = {name: s / base for name, s in cell["seconds"].items()
                                            if name.startswith("pcal")}
+            cell["torch_over_compiled"] = {
+                t: cell["seconds"][_name("pcal-torch", args.device, t)]
+                / cell["seconds"][_name("pcal-compiled", args.device, t)]
+                for t in threads if _name("pcal-compiled", args.device, t) in cell["seconds"]}
             results["cells"].append(cell)
             atomic_write_text(args.out, json.dumps(results, indent=2))
             print(json.dumps(cell), flush=True)

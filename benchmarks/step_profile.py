@@ -2,7 +2,7 @@
 scan, its operators summed into kernel maps, gathers, matmuls, scatters, batch norm, the
 loss and the rest (self CPU time, so nothing is counted twice).
 
-    python -m benchmarks.step_profile [--width 0.25] [--threads 1] [--steps 2]
+    python -m benchmarks.step_profile [--width 0.25] [--threads 1] [--steps 2] [--path torch]
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ CATEGORIES = [
     ("kernel maps", ("sort", "searchsorted", "unique", "nonzero", "bincount", "remainder",
                      "floor_divide", "div", "bitwise", "__lshift__", "__rshift__", "__or__",
                      "__and__", "eq", "clamp")),
+    ("compiled kernel", ("pcal::",)),
     ("gathers", ("index_select", "gather", "index")),
     ("matmuls", ("mm", "matmul", "addmm", "linear")),
     ("scatters", ("index_add", "scatter")),
@@ -44,9 +45,11 @@ def main() -> None:
     parser.add_argument("--width", type=float, default=0.25)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--path", choices=["compiled", "torch"], default="compiled",
+                        help="the sparse convolution's path (compiled: where it is built)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    step = pcal_step(load_batch(REAL_SEQUENCE, 0.05), args.width)
+    step = pcal_step(load_batch(REAL_SEQUENCE, 0.05), args.width, path=args.path)
     step()  # warm-up
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
         for _ in range(args.steps):

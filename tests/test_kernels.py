@@ -16,18 +16,6 @@ from pcal.nn.sparse import SparseTensor
 pytestmark = pytest.mark.skipif(not kernels.loaded(), reason=kernels.status()[1])
 
 
-@pytest.fixture
-def torch_path(monkeypatch):
-    """A context that runs the pure-torch path."""
-    def use(flag: bool):
-        monkeypatch.setattr(ops, "_compiled", (lambda f, b: False) if flag else _COMPILED)
-    yield use
-    monkeypatch.setattr(ops, "_compiled", _COMPILED)
-
-
-_COMPILED = ops._compiled
-
-
 def _forward_backward(layer, coords, feats, seed=0):
     x = feats.detach().clone().requires_grad_()
     out = layer(SparseTensor(coords, x)).feats
@@ -37,8 +25,8 @@ def _forward_backward(layer, coords, feats, seed=0):
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.integers(0, 10_000), st.sampled_from([1, 3, 8, 16]), st.sampled_from([2, 8, 24, 32]),
-       st.sampled_from(["sub3", "sub5", "down"]), st.floats(0.05, 0.6))
+@given(st.integers(0, 10_000), st.sampled_from([1, 3, 8, 16]),
+       st.sampled_from([2, 8, 16, 24, 32, 40]), st.sampled_from(["sub3", "sub5", "down"]), st.floats(0.05, 0.6))
 def test_the_kernel_equals_the_torch_path(seed, cin, cout, kind, density):
     g = torch.Generator().manual_seed(seed)
     cells = torch.rand(2, 8, 8, 8, generator=g) < density
@@ -47,12 +35,11 @@ def test_the_kernel_equals_the_torch_path(seed, cin, cout, kind, density):
     torch.manual_seed(seed)
     layer = (DownConv3d(cin, cout) if kind == "down" else
              SubmanifoldConv3d(cin, cout, 3 if kind == "sub3" else 5))
+    assert ops._compiled(feats)  # the compiled kernel runs here, the torch path below
     compiled = _forward_backward(layer, coords, feats, seed)
-    ops._compiled = lambda f, b: False
-    try:
+    with kernels.torch_path():
+        assert not ops._compiled(feats)
         reference = _forward_backward(layer, coords, feats, seed)
-    finally:
-        ops._compiled = _COMPILED
     assert torch.allclose(compiled[0], reference[0], rtol=1e-4, atol=1e-5)
     for a, b in zip(compiled[1], reference[1]):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-4)
@@ -73,15 +60,15 @@ def _real_batch(real, voxel_size):
     return collate([voxelize_scan("00/000000", points, None, voxel_size)])
 
 
-def test_a_minkunet_step_on_the_real_scan_matches(real, torch_path):
+def test_a_minkunet_step_on_the_real_scan_matches(real):
     batch = _real_batch(real, 0.1)
     torch.manual_seed(0)
     net = build_network("minkunet", 4, 20, 0.25).train()
     state = {k: v.clone() for k, v in net.state_dict().items()}
     logits, grads = _step(net, batch)
     net.load_state_dict(state)
-    torch_path(True)
-    logits_ref, grads_ref = _step(net, batch)
+    with kernels.torch_path():
+        logits_ref, grads_ref = _step(net, batch)
     assert torch.allclose(logits, logits_ref, rtol=1e-3, atol=1e-4)
     for a, b in zip(grads, grads_ref):
         assert torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), 0) > 0.9999
@@ -99,11 +86,21 @@ def test_the_kernel_gives_the_same_bits_on_one_and_two_threads(torch_threads):
     runs = []
     for count in (1, 2, 2):
         torch.set_num_threads(count)
-        runs.append((kernels.neighbour_sum(feats, weight, plan.neighbours(True, 27),
-                                           torch.zeros(len(coords), 32)),
-                     kernels.neighbour_weight_grad(feats, grad, plan.neighbours(True, 27))))
+        runs.append((kernels.neighbour_sum(feats, weight, plan.tiles(True, 16),
+                                           plan.segments[3], 16, len(coords)),
+                     kernels.neighbour_weight_grad(feats, grad, plan.segments, 27)))
     for other in runs[1:]:
         assert torch.equal(runs[0][0], other[0]) and torch.equal(runs[0][1], other[1])
+
+
+def test_tiles_hold_every_pair_once_in_tile_then_segment_order():
+    src = torch.tensor([5, 6, 7, 8, 9])
+    dst = torch.tensor([3, 0, 2, 0, 3])
+    src32, dst32, ptr = kernels.tile_pairs(src, dst, torch.tensor([0, 2, 5]), 4, 2)
+    assert dst32.tolist() == [0, 0, 3, 2, 3] and src32.tolist() == [6, 8, 5, 7, 9]
+    assert ptr.tolist() == [0, 1, 2, 3, 5]  # tile 0: segment 0, 1; tile 1: segment 0, 1
+    with pytest.raises(RuntimeError, match="two pairs of one row in one segment"):
+        kernels.tile_pairs(src, torch.tensor([3, 3, 2, 0, 1]), torch.tensor([0, 2, 5]), 4, 2)
 
 
 def test_the_path_is_chosen_by_the_cpu_the_build_and_the_environment(monkeypatch, tmp_path):

@@ -1,163 +1,335 @@
-// pcal's compiled sparse-convolution kernel: tiles of destination voxels, each tile's
-// accumulators kept in cache while the kernel offsets pass over it.
+// pcal's compiled sparse-convolution kernels (AVX2 + FMA; built once per instruction set).
 //
-// neighbour_sum(src, weight, table, base):
-//   out[d] = base[d] + sum over k with table[k, d] >= 0 of src[table[k, d]] @ weight[k]
-// with src (N, Ci), weight (K, Ci, Co), table (K, M) int32 and base (M, Co), float32. The
-// forward of a sparse convolution is neighbour_sum over its output voxels' table; the
-// gradient of its input is neighbour_sum over its input voxels' table with the transposed
-// weights. Rows are summed by one thread each, offsets in order, so the result does not
-// depend on the number of threads; threads come from torch's own pool (at::parallel_for),
-// so `pcal --threads` counts them. For the usual widths the output channels are a constant
-// of the loop (a template), so the compiler keeps a row's sums in vector registers for the
-// instruction set the file is built for (AVX2, AVX-512).
+// A convolution's pairs (src j, dst i, offset k) say out[i] += feats[j] @ weight[k]. The
+// pairs come in segments, one per offset, as pcal's PairPlan holds them.
+//
+// tile_pairs(src, dst, bounds, rows, tile) orders the pairs by tile of `tile` destination
+// rows, and within a tile by segment: ptr[t * S + s] .. ptr[t * S + s + 1] are the pairs of
+// tile t and segment s. One destination row has at most one pair per segment (checked).
+//
+// neighbour_sum(feats, weight, src, dst, ptr, seg_k, tile, base) is base + the pairs' sum:
+// threads take whole tiles (no two write one row), and a tile's rows stay in cache while its
+// segments pass over them. The pairs of one segment are taken R at a time: the weight's row
+// is loaded once for the R of them, and their sums stay in vector registers over the input
+// channels. A row's sum is taken in one order (segments, then channels) whatever the thread
+// count. The forward of a convolution is neighbour_sum over its outputs' tiles, the gradient
+// of its input is neighbour_sum over its inputs' tiles with the transposed weights.
+//
+// neighbour_weight_grad(feats, grad, src, dst, bounds, seg_k, offsets) is, per offset k, the
+// sum over its pairs of outer(feats[src], grad[dst]): threads take items of 4,096 pairs, each
+// summed into its own block, and the blocks are added in order, whatever the thread count.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
+#include <immintrin.h>
 #include <torch/library.h>
 
 #include <algorithm>
 #include <cstdint>
+#include <vector>
 
 namespace {
 
-constexpr int64_t kTile = 32;  // destination rows whose sums stay in cache together
+// acc[r] (CW vectors from a[r]) += x[r][c] * w[c] over the channels c: R rows of one offset.
+template <int CW, int R>
+inline void rows_block(const float* const* x, float* const* a, const float* w, int64_t ci,
+                       int64_t co) {
+  __m256 acc[R][CW];
+#pragma GCC unroll 8
+  for (int r = 0; r < R; ++r)
+#pragma GCC unroll 4
+    for (int v = 0; v < CW; ++v) acc[r][v] = _mm256_loadu_ps(a[r] + 8 * v);
+  for (int64_t c = 0; c < ci; ++c) {
+    __m256 wv[CW];
+#pragma GCC unroll 4
+    for (int v = 0; v < CW; ++v) wv[v] = _mm256_loadu_ps(w + c * co + 8 * v);
+#pragma GCC unroll 8
+    for (int r = 0; r < R; ++r) {
+      const __m256 b = _mm256_broadcast_ss(x[r] + c);
+#pragma GCC unroll 4
+      for (int v = 0; v < CW; ++v) acc[r][v] = _mm256_fmadd_ps(b, wv[v], acc[r][v]);
+    }
+  }
+#pragma GCC unroll 8
+  for (int r = 0; r < R; ++r)
+#pragma GCC unroll 4
+    for (int v = 0; v < CW; ++v) _mm256_storeu_ps(a[r] + 8 * v, acc[r][v]);
+}
 
-// One tile of rows [begin, end): acc holds their sums (rows x co), in and out.
-template <int64_t CO>
-void tile_sum(const float* src, int64_t ci, const float* weight, int64_t offsets,
-              const int32_t* table, int64_t rows, int64_t begin, int64_t end, float* acc,
-              int64_t co_rt) {
-  const int64_t co = CO > 0 ? CO : co_rt;
-  for (int64_t k = 0; k < offsets; ++k) {
-    const float* w = weight + k * ci * co;
-    for (int64_t d = begin; d < end; ++d) {
-      const int32_t n = table[k * rows + d];
-      if (n < 0) continue;
-      const float* __restrict__ x = src + static_cast<int64_t>(n) * ci;
-      float* __restrict__ a = acc + (d - begin) * co;
-      for (int64_t c = 0; c < ci; ++c) {
-        const float v = x[c];
-        const float* __restrict__ row = w + c * co;
-#pragma omp simd
-        for (int64_t j = 0; j < co; ++j) a[j] += v * row[j];
-      }
+constexpr int64_t kAhead = 16;  // pairs ahead whose input rows are prefetched
+
+// The pairs [lo, hi) of one segment (weight w, ci x co), R at a time, CW vectors a pass.
+template <int CW, int R>
+void segment_sum(const float* feats, int64_t ci, const float* w, int64_t co,
+                 const int32_t* src, const int32_t* dst, int64_t lo, int64_t hi, float* out) {
+  const float* x[R];
+  float* a[R];
+  int64_t p = lo;
+  for (; p + R <= hi; p += R) {
+    for (int r = 0; r < R; ++r) {
+      x[r] = feats + static_cast<int64_t>(src[p + r]) * ci;
+      a[r] = out + static_cast<int64_t>(dst[p + r]) * co;
+      if (p + kAhead + r < hi)  // the rows of a later block, on their way to the cache
+        _mm_prefetch(reinterpret_cast<const char*>(
+                         feats + static_cast<int64_t>(src[p + kAhead + r]) * ci),
+                     _MM_HINT_T0);
+    }
+    for (int64_t col = 0; col < co; col += 8 * CW) {
+      float* ac[R];
+      for (int r = 0; r < R; ++r) ac[r] = a[r] + col;
+      rows_block<CW, R>(x, ac, w + col, ci, co);
+    }
+  }
+  for (; p < hi; ++p) {
+    const float* x1[1] = {feats + static_cast<int64_t>(src[p]) * ci};
+    float* a1 = out + static_cast<int64_t>(dst[p]) * co;
+    for (int64_t col = 0; col < co; col += 8 * CW) {
+      float* ac[1] = {a1 + col};
+      rows_block<CW, 1>(x1, ac, w + col, ci, co);
     }
   }
 }
 
-using TileFn = void (*)(const float*, int64_t, const float*, int64_t, const int32_t*, int64_t,
-                        int64_t, int64_t, float*, int64_t);
-
-TileFn tile_for(int64_t co) {
-  switch (co) {
-    case 8: return tile_sum<8>;
-    case 16: return tile_sum<16>;
-    case 24: return tile_sum<24>;
-    case 32: return tile_sum<32>;
-    case 48: return tile_sum<48>;
-    case 64: return tile_sum<64>;
-    case 96: return tile_sum<96>;
-    case 128: return tile_sum<128>;
-    case 256: return tile_sum<256>;
-    default: return tile_sum<0>;
+// Any width: one pair at a time, no vectors spelled out.
+void segment_sum_any(const float* feats, int64_t ci, const float* w, int64_t co,
+                     const int32_t* src, const int32_t* dst, int64_t lo, int64_t hi,
+                     float* out) {
+  for (int64_t p = lo; p < hi; ++p) {
+    const float* x = feats + static_cast<int64_t>(src[p]) * ci;
+    float* a = out + static_cast<int64_t>(dst[p]) * co;
+    for (int64_t c = 0; c < ci; ++c)
+      for (int64_t j = 0; j < co; ++j) a[j] += x[c] * w[c * co + j];
   }
 }
 
-at::Tensor neighbour_sum(const at::Tensor& src, const at::Tensor& weight,
-                         const at::Tensor& table, const at::Tensor& base) {
-  TORCH_CHECK(src.scalar_type() == at::kFloat && weight.scalar_type() == at::kFloat &&
-                  base.scalar_type() == at::kFloat && table.scalar_type() == at::kInt,
-              "neighbour_sum: float32 features and weights, an int32 table");
-  TORCH_CHECK(src.dim() == 2 && weight.dim() == 3 && base.dim() == 2 && table.dim() == 2,
-              "neighbour_sum: src (N, Ci), weight (K, Ci, Co), table (K, M), base (M, Co)");
-  const int64_t ci = src.size(1), offsets = weight.size(0), co = weight.size(2);
-  const int64_t rows = base.size(0);
-  TORCH_CHECK(weight.size(1) == ci && base.size(1) == co && table.size(0) == offsets &&
-                  table.size(1) == rows,
-              "neighbour_sum: shapes do not match");
-  const at::Tensor s = src.contiguous(), w = weight.contiguous(), t = table.contiguous();
-  at::Tensor out = base.contiguous().clone();
-  const float* sp = s.data_ptr<float>();
+using SegmentFn = void (*)(const float*, int64_t, const float*, int64_t, const int32_t*,
+                           const int32_t*, int64_t, int64_t, float*);
+
+// The blocking for `co` output channels: CW vectors a pass, R rows (R * CW + CW + 1 <= 16
+// registers).
+SegmentFn segment_for(int64_t co) {
+  if (co % 24 == 0) return segment_sum<3, 4>;
+  if (co % 16 == 0) return segment_sum<2, 6>;
+  if (co % 8 == 0) return segment_sum<1, 8>;
+  return segment_sum_any;
+}
+
+void check_pairs(const at::Tensor& src, const at::Tensor& dst, const char* op) {
+  TORCH_CHECK(src.scalar_type() == at::kInt && dst.scalar_type() == at::kInt &&
+                  src.dim() == 1 && src.sizes() == dst.sizes(),
+              op, ": src and dst are int32 vectors of one length");
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> tile_pairs(const at::Tensor& src,
+                                                          const at::Tensor& dst,
+                                                          const at::Tensor& bounds,
+                                                          int64_t rows, int64_t tile) {
+  TORCH_CHECK(src.scalar_type() == at::kLong && dst.scalar_type() == at::kLong &&
+                  bounds.scalar_type() == at::kLong && src.sizes() == dst.sizes(),
+              "tile_pairs: int64 src, dst and bounds");
+  TORCH_CHECK(tile > 0 && rows >= 0, "tile_pairs: a positive tile");
+  const at::Tensor s = src.contiguous(), d = dst.contiguous(), b = bounds.contiguous();
+  const int64_t segments = b.numel() - 1, tiles = (rows + tile - 1) / tile;
+  const int64_t* sp = s.data_ptr<int64_t>();
+  const int64_t* dp = d.data_ptr<int64_t>();
+  const int64_t* bp = b.data_ptr<int64_t>();
+  TORCH_CHECK(segments >= 0 && bp[0] == 0 && bp[segments] == s.numel(),
+              "tile_pairs: bounds span the pairs");
+  at::Tensor ptr = at::zeros({tiles * segments + 1}, s.options());
+  int64_t* pp = ptr.data_ptr<int64_t>();
+  std::vector<int64_t> seen(rows, -1);  // the last segment that wrote each row
+  for (int64_t g = 0; g < segments; ++g)
+    for (int64_t p = bp[g]; p < bp[g + 1]; ++p) {
+      TORCH_CHECK(dp[p] >= 0 && dp[p] < rows, "tile_pairs: a destination out of range");
+      TORCH_CHECK(seen[dp[p]] != g, "tile_pairs: two pairs of one row in one segment");
+      seen[dp[p]] = g;
+      ++pp[(dp[p] / tile) * segments + g + 1];
+    }
+  for (int64_t i = 0; i < tiles * segments; ++i) pp[i + 1] += pp[i];
+  at::Tensor src_out = at::empty({s.numel()}, s.options().dtype(at::kInt));
+  at::Tensor dst_out = at::empty({s.numel()}, s.options().dtype(at::kInt));
+  int32_t* so = src_out.data_ptr<int32_t>();
+  int32_t* dout = dst_out.data_ptr<int32_t>();
+  std::vector<int64_t> next(pp, pp + tiles * segments);
+  for (int64_t g = 0; g < segments; ++g)
+    for (int64_t p = bp[g]; p < bp[g + 1]; ++p) {
+      const int64_t at = next[(dp[p] / tile) * segments + g]++;
+      so[at] = static_cast<int32_t>(sp[p]);
+      dout[at] = static_cast<int32_t>(dp[p]);
+    }
+  return {src_out, dst_out, ptr};
+}
+
+at::Tensor neighbour_sum(const at::Tensor& feats, const at::Tensor& weight,
+                         const at::Tensor& src, const at::Tensor& dst, const at::Tensor& ptr,
+                         const at::Tensor& seg_k, int64_t tile, int64_t rows,
+                         const std::optional<at::Tensor>& base) {
+  TORCH_CHECK(feats.scalar_type() == at::kFloat && weight.scalar_type() == at::kFloat &&
+                  feats.dim() == 2 && weight.dim() == 3 && weight.size(1) == feats.size(1),
+              "neighbour_sum: float32 feats (N, Ci) and weight (K, Ci, Co)");
+  const int64_t ci = feats.size(1), co = weight.size(2);
+  TORCH_CHECK(!base || (base->scalar_type() == at::kFloat && base->dim() == 2 &&
+                        base->size(0) == rows && base->size(1) == co),
+              "neighbour_sum: a float32 base (rows, Co)");
+  check_pairs(src, dst, "neighbour_sum");
+  const int64_t segments = seg_k.numel(), tiles = (rows + tile - 1) / tile;
+  TORCH_CHECK(ptr.numel() == tiles * segments + 1, "neighbour_sum: ptr does not match");
+  const at::Tensor f = feats.contiguous(), w = weight.contiguous();
+  const at::Tensor k = seg_k.to(at::kLong).contiguous(), pt = ptr.contiguous();
+  at::Tensor out = base ? base->contiguous().clone() : at::zeros({rows, co}, f.options());
+  const float* fp = f.data_ptr<float>();
   const float* wp = w.data_ptr<float>();
-  const int32_t* tp = t.data_ptr<int32_t>();
+  const int32_t* sp = src.data_ptr<int32_t>();
+  const int32_t* dp = dst.data_ptr<int32_t>();
+  const int64_t* pp = pt.data_ptr<int64_t>();
+  const int64_t* kp = k.data_ptr<int64_t>();
   float* op = out.data_ptr<float>();
-  const TileFn tile = tile_for(co);
-  at::parallel_for(0, (rows + kTile - 1) / kTile, 1, [&](int64_t first, int64_t last) {
-    for (int64_t i = first; i < last; ++i) {
-      const int64_t begin = i * kTile, end = std::min(rows, begin + kTile);
-      // the tile's sums start as its rows of base, in the output itself (contiguous)
-      tile(sp, ci, wp, offsets, tp, rows, begin, end, op + begin * co, co);
-    }
+  const SegmentFn fn = segment_for(co);
+  at::parallel_for(0, tiles, 1, [&](int64_t first, int64_t last) {
+    for (int64_t t = first; t < last; ++t)
+      for (int64_t g = 0; g < segments; ++g)
+        fn(fp, ci, wp + kp[g] * ci * co, co, sp, dp, pp[t * segments + g],
+           pp[t * segments + g + 1], op);
   });
   return out;
 }
 
-// grad_weight[k] = sum over d with table[k, d] >= 0 of outer(src[table[k, d]], grad[d]):
-// each offset summed by one thread, its (Ci, Co) block kept in cache.
-template <int64_t CO>
-void offset_grad(const float* src, int64_t ci, const float* grad, const int32_t* table,
-                 int64_t rows, float* out, int64_t co_rt) {
-  const int64_t co = CO > 0 ? CO : co_rt;
-  for (int64_t d = 0; d < rows; ++d) {
-    const int32_t n = table[d];
-    if (n < 0) continue;
-    const float* __restrict__ x = src + static_cast<int64_t>(n) * ci;
-    const float* __restrict__ g = grad + d * co;
-    for (int64_t c = 0; c < ci; ++c) {
-      const float v = x[c];
-      float* __restrict__ row = out + c * co;
-#pragma omp simd
-      for (int64_t j = 0; j < co; ++j) row[j] += v * g[j];
+// out[r] (CW vectors, rows r < valid) += sum over the n packed pairs of xs[p][r] * gs[p],
+// the sums kept in registers over the pairs.
+template <int CW, int RC>
+inline void grad_block(const float* xs, int64_t xstride, const float* gs, int64_t co,
+                       int64_t n, float* out, int64_t valid) {
+  __m256 acc[RC][CW];
+#pragma GCC unroll 8
+  for (int r = 0; r < RC; ++r)
+#pragma GCC unroll 4
+    for (int v = 0; v < CW; ++v) acc[r][v] = _mm256_setzero_ps();
+  for (int64_t p = 0; p < n; ++p) {
+    const float* x = xs + p * xstride;
+    __m256 gv[CW];
+#pragma GCC unroll 4
+    for (int v = 0; v < CW; ++v) gv[v] = _mm256_loadu_ps(gs + p * co + 8 * v);
+#pragma GCC unroll 8
+    for (int r = 0; r < RC; ++r) {
+      const __m256 b = _mm256_broadcast_ss(x + r);
+#pragma GCC unroll 4
+      for (int v = 0; v < CW; ++v) acc[r][v] = _mm256_fmadd_ps(b, gv[v], acc[r][v]);
+    }
+  }
+#pragma GCC unroll 8
+  for (int r = 0; r < RC; ++r) {  // a constant bound: acc stays in registers
+    if (r >= valid) break;
+#pragma GCC unroll 4
+    for (int v = 0; v < CW; ++v) {
+      float* o = out + r * co + 8 * v;
+      _mm256_storeu_ps(o, _mm256_add_ps(_mm256_loadu_ps(o), acc[r][v]));
     }
   }
 }
 
-using GradFn = void (*)(const float*, int64_t, const float*, const int32_t*, int64_t, float*,
-                        int64_t);
+constexpr int64_t kPack = 64;  // pairs gathered into contiguous rows at a time
 
-GradFn grad_for(int64_t co) {
-  switch (co) {
-    case 8: return offset_grad<8>;
-    case 16: return offset_grad<16>;
-    case 24: return offset_grad<24>;
-    case 32: return offset_grad<32>;
-    case 48: return offset_grad<48>;
-    case 64: return offset_grad<64>;
-    case 96: return offset_grad<96>;
-    case 128: return offset_grad<128>;
-    case 256: return offset_grad<256>;
-    default: return offset_grad<0>;
+// The weight gradient of the pairs [lo, hi) of one offset into out (ci x co): kPack pairs at a
+// time gathered (their input rows padded to a multiple of RC with zeros), then RC x CW blocks.
+template <int CW, int RC>
+void segment_grad(const float* feats, int64_t ci, const float* grad, int64_t co,
+                  const int32_t* src, const int32_t* dst, int64_t lo, int64_t hi,
+                  float* out) {
+  const int64_t cip = (ci + RC - 1) / RC * RC;
+  std::vector<float> xs(kPack * cip, 0.0f), gs(kPack * co);
+  for (int64_t start = lo; start < hi; start += kPack) {
+    const int64_t n = std::min(hi, start + kPack) - start;
+    for (int64_t p = 0; p < n; ++p) {
+      std::copy_n(feats + static_cast<int64_t>(src[start + p]) * ci, ci, xs.data() + p * cip);
+      std::copy_n(grad + static_cast<int64_t>(dst[start + p]) * co, co, gs.data() + p * co);
+    }
+    for (int64_t c = 0; c < cip; c += RC)
+      for (int64_t col = 0; col < co; col += 8 * CW)
+        grad_block<CW, RC>(xs.data() + c, cip, gs.data() + col, co, n, out + c * co + col,
+                           std::min<int64_t>(RC, ci - c));
   }
 }
 
-at::Tensor neighbour_weight_grad(const at::Tensor& src, const at::Tensor& grad,
-                                 const at::Tensor& table) {
-  TORCH_CHECK(src.scalar_type() == at::kFloat && grad.scalar_type() == at::kFloat &&
-                  table.scalar_type() == at::kInt,
-              "neighbour_weight_grad: float32 features and gradients, an int32 table");
-  const int64_t ci = src.size(1), co = grad.size(1), offsets = table.size(0);
-  const int64_t rows = grad.size(0);
-  TORCH_CHECK(table.size(1) == rows, "neighbour_weight_grad: shapes do not match");
-  const at::Tensor s = src.contiguous(), g = grad.contiguous(), t = table.contiguous();
-  at::Tensor out = at::zeros({offsets, ci, co}, src.options());
-  const float* sp = s.data_ptr<float>();
+void segment_grad_any(const float* feats, int64_t ci, const float* grad, int64_t co,
+                      const int32_t* src, const int32_t* dst, int64_t lo, int64_t hi,
+                      float* out) {
+  for (int64_t p = lo; p < hi; ++p) {
+    const float* x = feats + static_cast<int64_t>(src[p]) * ci;
+    const float* g = grad + static_cast<int64_t>(dst[p]) * co;
+    for (int64_t c = 0; c < ci; ++c)
+      for (int64_t j = 0; j < co; ++j) out[c * co + j] += x[c] * g[j];
+  }
+}
+
+// The blocking for ci x co: CW vectors of co a pass, RC rows of ci (RC * CW + CW + 1 <= 16
+// registers), RC chosen to waste few padded rows.
+SegmentFn grad_for(int64_t ci, int64_t co) {
+  if (co % 24 == 0) return segment_grad<3, 4>;
+  if (co % 16 == 0) return ci % 6 == 0 ? segment_grad<2, 6> : segment_grad<2, 4>;
+  if (co % 8 == 0) return segment_grad<1, 8>;
+  return segment_grad_any;
+}
+
+constexpr int64_t kItem = 4096;  // pairs a work item: threads take items, not offsets
+
+at::Tensor neighbour_weight_grad(const at::Tensor& feats, const at::Tensor& grad,
+                                 const at::Tensor& src, const at::Tensor& dst,
+                                 const at::Tensor& bounds, const at::Tensor& seg_k,
+                                 int64_t offsets) {
+  TORCH_CHECK(feats.scalar_type() == at::kFloat && grad.scalar_type() == at::kFloat &&
+                  feats.dim() == 2 && grad.dim() == 2,
+              "neighbour_weight_grad: float32 features (N, Ci) and gradients (M, Co)");
+  check_pairs(src, dst, "neighbour_weight_grad");
+  const int64_t ci = feats.size(1), co = grad.size(1), segments = seg_k.numel();
+  TORCH_CHECK(bounds.numel() == segments + 1, "neighbour_weight_grad: bounds do not match");
+  const at::Tensor f = feats.contiguous(), g = grad.contiguous();
+  const at::Tensor k = seg_k.to(at::kLong).contiguous(), b = bounds.to(at::kLong).contiguous();
+  const int64_t* kp = k.data_ptr<int64_t>();
+  const int64_t* bp = b.data_ptr<int64_t>();
+  // work items: (segment, first pair), kItem pairs each, whatever the thread count
+  std::vector<int64_t> item_segment, item_start;
+  for (int64_t s = 0; s < segments; ++s) {
+    TORCH_CHECK(kp[s] >= 0 && kp[s] < offsets, "neighbour_weight_grad: an offset out of range");
+    for (int64_t p = bp[s]; p < bp[s + 1]; p += kItem) {
+      item_segment.push_back(s);
+      item_start.push_back(p);
+    }
+  }
+  const int64_t items = static_cast<int64_t>(item_segment.size());
+  at::Tensor partial = at::zeros({items, ci, co}, feats.options());
+  const float* fp = f.data_ptr<float>();
   const float* gp = g.data_ptr<float>();
-  const int32_t* tp = t.data_ptr<int32_t>();
-  float* op = out.data_ptr<float>();
-  const GradFn fn = grad_for(co);
-  at::parallel_for(0, offsets, 1, [&](int64_t first, int64_t last) {
-    for (int64_t k = first; k < last; ++k)
-      fn(sp, ci, gp, tp + k * rows, rows, op + k * ci * co, co);
+  const int32_t* sp = src.data_ptr<int32_t>();
+  const int32_t* dp = dst.data_ptr<int32_t>();
+  float* pp = partial.data_ptr<float>();
+  const SegmentFn fn = grad_for(ci, co);
+  at::parallel_for(0, items, 1, [&](int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i) {
+      const int64_t s = item_segment[i], lo = item_start[i];
+      fn(fp, ci, gp, co, sp, dp, lo, std::min(bp[s + 1], lo + kItem), pp + i * ci * co);
+    }
   });
+  // each offset's items summed in order
+  at::Tensor out = at::zeros({offsets, ci, co}, feats.options());
+  float* op = out.data_ptr<float>();
+  for (int64_t i = 0; i < items; ++i) {
+    float* o = op + kp[item_segment[i]] * ci * co;
+    const float* q = pp + i * ci * co;
+    for (int64_t j = 0; j < ci * co; ++j) o[j] += q[j];
+  }
   return out;
 }
 
 }  // namespace
 
 TORCH_LIBRARY(pcal, m) {
-  m.def("neighbour_sum(Tensor src, Tensor weight, Tensor table, Tensor base) -> Tensor");
+  m.def("tile_pairs(Tensor src, Tensor dst, Tensor bounds, int rows, int tile) -> "
+        "(Tensor, Tensor, Tensor)");
+  m.impl("tile_pairs", c10::DispatchKey::CPU, TORCH_FN(tile_pairs));
+  m.def("neighbour_sum(Tensor feats, Tensor weight, Tensor src, Tensor dst, Tensor ptr, "
+        "Tensor seg_k, int tile, int rows, Tensor? base) -> Tensor");
   m.impl("neighbour_sum", c10::DispatchKey::CPU, TORCH_FN(neighbour_sum));
-  m.def("neighbour_weight_grad(Tensor src, Tensor grad, Tensor table) -> Tensor");
+  m.def("neighbour_weight_grad(Tensor feats, Tensor grad, Tensor src, Tensor dst, "
+        "Tensor bounds, Tensor seg_k, int offsets) -> Tensor");
   m.impl("neighbour_weight_grad", c10::DispatchKey::CPU, TORCH_FN(neighbour_weight_grad));
 }

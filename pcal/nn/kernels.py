@@ -14,7 +14,9 @@ path is also the reference the tests hold the kernel to.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import hashlib
 import os
 import subprocess
 import sys
@@ -55,8 +57,10 @@ def variants_here(flags: set[str] | None = None) -> list[str]:
 
 
 def library_path(variant: str) -> Path:
-    """Where ``variant``'s library is, for the installed torch."""
-    return BUILD / f"pcal_kernels_{variant}_torch{metadata.version('torch')}.so"
+    """Where ``variant``'s library is, for the installed torch and this source (an older
+    build is not loaded)."""
+    source = hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:12]
+    return BUILD / f"pcal_kernels_{variant}_torch{metadata.version('torch')}_{source}.so"
 
 
 def build(variants: list[str] | None = None, echo=print) -> list[Path]:
@@ -85,6 +89,9 @@ def build(variants: list[str] | None = None, echo=print) -> list[Path]:
                 raise RuntimeError(f"g++ failed building {variant}: "
                                    + "\n".join(done.stderr.splitlines()[:5]))
             os.replace(partial, out)
+        for stale in out.parent.glob(f"pcal_kernels_{variant}_*.so"):
+            if stale != out:  # an older source's or torch's
+                stale.unlink()
         made.append(out)
     return made
 
@@ -103,6 +110,26 @@ def status() -> tuple[str | None, str]:
     return None, "pure torch (not built: make install, or python -m pcal.nn.kernels build)"
 
 
+_TORCH_FORCED = False
+
+
+@contextlib.contextmanager
+def torch_path():
+    """Inside, the pure-torch path runs even where the kernel is loaded (the benchmarks'
+    and tests' comparison)."""
+    global _TORCH_FORCED
+    before, _TORCH_FORCED = _TORCH_FORCED, True
+    try:
+        yield
+    finally:
+        _TORCH_FORCED = before
+
+
+def active() -> bool:
+    """Whether the compiled kernel runs now: loaded, and not inside :func:`torch_path`."""
+    return not _TORCH_FORCED and loaded()
+
+
 @functools.cache
 def loaded() -> bool:
     """Whether the compiled kernel is loaded (loading it once; False where :func:`status`
@@ -119,20 +146,30 @@ def loaded() -> bool:
     return True
 
 
-def neighbour_sum(src, weight, table, base):
-    """``base[d] + sum over k of src[table[k, d]] @ weight[k]`` (where ``table[k, d] >= 0``)
-    for every destination row ``d`` (see ``kernels.cpp``)."""
+def tile_pairs(src, dst, bounds, rows: int, tile: int):
+    """The pairs (``src``, ``dst``, segments by ``bounds``) ordered by tile of ``tile``
+    destination rows, then by segment: (src, dst) as int32 and the (tiles * S + 1,) start of
+    each tile's segment (see ``kernels.cpp``)."""
     import torch
 
-    return torch.ops.pcal.neighbour_sum(src, weight, table, base)
+    return torch.ops.pcal.tile_pairs(src, dst, bounds, rows, tile)
 
 
-def neighbour_weight_grad(src, grad, table):
-    """Per offset k, the sum of ``outer(src[table[k, d]], grad[d])`` over the rows ``d``
-    (where ``table[k, d] >= 0``): a convolution's weight gradient (see ``kernels.cpp``)."""
+def neighbour_sum(feats, weight, tiled, seg_k, tile: int, rows: int, base=None):
+    """``base[d] + feats[s] @ weight[k]`` (base 0 where None) summed over the pairs
+    (s, d, k) of ``tiled``, the pairs as :func:`tile_pairs` orders them, for ``rows`` rows d
+    (see ``kernels.cpp``)."""
     import torch
 
-    return torch.ops.pcal.neighbour_weight_grad(src, grad, table)
+    return torch.ops.pcal.neighbour_sum(feats, weight, *tiled, seg_k, tile, rows, base)
+
+
+def neighbour_weight_grad(feats, grad, segments, offsets: int):
+    """Per offset k, the sum of ``outer(feats[s], grad[d])`` over its pairs (s, d): a
+    convolution's weight gradient, (``offsets``, Ci, Co) (see ``kernels.cpp``)."""
+    import torch
+
+    return torch.ops.pcal.neighbour_weight_grad(feats, grad, *segments, offsets)
 
 
 def main(argv: list[str]) -> int:

@@ -31,23 +31,19 @@ class _PairConv(torch.autograd.Function):
     matmul into a shared products buffer; then one sum into the outputs (a product with the
     plan's summing matrix). The backward is the same steps transposed, offset by offset,
     gathering the features again rather than keeping them (faster, and no (P, C) copy held per
-    layer). Written as an autograd Function to avoid autograd's per-offset copies; on the CPU
-    in float32 the forward and the input gradient are the compiled kernel's
-    (:mod:`pcal.nn.kernels`), where it is built. The tests hold both paths against dense
-    ``conv3d`` and against each other.
+    layer). Written as an autograd Function to avoid autograd's per-offset copies; the tests
+    hold it against dense ``conv3d``. The pure-torch path: the fallback, the GPU's path and
+    the compiled kernel's reference.
     """
 
     @staticmethod
     def forward(ctx, feats, weight, base, plan: PairPlan):
         w = weight.to(feats.dtype)  # under autocast, features may be of lower precision
-        ctx.save_for_backward(feats, w)
-        ctx.plan, ctx.weight_dtype = plan, weight.dtype
-        ctx.compiled = _compiled(feats, base)
-        if ctx.compiled:  # tiles of output voxels, the offsets passing over each
-            return kernels.neighbour_sum(feats, w, plan.neighbours(True, len(w)), base)
         products = feats.new_empty(len(plan.inputs), weight.shape[2])
         for k, (lo, hi) in zip(plan.offsets, plan.bounds):
             torch.mm(F.embedding(plan.inputs[lo:hi], feats), w[k], out=products[lo:hi])
+        ctx.save_for_backward(feats, w)
+        ctx.plan, ctx.weight_dtype = plan, weight.dtype
         return _sum_into(plan.to_outputs, products, base.dtype, base)
 
     @staticmethod
@@ -55,13 +51,6 @@ class _PairConv(torch.autograd.Function):
         feats, w = ctx.saved_tensors
         plan = ctx.plan
         grad_out = grad_out.contiguous()
-        if ctx.compiled:  # tiles of input voxels for the features, an offset a thread for w
-            grad_feats = kernels.neighbour_sum(grad_out, w.transpose(1, 2).contiguous(),
-                                               plan.neighbours(False, len(w)),
-                                               grad_out.new_zeros(feats.shape))
-            grad_weight = kernels.neighbour_weight_grad(feats, grad_out,
-                                                        plan.neighbours(True, len(w)))
-            return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
         grad_weight = torch.zeros_like(w)
         grad_gathered = feats.new_empty(len(plan.inputs), feats.shape[1])
         for k, (lo, hi) in zip(plan.offsets, plan.bounds):
@@ -73,10 +62,44 @@ class _PairConv(torch.autograd.Function):
         return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
 
 
-def _compiled(feats: torch.Tensor, base: torch.Tensor) -> bool:
-    """Whether the compiled kernel takes this convolution: float32 on the CPU, loaded."""
-    return (feats.device.type == "cpu" and feats.dtype == base.dtype == torch.float32
-            and kernels.loaded())
+class _CompiledPairConv(torch.autograd.Function):
+    """out = sum over the plan's pairs of feats[input] @ weight[offset] into their outputs,
+    by the compiled kernel (:mod:`pcal.nn.kernels`): the forward over tiles of output voxels,
+    the input gradient the same sum over tiles of input voxels with the transposed weights,
+    the weight gradient per offset."""
+
+    @staticmethod
+    def forward(ctx, feats, weight, plan: PairPlan):
+        ctx.save_for_backward(feats, weight)
+        ctx.plan = plan
+        tile = _tile_rows(weight.shape[2])
+        return kernels.neighbour_sum(feats, weight, plan.tiles(True, tile), plan.segments[3],
+                                     tile, plan.n_out)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        feats, weight = ctx.saved_tensors
+        plan = ctx.plan
+        grad_out = grad_out.contiguous()
+        tile = _tile_rows(weight.shape[1])
+        grad_feats = kernels.neighbour_sum(grad_out, weight.transpose(1, 2).contiguous(),
+                                           plan.tiles(False, tile), plan.segments[3], tile,
+                                           plan.n_in)
+        grad_weight = kernels.neighbour_weight_grad(feats, grad_out, plan.segments,
+                                                    len(weight))
+        return grad_feats, grad_weight, None
+
+
+def _tile_rows(channels: int) -> int:
+    """The compiled kernel's rows a tile for sums of ``channels`` wide: 16 KB of them."""
+    return max(16, 4096 // channels)
+
+
+def _compiled(feats: torch.Tensor) -> bool:
+    """Whether the compiled kernel takes this convolution: float32 on the CPU, no autocast,
+    the kernel loaded."""
+    return (feats.device.type == "cpu" and feats.dtype == torch.float32
+            and not torch.is_autocast_enabled("cpu") and kernels.active())
 
 
 def _sum_into(matrix: torch.Tensor, values: torch.Tensor, dtype: torch.dtype,
@@ -94,10 +117,19 @@ def _sum_into(matrix: torch.Tensor, values: torch.Tensor, dtype: torch.dtype,
     return out.to(dtype)
 
 
-def _gather_matmul_scatter(feats: torch.Tensor, weight: torch.Tensor, pairs: OffsetPairs,
-                           base: torch.Tensor, skip: int | None = None) -> torch.Tensor:
-    """``base`` + sum over offsets k of out[outputs_k] += feats[inputs_k] @ weight[k]."""
-    plan = pairs.plan(skip, len(feats), len(base))
+def _convolve(feats: torch.Tensor, weight: torch.Tensor, pairs: OffsetPairs, n_out: int,
+              centre: int | None = None) -> torch.Tensor:
+    """(n_out, Co): out[outputs_k] += feats[inputs_k] @ weight[k] over every offset k.
+    ``centre`` is the offset that pairs each voxel with itself (a submanifold convolution's),
+    which the pure-torch path takes as one matmul."""
+    if _compiled(feats):
+        plan = pairs.plan(None, len(feats), n_out)
+        if plan.offsets:
+            return _CompiledPairConv.apply(feats, weight, plan)
+        return feats.new_zeros(n_out, weight.shape[2])
+    base = (feats.new_zeros(n_out, weight.shape[2]) if centre is None
+            else feats @ weight[centre])  # the centre pairs each voxel with itself
+    plan = pairs.plan(centre, len(feats), n_out)
     if not plan.offsets:
         return base
     return _PairConv.apply(feats, weight, base, plan)
@@ -115,10 +147,8 @@ class SubmanifoldConv3d(nn.Module):
         self.bias = nn.Parameter(torch.zeros(cout)) if bias else None
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        pairs = x.submanifold_pairs(self.kernel)
-        center = self.kernel**3 // 2
-        out = x.feats @ self.weight[center]  # the centre offset pairs each voxel with itself
-        out = _gather_matmul_scatter(x.feats, self.weight, pairs, out, skip=center)
+        out = _convolve(x.feats, self.weight, x.submanifold_pairs(self.kernel), len(x.feats),
+                        centre=self.kernel**3 // 2)
         if self.bias is not None:
             out = out + self.bias
         return x.with_feats(out)
@@ -133,8 +163,7 @@ class DownConv3d(nn.Module):
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         down = x.downsample()
-        base = x.feats.new_zeros(len(down.coarse_coords), self.weight.shape[2])
-        out = _gather_matmul_scatter(x.feats, self.weight, down.pairs, base)
+        out = _convolve(x.feats, self.weight, down.pairs, len(down.coarse_coords))
         return SparseTensor(down.coarse_coords, out, x.stride * 2, x.maps)
 
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import torch
 
+from pcal.nn import kernels
+
 COORD_BITS = 18
 _OFFSET = 1 << (COORD_BITS - 1)
 _MASK = (1 << COORD_BITS) - 1
@@ -78,37 +80,47 @@ def _summing_matrix(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class PairPlan:
-    """The joined pairs of some offsets: ``inputs`` / ``outputs`` (P,), each offset's
-    ``sizes`` and (start, end) ``bounds`` in them, and the summing matrices ``to_outputs``
-    (n_out, P) and ``to_inputs`` (n_in, P)."""
+    """The joined pairs of some offsets: ``inputs`` / ``outputs`` (P,) among ``n_in`` input
+    and ``n_out`` output voxels, each offset's ``sizes`` and (start, end) ``bounds`` in them;
+    the summing matrices and the compiled kernel's orders are made from them when asked."""
 
     offsets: list[int]
     sizes: list[int]
     bounds: list[tuple[int, int]]
     inputs: torch.Tensor
     outputs: torch.Tensor
-    to_outputs: torch.Tensor
-    to_inputs: torch.Tensor
+    n_in: int
+    n_out: int
 
     @functools.cached_property
-    def weight_index(self) -> torch.Tensor:
-        """(P,) the weight (kernel offset) of each pair."""
-        return torch.repeat_interleave(torch.tensor(self.offsets, dtype=torch.int64,
-                                                    device=self.inputs.device),
-                                       torch.tensor(self.sizes, device=self.inputs.device))
+    def to_outputs(self) -> torch.Tensor:
+        """(n_out, P): the matrix that sums the pairs' products into their outputs."""
+        return _summing_matrix(self.outputs, self.n_out)
 
-    def neighbours(self, of_outputs: bool, offsets: int) -> torch.Tensor:
-        """(``offsets``, rows) int32: per offset, for each output voxel (``of_outputs``; else
-        each input voxel) the voxel it pairs with there, -1 for none (each pairs with at most
-        one per offset); the compiled kernel's table, made once."""
-        key = ("neighbours", of_outputs, offsets)
+    @functools.cached_property
+    def to_inputs(self) -> torch.Tensor:
+        """(n_in, P): the matrix that sums the pairs' gradients into their inputs."""
+        return _summing_matrix(self.inputs, self.n_in)
+
+    @functools.cached_property
+    def segments(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The compiled kernel's view of the pairs in offset order: inputs and outputs as
+        int32, the (S + 1,) segment bounds and the (S,) offset of each segment."""
+        ends = [0, *(hi for _, hi in self.bounds)]
+        return (self.inputs.to(torch.int32), self.outputs.to(torch.int32),
+                torch.tensor(ends, dtype=torch.int64), torch.tensor(self.offsets))
+
+    def tiles(self, of_outputs: bool, tile: int) -> tuple[torch.Tensor, torch.Tensor,
+                                                          torch.Tensor]:
+        """The pairs ordered by tile of ``tile`` output rows (``of_outputs``; else input
+        rows), then by offset: (other side, rows, ptr) for the compiled kernel, made once."""
+        key = ("tiles", of_outputs, tile)
         if key not in self.__dict__:
             rows, other = (self.outputs, self.inputs) if of_outputs else (self.inputs,
                                                                           self.outputs)
-            count = (self.to_outputs if of_outputs else self.to_inputs).shape[0]
-            table = torch.full((offsets, count), -1, dtype=torch.int32)
-            table[self.weight_index, rows] = other.to(torch.int32)
-            self.__dict__[key] = table
+            count = self.n_out if of_outputs else self.n_in
+            self.__dict__[key] = kernels.tile_pairs(other, rows, self.segments[2], count,
+                                                    tile)
         return self.__dict__[key]
 
     @classmethod
@@ -120,8 +132,8 @@ class PairPlan:
         outputs = torch.cat([pairs.outputs[k] for k in offsets]) if offsets else empty
         sizes = [len(pairs.inputs[k]) for k in offsets]
         ends = list(itertools.accumulate(sizes))
-        return cls(offsets, sizes, list(zip([0, *ends[:-1]], ends)), inputs, outputs,
-                   _summing_matrix(outputs, n_out), _summing_matrix(inputs, n_in))
+        return cls(offsets, sizes, list(zip([0, *ends[:-1]], ends)), inputs, outputs, n_in,
+                   n_out)
 
 
 @dataclass(frozen=True)
