@@ -26,7 +26,8 @@ def _forward_backward(layer, coords, feats, seed=0):
 
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 10_000), st.sampled_from([1, 3, 8, 16]),
-       st.sampled_from([2, 8, 16, 24, 32, 40]), st.sampled_from(["sub3", "sub5", "down"]), st.floats(0.05, 0.6))
+       st.sampled_from([2, 8, 16, 24, 32, 40]), st.sampled_from(["sub3", "sub5", "down"]),
+       st.floats(0.05, 0.6))
 def test_the_kernel_equals_the_torch_path(seed, cin, cout, kind, density):
     g = torch.Generator().manual_seed(seed)
     cells = torch.rand(2, 8, 8, 8, generator=g) < density
