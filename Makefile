@@ -63,4 +63,4 @@ lint: install
 	$(BIN)/ruff check .
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) build pcal/nn/_build *.egg-info .pytest_cache .ruff_cache .hypothesis

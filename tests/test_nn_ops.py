@@ -8,6 +8,10 @@ from pcal.nn.ops import DownConv3d, SubmanifoldConv3d, UpConv3d
 from pcal.nn.sparse import SparseTensor, pack, unpack
 
 TOL = dict(atol=1e-5, rtol=1e-5)
+#: Widths and precisions: float64 runs the pure-torch path; float32 the compiled kernel where it
+#: is built (its vector paths: 16 and 24 outputs), else the torch path in float32.
+PRECISIONS = [(torch.float64, 4, 5, TOL), (torch.float32, 8, 16, dict(atol=1e-4, rtol=1e-4)),
+              (torch.float32, 3, 24, dict(atol=1e-4, rtol=1e-4))]
 
 
 def random_voxels(batch: int, grid: int, density: float, seed: int) -> torch.Tensor:
@@ -40,43 +44,45 @@ def test_pack_round_trip():
 
 @pytest.mark.parametrize("kernel", [1, 3, 5])
 @pytest.mark.parametrize("batch", [1, 3])
-def test_submanifold_equals_dense_conv(kernel, batch):
+@pytest.mark.parametrize("dtype, cin, cout, tol", PRECISIONS)
+def test_submanifold_equals_dense_conv(kernel, batch, dtype, cin, cout, tol):
     grid = 7
     coords = random_voxels(batch, grid, 0.25, seed=kernel + batch)
-    feats = torch.randn(len(coords), 4, dtype=torch.float64, requires_grad=True)
-    conv = SubmanifoldConv3d(4, 5, kernel).double()
+    feats = torch.randn(len(coords), cin, dtype=dtype, requires_grad=True)
+    conv = SubmanifoldConv3d(cin, cout, kernel).to(dtype)
     out = conv(SparseTensor(coords, feats)).feats
     weight = dense_weight(conv.weight, kernel).detach().requires_grad_()
     dense_in = densify(coords, feats, batch, grid)
     expected = at(F.conv3d(dense_in, weight, padding=kernel // 2), coords)
-    assert torch.allclose(out, expected, **TOL)
+    assert torch.allclose(out, expected, **tol)
     r = torch.randn_like(out)
     (grad_f, grad_w) = torch.autograd.grad((out * r).sum(), (feats, conv.weight))
     (grad_fd, grad_wd) = torch.autograd.grad((expected * r).sum(), (feats, weight))
-    assert torch.allclose(grad_f, grad_fd, **TOL)
-    assert torch.allclose(dense_weight(grad_w, kernel), grad_wd, **TOL)
+    assert torch.allclose(grad_f, grad_fd, **tol)
+    assert torch.allclose(dense_weight(grad_w, kernel), grad_wd, **tol)
 
 
 @pytest.mark.parametrize("batch", [1, 2])
-def test_down_conv_equals_strided_dense_conv(batch):
+@pytest.mark.parametrize("dtype, cin, cout, tol", PRECISIONS)
+def test_down_conv_equals_strided_dense_conv(batch, dtype, cin, cout, tol):
     grid = 8
     coords = random_voxels(batch, grid, 0.2, seed=batch)
-    feats = torch.randn(len(coords), 3, dtype=torch.float64, requires_grad=True)
-    conv = DownConv3d(3, 4).double()
+    feats = torch.randn(len(coords), cin, dtype=dtype, requires_grad=True)
+    conv = DownConv3d(cin, cout).to(dtype)
     out = conv(SparseTensor(coords, feats))
     assert out.stride == 2
     weight = dense_weight(conv.weight, 2).detach().requires_grad_()
     dense = F.conv3d(densify(coords, feats, batch, grid), weight, stride=2)
     expected = at(dense, out.coords, scale=2)
-    assert torch.allclose(out.feats, expected, **TOL)
+    assert torch.allclose(out.feats, expected, **tol)
     # every coarse voxel has a fine voxel in its cell, and only those
     parents = torch.unique(pack(torch.cat([coords[:, :1], coords[:, 1:] // 2 * 2], 1)))
     assert torch.equal(torch.sort(pack(out.coords)).values, parents)
     r = torch.randn_like(out.feats)
     grad_f, grad_w = torch.autograd.grad((out.feats * r).sum(), (feats, conv.weight))
     grad_fd, grad_wd = torch.autograd.grad((expected * r).sum(), (feats, weight))
-    assert torch.allclose(grad_f, grad_fd, **TOL)
-    assert torch.allclose(dense_weight(grad_w, 2), grad_wd, **TOL)
+    assert torch.allclose(grad_f, grad_fd, **tol)
+    assert torch.allclose(dense_weight(grad_w, 2), grad_wd, **tol)
 
 
 @pytest.mark.parametrize("batch", [1, 2])
