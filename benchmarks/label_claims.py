@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -200,9 +201,12 @@ def write_claims(results: Path, readme: Path | None = None,
                       json.dumps([c.to_dict() for c in claims], indent=1))
     runs = [r for table in tables.values() for cell in table.values() for r in cell.values()]
     hours = sum(r.seconds * max(r.threads or [1]) for r in runs) / 3600
+    paths = Counter(r.machine.get("sparse_conv", "pure torch") for r in runs)
     atomic_write_text(results.with_suffix(".md"), "# Label efficiency: the paper's claims\n\n"
                       + PROTOCOL + "\n\n" + (__doc__ or "").split("\n\n", 1)[1] + "\n"
-                      + f"{len(runs)} runs finished, {hours:.1f} core-hours.\n\n" + table_md)
+                      + f"{len(runs)} runs finished, {hours:.1f} core-hours; the sparse "
+                      "convolution: " + ", ".join(f"{n} runs {p}" for p, n in paths.items())
+                      + " (the paths agree within float32 rounding).\n\n" + table_md)
     if readme is not None:  # the claims, a column per task; the measures stay in the report
         copy_into_readme(readme, by_task([c for c in claims if c.verdict != MEASURE]))
     return claims

@@ -20,6 +20,7 @@ from pcal.errors import OptionError
 from pcal.experiments.experiment import Experiment, Run
 from pcal.experiments.results import RunResult
 from pcal.fileio import atomic_write_text
+from pcal.nn import kernels
 from pcal.train.config import TrainConfig
 from pcal.train.loop import CONFIG_NAME, METRICS_NAME, fit
 
@@ -116,7 +117,9 @@ def result_of(run: Run, cfg: TrainConfig, lines: list[dict], seconds: float) -> 
         config=cfg.to_dict(), labelled_voxels=last_round.get("annotated_voxels"),
         labelled_points=last_round.get("labelled_points"),
         labelled_share=last_round.get("labelled_share"), start_miou=start.get("val_miou"),
-        machine={"cpu": threads.cpu_name(), "date": time.strftime("%Y-%m-%d")})
+        machine={"cpu": threads.cpu_name(), "date": time.strftime("%Y-%m-%d"),
+                 "sparse_conv": (kernels.status()[1] if cfg.device == "cpu"
+                                 else f"pure torch ({cfg.device})")})
 
 
 def run_experiment(experiment: Experiment, nproc: int = 1, deadline: float | None = None,
