@@ -21,6 +21,7 @@ from pcal.experiments import Cell, Experiment, ExperimentConfig, Run, RunResult,
 from pcal.experiments.recipes import RUN_OPTIONS, recipe, recipe_names, recipe_options
 from pcal.experiments.report import write_report
 from pcal.experiments.results import budget_interval, budget_to_reach, by_cell, share
+from pcal.experiments.runner import pending
 from pcal.experiments.simulated import convert_real_target, get_task
 from pcal.select.strategies import STRATEGIES
 from pcal.train.config import ACTIVE
@@ -117,6 +118,27 @@ def _result(cell, seed, miou, **extra):
     return RunResult(cell=cell, seed=seed, val_miou=miou, curve=[miou], loss_curve=[1.0],
                      epochs=1, steps=10, seconds=1.0, threads=[1], config={"setting": "al"},
                      **extra)
+
+
+def _write_result(exp, run):
+    RunResult(cell=run.cell.name, seed=run.seed, val_miou=0.3, curve=[0.3], loss_curve=[1.0],
+              epochs=1, steps=10, seconds=1.0, threads=[1],
+              config=exp.train_config(run).to_dict()).write(exp.result_path(run))
+
+
+def test_a_start_model_whose_folder_is_gone_is_made_again(tmp_path):
+    """Results kept but runs not (a fresh clone): Source-only is trained again before the
+    runs that start from it, and only while one of them is still to do."""
+    exp = _experiment(tmp_path, "asfda-vcd,al-vcd")
+    source, asfda, al = exp.runs()
+    _write_result(exp, source)
+    assert pending(exp) == [source, asfda, al]
+    exp.run_folder(source).mkdir(parents=True)
+    (exp.run_folder(source) / "last.pt").touch()
+    assert pending(exp) == [asfda, al]
+    _write_result(exp, asfda)
+    (exp.run_folder(source) / "last.pt").unlink()
+    assert pending(exp) == [al]
 
 
 def test_shares_and_budgets_are_taken_seed_by_seed():

@@ -21,6 +21,7 @@ from pcal.experiments.experiment import Experiment, Run
 from pcal.experiments.results import RunResult
 from pcal.fileio import atomic_write_text
 from pcal.nn import kernels
+from pcal.train.checkpoint import LAST
 from pcal.train.config import TrainConfig
 from pcal.train.loop import CONFIG_NAME, METRICS_NAME, fit
 
@@ -45,9 +46,10 @@ WHERE = ("out", "data", "val", "init", "source", "device", "workers")
 
 
 def pending(experiment: Experiment) -> list[Run]:
-    """The runs whose result file is not there yet, in order; raises :class:`OptionError`
-    naming a result file that a run of other options made (the experiment's config changed
-    since)."""
+    """The runs whose result file is not there yet, in order, and the start runs whose model
+    one of them needs but whose folder is gone (results kept, runs not: a fresh clone), made
+    again; raises :class:`OptionError` naming a result file that a run of other options made
+    (the experiment's config changed since)."""
     todo = []
     for run in experiment.runs():
         path = experiment.result_path(run)
@@ -55,7 +57,9 @@ def pending(experiment: Experiment) -> list[Run]:
             check_made_alike(path, experiment.train_config(run))
         else:
             todo.append(run)
-    return todo
+    remade = {Run(run.seed, run.cell.start) for run in todo if run.cell.start is not None
+              and not (experiment.run_folder(Run(run.seed, run.cell.start)) / LAST).is_file()}
+    return [run for run in experiment.runs() if run in todo or run in remade]
 
 
 def check_made_alike(path: Path, cfg: TrainConfig) -> None:
@@ -148,7 +152,7 @@ def _run_side_by_side(experiment: Experiment, todo: list[Run], nproc: int,
     with ProcessPoolExecutor(nproc, mp_context=context, initializer=threads.use,
                              initargs=(str(per_process),)) as pool:
         while todo or running:
-            for run in [r for r in todo if _ready(experiment, r, running.values())]:
+            for run in [r for r in todo if _ready(experiment, r, [*todo, *running.values()])]:
                 if len(running) >= nproc:
                     break
                 todo.remove(run)
@@ -163,13 +167,14 @@ def _run_side_by_side(experiment: Experiment, todo: list[Run], nproc: int,
                 on_event(f"{run.title}: val mIoU {_percent(result.val_miou)}")
 
 
-def _ready(experiment: Experiment, run: Run, running) -> bool:
-    """Whether ``run``'s start cell (if any) has its result and is not running."""
+def _ready(experiment: Experiment, run: Run, unfinished) -> bool:
+    """Whether ``run``'s start cell (if any) has its result and is not among ``unfinished``
+    (to run or running)."""
     start = run.cell.start
     if start is None:
         return True
     before = Run(run.seed, start)
-    return before not in running and experiment.result_path(before).is_file()
+    return before not in unfinished and experiment.result_path(before).is_file()
 
 
 def load_results(experiment: Experiment) -> list[RunResult]:
