@@ -1,8 +1,10 @@
-"""Where a MinkUNet training step's time goes: torch's profiler over a few steps on the real
-scan, its operators summed into kernel maps, gathers, matmuls, scatters, batch norm, the
-loss and the rest (self CPU time, so nothing is counted twice).
+"""Where a MinkUNet training step's time goes: torch's profiler over a few steps on one of
+the step benchmark's scans (the real one, or the simulated one at the label-efficiency grid),
+its operators summed into kernel maps, gathers, matmuls, scatters, batch norm, the loss and
+the rest (self CPU time, so nothing is counted twice).
 
-    python -m benchmarks.step_profile [--width 0.25] [--threads 1] [--steps 2] [--path torch]
+    python -m benchmarks.step_profile [--scan real|simulated] [--width 0.25] [--threads 1]
+                                      [--steps 2] [--path torch]
 """
 
 from __future__ import annotations
@@ -12,8 +14,7 @@ from collections import defaultdict
 
 import torch
 
-from benchmarks.common import REAL_SEQUENCE
-from benchmarks.minkunet_step import load_batch, pcal_step
+from benchmarks.minkunet_step import SCANS, load_batch, pcal_step
 
 #: Operator name fragments -> the part of the step they belong to (first match wins).
 CATEGORIES = [
@@ -42,6 +43,7 @@ def category(name: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scan", choices=["real", "simulated"], default="real")
     parser.add_argument("--width", type=float, default=0.25)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--steps", type=int, default=2)
@@ -49,8 +51,10 @@ def main() -> None:
                         help="the sparse convolution's path (compiled: where it is built)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    step = pcal_step(load_batch(REAL_SEQUENCE, 0.05), args.width, path=args.path)
-    step()  # warm-up
+    scan = next(name for name in SCANS if name.startswith(args.scan))
+    step = pcal_step(load_batch(*SCANS[scan]), args.width, path=args.path)
+    for _ in range(3):  # warm-up (the allocator settles after the first steps)
+        step()
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
         for _ in range(args.steps):
             step()
@@ -61,7 +65,7 @@ def main() -> None:
         parts[category(event.key)] += seconds
         ops[event.key] += seconds
     total = sum(parts.values())
-    print(f"width {args.width}, {args.threads} thread(s): {total:.3f} s per step (self CPU "
+    print(f"{scan}, width {args.width}, {args.threads} thread(s): {total:.3f} s per step (self CPU "
           "time of torch operators)")
     for part, seconds in sorted(parts.items(), key=lambda kv: -kv[1]):
         print(f"  {part:12s} {seconds:7.3f} s  {100 * seconds / total:5.1f}%")

@@ -1,8 +1,12 @@
-"""The compiled sparse-convolution kernel against the pure-torch path it replaces (values and
-gradients within float32 rounding, on random sparse tensors and the real scan), its
-independence from the thread count, and the choice between the two paths."""
+"""The compiled sparse-convolution kernel and batch norm against the pure-torch path they
+replace (values and gradients within float32 rounding, on random sparse tensors and the real
+scan), their independence from the thread count, and the choice between the two paths."""
 
 from __future__ import annotations
+
+import copy
+import dataclasses
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -10,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcal.nn import build_network, kernels, ops
-from pcal.nn.ops import DownConv3d, SubmanifoldConv3d
+from pcal.nn.ops import BatchNorm, DownConv3d, SubmanifoldConv3d
 from pcal.nn.sparse import SparseTensor
 
 pytestmark = pytest.mark.skipif(not kernels.loaded(), reason=kernels.status()[1])
@@ -62,36 +66,84 @@ def _real_batch(real, voxel_size):
 
 
 def test_a_minkunet_step_on_the_real_scan_matches(real):
+    """The compiled step (convolutions and batch norm) against the pure-torch path in float64:
+    float32's error over the network's depth, no more (the float32 torch path itself differs
+    from float64 by about 2e-4 here)."""
     batch = _real_batch(real, 0.1)
     torch.manual_seed(0)
     net = build_network("minkunet", 4, 20, 0.25).train()
     state = {k: v.clone() for k, v in net.state_dict().items()}
     logits, grads = _step(net, batch)
     net.load_state_dict(state)
+    inputs = dataclasses.replace(batch.inputs, feats=batch.inputs.feats.double())
     with kernels.torch_path():
-        logits_ref, grads_ref = _step(net, batch)
-    assert torch.allclose(logits, logits_ref, rtol=1e-3, atol=1e-4)
+        logits_ref, grads_ref = _step(net.double(), SimpleNamespace(inputs=inputs))
+    assert torch.allclose(logits.double(), logits_ref, rtol=1e-3, atol=1e-4)
     for a, b in zip(grads, grads_ref):
-        assert torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), 0) > 0.9999
+        assert torch.nn.functional.cosine_similarity(a.double().flatten(), b.flatten(), 0) > 0.9999
+
+
+def _norm_step(norm, feats, grad):
+    x = feats.detach().clone().requires_grad_()
+    out = norm(SimpleNamespace(feats=x, with_feats=lambda f: f))
+    grads = torch.autograd.grad((out * grad).sum(), (x, norm.weight, norm.bias))
+    return out.detach(), grads, norm.running_mean.clone(), norm.running_var.clone()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 3000), st.sampled_from([1, 3, 8, 24, 64]),
+       st.floats(-50, 50), st.sampled_from([0.1, None]))
+def test_the_compiled_batch_norm_matches_torchs(seed, rows, channels, centre, momentum):
+    """Training-mode batch norm, far from zero mean too: output, gradients and running
+    statistics (momentum, or the cumulative average) as torch's in float64."""
+    g = torch.Generator().manual_seed(seed)
+    feats = torch.randn(rows, channels, generator=g) * 3 + centre
+    grad = torch.randn(rows, channels, generator=g)
+    norm = BatchNorm(channels, momentum=momentum)
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 2, generator=g)
+        norm.bias.uniform_(-1, 1, generator=g)
+    reference = copy.deepcopy(norm).double()
+    assert ops._compiled(feats)
+    for _ in range(2):  # the running statistics over two batches
+        compiled = _norm_step(norm, feats, grad)
+        with kernels.torch_path():
+            expected = _norm_step(reference, feats.double(), grad.double())
+    out, grads, mean, var = compiled
+    out_ref, grads_ref, mean_ref, var_ref = expected
+    assert torch.allclose(out.double(), out_ref, rtol=1e-4, atol=1e-4)
+    for a, b in zip(grads, grads_ref):
+        assert torch.allclose(a.double(), b, rtol=1e-3, atol=1e-3 * rows ** 0.5)
+    assert torch.allclose(mean.double(), mean_ref, rtol=1e-5, atol=1e-4)
+    assert torch.allclose(var.double(), var_ref, rtol=1e-4, atol=1e-4)
+    assert norm.num_batches_tracked == reference.num_batches_tracked == 2
 
 
 def test_the_kernel_gives_the_same_bits_on_one_and_two_threads(torch_threads):
-    """Each destination row is summed by one thread in a fixed order: the thread count
-    changes no bit (torch's own matmuls and batch norm may; they are not the kernel's)."""
+    """Each destination row is summed by one thread in a fixed order, and batch norm's chunks
+    of rows added in order: the thread count changes no bit (torch's own matmuls and batch
+    norm may; they are not the kernel's)."""
     g = torch.Generator().manual_seed(0)
     coords = torch.nonzero(torch.rand(2, 12, 12, 12, generator=g) < 0.3).to(torch.int64)
     feats = torch.randn(len(coords), 16, generator=g)
     plan = SparseTensor(coords, feats).submanifold_pairs(3).plan(13, len(coords), len(coords))
     weight = torch.randn(27, 16, 32, generator=g)
     grad = torch.randn(len(coords), 32, generator=g)
+    rows = torch.randn(5000, 24, generator=g) + 3  # batch norm: several chunks of rows
     runs = []
     for count in (1, 2, 2):
         torch.set_num_threads(count)
-        runs.append((kernels.neighbour_sum(feats, weight, plan.tiles(True, 16),
+        inputs, outputs, bounds, _ = plan.segments
+        runs.append((*kernels.tile_pairs(inputs.long(), outputs.long(), bounds, len(coords),
+                                         16),
+                     kernels.neighbour_sum(feats, weight, plan.tiles(True, 16),
                                            plan.segments[3], 16, len(coords)),
-                     kernels.neighbour_weight_grad(feats, grad, plan.segments, 27)))
+                     kernels.neighbour_weight_grad(feats, grad, plan.segments, 27),
+                     *kernels.batch_norm_forward(rows, torch.ones(24), torch.zeros(24), 1e-5),
+                     *kernels.batch_norm_backward(rows.flip(0).contiguous(), rows, rows[0],
+                                                  rows[1], torch.ones(24))))
     for other in runs[1:]:
-        assert torch.equal(runs[0][0], other[0]) and torch.equal(runs[0][1], other[1])
+        assert all(torch.equal(a, b) for a, b in zip(runs[0], other))
 
 
 def test_tiles_hold_every_pair_once_in_tile_then_segment_order():

@@ -18,6 +18,10 @@
 // neighbour_weight_grad(feats, grad, src, dst, bounds, seg_k, offsets) is, per offset k, the
 // sum over its pairs of outer(feats[src], grad[dst]): threads take items of 4,096 pairs, each
 // summed into its own block, and the blocks are added in order, whatever the thread count.
+//
+// batch_norm_forward / batch_norm_backward: a batch norm in training over the voxels'
+// features (N, C), in passes over the rows (torch's CPU batch norm takes each channel apart,
+// striding over the rows).
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -25,6 +29,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <vector>
 
@@ -137,26 +142,37 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> tile_pairs(const at::Tensor& src,
               "tile_pairs: bounds span the pairs");
   at::Tensor ptr = at::zeros({tiles * segments + 1}, s.options());
   int64_t* pp = ptr.data_ptr<int64_t>();
-  std::vector<int64_t> seen(rows, -1);  // the last segment that wrote each row
-  for (int64_t g = 0; g < segments; ++g)
-    for (int64_t p = bp[g]; p < bp[g + 1]; ++p) {
-      TORCH_CHECK(dp[p] >= 0 && dp[p] < rows, "tile_pairs: a destination out of range");
-      TORCH_CHECK(seen[dp[p]] != g, "tile_pairs: two pairs of one row in one segment");
-      seen[dp[p]] = g;
-      ++pp[(dp[p] / tile) * segments + g + 1];
+  // threads take whole segments: a segment's counts (t * S + g) are its own
+  at::parallel_for(0, segments, 1, [&](int64_t first, int64_t last) {
+    std::vector<int64_t> seen(rows, -1);  // the last segment that wrote each row
+    std::vector<int64_t> count(tiles);
+    for (int64_t g = first; g < last; ++g) {
+      std::fill(count.begin(), count.end(), 0);
+      for (int64_t p = bp[g]; p < bp[g + 1]; ++p) {
+        TORCH_CHECK(dp[p] >= 0 && dp[p] < rows, "tile_pairs: a destination out of range");
+        TORCH_CHECK(seen[dp[p]] != g, "tile_pairs: two pairs of one row in one segment");
+        seen[dp[p]] = g;
+        ++count[dp[p] / tile];
+      }
+      for (int64_t t = 0; t < tiles; ++t) pp[t * segments + g + 1] = count[t];
     }
+  });
   for (int64_t i = 0; i < tiles * segments; ++i) pp[i + 1] += pp[i];
   at::Tensor src_out = at::empty({s.numel()}, s.options().dtype(at::kInt));
   at::Tensor dst_out = at::empty({s.numel()}, s.options().dtype(at::kInt));
   int32_t* so = src_out.data_ptr<int32_t>();
   int32_t* dout = dst_out.data_ptr<int32_t>();
-  std::vector<int64_t> next(pp, pp + tiles * segments);
-  for (int64_t g = 0; g < segments; ++g)
-    for (int64_t p = bp[g]; p < bp[g + 1]; ++p) {
-      const int64_t at = next[(dp[p] / tile) * segments + g]++;
-      so[at] = static_cast<int32_t>(sp[p]);
-      dout[at] = static_cast<int32_t>(dp[p]);
+  at::parallel_for(0, segments, 1, [&](int64_t first, int64_t last) {
+    std::vector<int64_t> next(tiles);  // where each tile's next pair of the segment goes
+    for (int64_t g = first; g < last; ++g) {
+      for (int64_t t = 0; t < tiles; ++t) next[t] = pp[t * segments + g];
+      for (int64_t p = bp[g]; p < bp[g + 1]; ++p) {
+        const int64_t at = next[dp[p] / tile]++;
+        so[at] = static_cast<int32_t>(sp[p]);
+        dout[at] = static_cast<int32_t>(dp[p]);
+      }
     }
+  });
   return {src_out, dst_out, ptr};
 }
 
@@ -320,6 +336,120 @@ at::Tensor neighbour_weight_grad(const at::Tensor& feats, const at::Tensor& grad
   return out;
 }
 
+// Batch norm in training over the rows of x (N, C): per channel the mean and the biased
+// variance, y = (x - mean) * invstd * w + b; its backward from dy. The channel sums are
+// taken in chunks of kNormRows rows (in float, about the first row to keep the variance's
+// sums small), the chunks' partials added in double in order, whatever the thread count.
+constexpr int64_t kNormRows = 1024;
+
+// Per chunk of rows, the sums of f(row)[c] for the two functions of `sums`, in order.
+template <typename Sums>
+std::vector<double> chunk_sums(int64_t n, int64_t c, Sums sums) {
+  const int64_t chunks = (n + kNormRows - 1) / kNormRows;
+  std::vector<float> partial(chunks * 2 * c, 0.0f);
+  at::parallel_for(0, chunks, 1, [&](int64_t first, int64_t last) {
+    for (int64_t k = first; k < last; ++k)
+      sums(k * kNormRows, std::min(n, (k + 1) * kNormRows), partial.data() + k * 2 * c);
+  });
+  std::vector<double> total(2 * c, 0.0);
+  for (int64_t k = 0; k < chunks; ++k)
+    for (int64_t j = 0; j < 2 * c; ++j) total[j] += partial[k * 2 * c + j];
+  return total;
+}
+
+void check_norm(const at::Tensor& x, const at::Tensor& w, const char* op) {
+  TORCH_CHECK(x.scalar_type() == at::kFloat && x.dim() == 2 && x.size(0) > 1 &&
+                  w.scalar_type() == at::kFloat && w.numel() == x.size(1),
+              op, ": float32 x (N > 1, C) and a weight of C");
+}
+
+// (y, mean, invstd, var): var biased, as the running variance is updated from it.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_forward(
+    const at::Tensor& input, const at::Tensor& weight, const at::Tensor& bias, double eps) {
+  check_norm(input, weight, "batch_norm_forward");
+  const at::Tensor x = input.contiguous();
+  const int64_t n = x.size(0), c = x.size(1);
+  const float* __restrict__ xp = x.data_ptr<float>();
+  const std::vector<double> sums = chunk_sums(n, c, [&](int64_t lo, int64_t hi, float* __restrict__ out) {
+    for (int64_t r = lo; r < hi; ++r)
+      for (int64_t j = 0; j < c; ++j) {
+        const float d = xp[r * c + j] - xp[j];
+        out[j] += d;
+        out[c + j] += d * d;
+      }
+  });
+  at::Tensor mean = at::empty({c}, x.options()), invstd = at::empty({c}, x.options());
+  at::Tensor var = at::empty({c}, x.options());
+  std::vector<float> scale(c), shift(c);
+  const at::Tensor w = weight.contiguous(), b = bias.contiguous();
+  const float* wp = w.data_ptr<float>();
+  const float* bp = b.data_ptr<float>();
+  float* mp = mean.data_ptr<float>();
+  float* ip = invstd.data_ptr<float>();
+  float* vp = var.data_ptr<float>();
+  for (int64_t j = 0; j < c; ++j) {
+    const double d = sums[j] / n, v = std::max(sums[c + j] / n - d * d, 0.0);
+    const double m = xp[j] + d, inv = 1.0 / std::sqrt(v + eps);
+    mp[j] = static_cast<float>(m);
+    vp[j] = static_cast<float>(v);
+    ip[j] = static_cast<float>(inv);
+    scale[j] = static_cast<float>(wp[j] * inv);
+    shift[j] = static_cast<float>(bp[j] - m * wp[j] * inv);
+  }
+  at::Tensor y = at::empty_like(x);
+  float* __restrict__ yp = y.data_ptr<float>();
+  at::parallel_for(0, n, kNormRows, [&](int64_t lo, int64_t hi) {
+    for (int64_t r = lo; r < hi; ++r)
+      for (int64_t j = 0; j < c; ++j) yp[r * c + j] = xp[r * c + j] * scale[j] + shift[j];
+  });
+  return {y, mean, invstd, var};
+}
+
+// (dx, dw, db) of batch_norm_forward's y.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_backward(
+    const at::Tensor& grad, const at::Tensor& input, const at::Tensor& mean,
+    const at::Tensor& invstd, const at::Tensor& weight) {
+  check_norm(input, weight, "batch_norm_backward");
+  TORCH_CHECK(grad.sizes() == input.sizes() && grad.scalar_type() == at::kFloat,
+              "batch_norm_backward: a float32 gradient the shape of x");
+  const at::Tensor x = input.contiguous(), dy = grad.contiguous();
+  const int64_t n = x.size(0), c = x.size(1);
+  const float* __restrict__ xp = x.data_ptr<float>();
+  const float* __restrict__ gp = dy.data_ptr<float>();
+  const at::Tensor mc = mean.contiguous();
+  const std::vector<float> m(mc.data_ptr<float>(), mc.data_ptr<float>() + c);
+  const std::vector<double> sums = chunk_sums(n, c, [&](int64_t lo, int64_t hi, float* __restrict__ out) {
+    for (int64_t r = lo; r < hi; ++r)
+      for (int64_t j = 0; j < c; ++j) {
+        out[j] += gp[r * c + j];
+        out[c + j] += gp[r * c + j] * (xp[r * c + j] - m[j]);
+      }
+  });
+  at::Tensor db = at::empty({c}, x.options()), dw = at::empty({c}, x.options());
+  std::vector<float> a(c), k(c), off(c);  // dx = a * dy + k * (x - mean) + off
+  const at::Tensor is = invstd.contiguous(), w = weight.contiguous();
+  const float* ip = is.data_ptr<float>();
+  const float* wp = w.data_ptr<float>();
+  float* dbp = db.data_ptr<float>();
+  float* dwp = dw.data_ptr<float>();
+  for (int64_t j = 0; j < c; ++j) {
+    dbp[j] = static_cast<float>(sums[j]);
+    dwp[j] = static_cast<float>(sums[c + j] * ip[j]);
+    const double g = static_cast<double>(wp[j]) * ip[j];
+    a[j] = static_cast<float>(g);
+    k[j] = static_cast<float>(-g * ip[j] * ip[j] * sums[c + j] / n);
+    off[j] = static_cast<float>(-g * sums[j] / n);
+  }
+  at::Tensor dx = at::empty_like(x);
+  float* __restrict__ dp = dx.data_ptr<float>();
+  at::parallel_for(0, n, kNormRows, [&](int64_t lo, int64_t hi) {
+    for (int64_t r = lo; r < hi; ++r)
+      for (int64_t j = 0; j < c; ++j)
+        dp[r * c + j] = a[j] * gp[r * c + j] + k[j] * (xp[r * c + j] - m[j]) + off[j];
+  });
+  return {dx, dw, db};
+}
+
 }  // namespace
 
 TORCH_LIBRARY(pcal, m) {
@@ -332,4 +462,10 @@ TORCH_LIBRARY(pcal, m) {
   m.def("neighbour_weight_grad(Tensor feats, Tensor grad, Tensor src, Tensor dst, "
         "Tensor bounds, Tensor seg_k, int offsets) -> Tensor");
   m.impl("neighbour_weight_grad", c10::DispatchKey::CPU, TORCH_FN(neighbour_weight_grad));
+  m.def("batch_norm_forward(Tensor x, Tensor weight, Tensor bias, float eps) -> "
+        "(Tensor, Tensor, Tensor, Tensor)");
+  m.impl("batch_norm_forward", c10::DispatchKey::CPU, TORCH_FN(batch_norm_forward));
+  m.def("batch_norm_backward(Tensor grad, Tensor x, Tensor mean, Tensor invstd, "
+        "Tensor weight) -> (Tensor, Tensor, Tensor)");
+  m.impl("batch_norm_backward", c10::DispatchKey::CPU, TORCH_FN(batch_norm_backward));
 }

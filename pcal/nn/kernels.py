@@ -172,6 +172,21 @@ def neighbour_weight_grad(feats, grad, segments, offsets: int):
     return torch.ops.pcal.neighbour_weight_grad(feats, grad, *segments, offsets)
 
 
+def batch_norm_forward(x, weight, bias, eps: float):
+    """A batch norm in training over the rows of ``x`` (N, C): (y, mean, invstd, biased
+    variance) (see ``kernels.cpp``)."""
+    import torch
+
+    return torch.ops.pcal.batch_norm_forward(x, weight, bias, eps)
+
+
+def batch_norm_backward(grad, x, mean, invstd, weight):
+    """The gradients (of x, weight, bias) of :func:`batch_norm_forward`'s y."""
+    import torch
+
+    return torch.ops.pcal.batch_norm_backward(grad, x, mean, invstd, weight)
+
+
 def main(argv: list[str]) -> int:
     command = argv[0] if argv else "status"
     if command == "build":

@@ -187,11 +187,40 @@ class UpConv3d(nn.Module):
         return SparseTensor(x.maps.coords[fine], out, fine, x.maps)
 
 
+class _CompiledBatchNorm(torch.autograd.Function):
+    """A batch norm in training over the rows of (N, C) features, by the compiled kernel."""
+
+    @staticmethod
+    def forward(ctx, feats, weight, bias, eps: float):
+        out, mean, invstd, var = kernels.batch_norm_forward(feats, weight, bias, eps)
+        ctx.save_for_backward(feats, mean, invstd, weight)
+        ctx.mark_non_differentiable(mean, var)
+        return out, mean, var
+
+    @staticmethod
+    def backward(ctx, grad_out, _grad_mean, _grad_var):
+        grad_feats, grad_weight, grad_bias = kernels.batch_norm_backward(
+            grad_out.contiguous(), *ctx.saved_tensors)
+        return grad_feats, grad_weight, grad_bias, None
+
+
 class BatchNorm(nn.BatchNorm1d):
-    """BatchNorm over the voxels' features."""
+    """BatchNorm over the voxels' features; in training, by the compiled kernel where it
+    takes them (the running statistics updated as torch updates them)."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
-        return x.with_feats(super().forward(x.feats))
+        feats = x.feats
+        if not (self.training and self.affine and self.track_running_stats
+                and len(feats) > 1 and _compiled(feats)):
+            return x.with_feats(super().forward(feats))
+        out, mean, var = _CompiledBatchNorm.apply(feats, self.weight, self.bias, self.eps)
+        with torch.no_grad():
+            self.num_batches_tracked.add_(1)
+            factor = (1 / float(self.num_batches_tracked) if self.momentum is None
+                      else self.momentum)
+            self.running_mean.lerp_(mean, factor)
+            self.running_var.lerp_(var * (len(feats) / (len(feats) - 1)), factor)
+        return x.with_feats(out)
 
 
 class ReLU(nn.ReLU):
