@@ -21,11 +21,11 @@ CATEGORIES = [
     ("kernel maps", ("sort", "searchsorted", "unique", "nonzero", "bincount", "remainder",
                      "floor_divide", "div", "bitwise", "__lshift__", "__rshift__", "__or__",
                      "__and__", "eq", "clamp")),
+    ("batch norm", ("batch_norm",)),  # torch's or the compiled kernel's
     ("compiled kernel", ("pcal::",)),
     ("gathers", ("index_select", "gather", "index")),
     ("matmuls", ("mm", "matmul", "addmm", "linear")),
     ("scatters", ("index_add", "scatter")),
-    ("batch norm", ("batch_norm",)),
     ("loss", ("cross_entropy", "log_softmax", "nll_loss", "softmax")),
     ("elementwise", ("relu", "threshold", "add", "mul", "sub", "cat", "copy", "fill", "zero")),
     ("allocation", ("empty", "zeros", "new_")),
