@@ -137,6 +137,10 @@ def annotate_cmd(
                                                     "--checkpoint runs/src/best.pt.")] = None,
     device: Annotated[str, typer.Option(help=f"{listed(DEVICES)}, for --checkpoint. E.g. "
                                         "--device cuda.")] = "auto",
+    keys: Annotated[Path | None, typer.Option(help="For --serve: a key map file (YAML, a key "
+                                              "to a class name a line; default: the digits "
+                                              "for the most frequent classes). E.g. --keys "
+                                              "keys.yaml.")] = None,
 ) -> None:
     """Label the open queries of the label store: from the ground truth, from imported files, or by hand on a page in the browser."""  # noqa: E501
     from pcal.select import rounds
@@ -145,11 +149,13 @@ def annotate_cmd(
         raise OptionError("--oracle", "give one of --oracle, --import DIR or --serve")
     if checkpoint is not None and not serve:
         raise OptionError("--checkpoint", "pre-fills the labelling page: give it with --serve")
+    if keys is not None and not serve:
+        raise OptionError("--keys", "maps the labelling page's keys: give it with --serve")
     dataset = UnifiedDataset(data)
     label_store = LabelStore(store)
     label_store.check(dataset)
     if serve:
-        _serve(dataset, label_store, host, port, checkpoint, device)
+        _serve(dataset, label_store, host, port, checkpoint, device, keys)
         return
     source = rounds.oracle if oracle else rounds.labels_from_dir(
         import_dir, dataset.manifest.num_classes)
@@ -160,7 +166,7 @@ def annotate_cmd(
 
 
 def _serve(dataset: UnifiedDataset, store: LabelStore, host: str, port: int,
-           checkpoint: Path | None, device: str) -> None:
+           checkpoint: Path | None, device: str, keys: Path | None) -> None:
     """``annotate --serve``: the page until Ctrl-C, then what was saved."""
     from pcal.serve.server import serve
 
@@ -182,7 +188,8 @@ def _serve(dataset: UnifiedDataset, store: LabelStore, host: str, port: int,
     def refused(reason: str) -> None:
         console.print(f"Refused a connection: {reason}", highlight=False)
 
-    session = serve(dataset, store, host, port, predict, on_ready=ready, on_refused=refused)
+    session = serve(dataset, store, host, port, predict, on_ready=ready, on_refused=refused,
+                    keys=keys)
     p = session.progress
     done = "the round is annotated" if session.done else \
         f"{p.total_queried - p.total_saved} still open"

@@ -14,6 +14,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from pcal.serve.keys import KeyMap
 from tests.helpers import REPO
 
 CHROMIUM = os.environ.get("PCAL_CHROMIUM") or shutil.which("chromium")
@@ -112,3 +113,11 @@ def drag_rectangle(page, start: tuple[int, int], end: tuple[int, int]) -> None:
     page.mouse.move(*end, steps=5)
     page.mouse.up()
     page.keyboard.up("Shift")
+
+
+def class_keys(dataset) -> dict[int, str]:
+    """The page's default key of each class id of ``dataset``, as Playwright names it (the
+    digits for the most frequent classes of the train split)."""
+    keys = KeyMap.by_frequency(dataset.manifest.class_names,
+                               dataset.manifest.point_counts.get("train", {}))
+    return {class_id: key.label for class_id, key in keys.keys.items()}

@@ -22,6 +22,7 @@ from tests.browser import (
     CHROMIUM,
     VIEWPORT,
     chromium,
+    class_keys,
     drag_rectangle,
     open_page,
     start_server,
@@ -77,11 +78,12 @@ def query_points(dataset, store):
 def test_keyboard_rectangle_and_brush_labels_reach_the_store_and_survive_a_reload(browser,
                                                                                  sample):
     dataset, store = sample
+    key = class_keys(dataset)  # the page's key of each class id
     server, address = start_server(dataset.root, store.root)
     try:
         page, other_tab = open_page(browser, address), open_page(browser, address)
         wait_for_text(page, r"voxel 1 of 5 \(open\)")
-        page.keyboard.press("3")  # all points of voxel 1: motorcycle, saved
+        page.keyboard.press(key[3])  # all points of voxel 1: motorcycle, saved
         wait_for_text(page, "1 of 5 voxels saved")
         wait_for_text(other_tab, "1 of 5 voxels saved")  # every tab sees it
         points = query_points(dataset, store)
@@ -95,10 +97,10 @@ def test_keyboard_rectangle_and_brush_labels_reach_the_store_and_survive_a_reloa
         selected = int(re.search(r"Selected: (\d+)", wait_for_text(page, r"Selected: [1-9]"))[1])
         total = len(points[1])
         assert 0 < selected < total, "the rectangle should cover part of the voxel"
-        page.keyboard.press("5")  # the selection: other-vehicle
+        page.keyboard.press(key[5])  # the selection: other-vehicle
         page.keyboard.press("i")  # the other points
         wait_for_text(page, f"Selected: {total - selected} points")
-        page.keyboard.press("2")  # bicycle
+        page.keyboard.press(key[2])  # bicycle
         page.keyboard.press("Enter")
         wait_for_text(page, "2 of 5 voxels saved")
 
@@ -109,8 +111,8 @@ def test_keyboard_rectangle_and_brush_labels_reach_the_store_and_survive_a_reloa
         page.keyboard.up("Shift")
         brushed = int(re.search(r"Selected: (\d+)", wait_for_text(page, r"Selected: [1-9]"))[1])
         assert 0 < brushed < len(points[2]), "the brush should cover part of the voxel"
-        for key in ("4", "i", "6", "Enter"):  # truck, the others person
-            page.keyboard.press(key)
+        for press in (key[4], "i", key[6], "Enter"):  # truck, the others person
+            page.keyboard.press(press)
         wait_for_text(page, "3 of 5 voxels saved")
 
         page.reload()
@@ -142,15 +144,16 @@ def test_keyboard_rectangle_and_brush_labels_reach_the_store_and_survive_a_reloa
 
 def test_a_killed_server_leaves_the_store_intact(browser, sample, run_cli):
     dataset, store = sample
+    key = class_keys(dataset)  # the page's key of each class id
     server, address = start_server(dataset.root, store.root)
     try:
         page = open_page(browser, address)
-        page.keyboard.press("3")
+        page.keyboard.press(key[3])
         wait_for_text(page, "1 of 5 voxels saved")
         second = run_cli("annotate", "--data", dataset.root, "--store", store.root, "--serve")
         assert second.exit_code == 2 and "in use by process" in second.stderr  # one writer
-        page.keyboard.press("4")
-        page.keyboard.press("6")  # and killed while these are on their way
+        page.keyboard.press(key[4])
+        page.keyboard.press(key[6])  # and killed while these are on their way
     finally:
         stop_server(server, signal.SIGKILL)
     points = query_points(dataset, store)
@@ -184,13 +187,14 @@ def two_scans(tmp_path):
 
 def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, two_scans):
     dataset, store = two_scans
+    key = class_keys(dataset)  # the page's key of each class id
     server, address = start_server(dataset.root, store.root)
     try:
         page = open_page(browser, address)
         wait_for_text(page, r"Scan 00/000000 · voxel 1 of 2 \(open\)")
-        page.keyboard.press("1")
+        page.keyboard.press(key[1])
         wait_for_text(page, r"Scan 00/000000 · voxel 2 of 2 \(open\)")
-        page.keyboard.press("1")  # the scan's last voxel: on to the next scan's first
+        page.keyboard.press(key[1])  # the scan's last voxel: on to the next scan's first
         wait_for_text(page, r"Scan 00/000001 · voxel 1 of 2 \(open\)")
         wait_for_text(page, "2 of 4 voxels saved")
         page.get_by_text("00/000000 (2/2)").first.wait_for(state="attached")  # the scan list
@@ -198,8 +202,8 @@ def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, two_s
         wait_for_text(page, r"Scan 00/000000 · voxel 1 of 2 \(saved\)")
         page.keyboard.press("PageDown")
         wait_for_text(page, r"Scan 00/000001 · voxel 1 of 2 \(open\)")
-        page.keyboard.press("2")
-        page.keyboard.press("2")
+        page.keyboard.press(key[2])
+        page.keyboard.press(key[2])
         wait_for_text(page, "4 of 4 voxels saved")
         wait_for_text(page, "Round 1 is labelled")
         assert store.reload().open_round() is None  # annotated while the page is still open
@@ -214,16 +218,17 @@ def test_the_page_moves_through_the_scans_and_annotates_the_round(browser, two_s
 
 def test_relabelling_a_saved_voxel_saves_it_again_in_one_undo_step(browser, sample):
     dataset, store = sample
+    key = class_keys(dataset)  # the page's key of each class id
     server, address = start_server(dataset.root, store.root)
     try:
         page = open_page(browser, address)
         wait_for_text(page, r"voxel 1 of 5 \(open\)")
-        page.keyboard.press("3")  # motorcycle, saved; on to voxel 2
+        page.keyboard.press(key[3])  # motorcycle, saved; on to voxel 2
         wait_for_text(page, r"voxel 2 of 5 \(open\)")
         page.keyboard.press("ArrowLeft")
         wait_for_text(page, r"voxel 1 of 5 \(saved\)")
         page.keyboard.press("i")  # every point selected
-        page.keyboard.press("8")  # fence, on the selection of a saved voxel
+        page.keyboard.press(key[8])  # fence, on the selection of a saved voxel
         wait_for_text(page, r"\(saved again\)")
         points = query_points(dataset, store)
         assert np.all(record_of(dataset, store).labels[points[0]] == 8)
@@ -231,7 +236,7 @@ def test_relabelling_a_saved_voxel_saves_it_again_in_one_undo_step(browser, samp
         wait_for_text(page, fr"motorcycle {len(points[0])}$")
         assert np.all(record_of(dataset, store).labels[points[0]] == 3)
         page.keyboard.press("i")
-        page.keyboard.press("8")
+        page.keyboard.press(key[8])
         wait_for_text(page, r"\(saved again\)")
     finally:
         output = stop_server(server)
@@ -242,6 +247,7 @@ def test_relabelling_a_saved_voxel_saves_it_again_in_one_undo_step(browser, samp
 
 def test_two_tabs_on_one_voxel_never_overwrite_each_other_unawares(browser, sample):
     dataset, store = sample
+    key = class_keys(dataset)  # the page's key of each class id
     server, address = start_server(dataset.root, store.root)
     try:
         first, second = open_page(browser, address), open_page(browser, address)
@@ -249,14 +255,14 @@ def test_two_tabs_on_one_voxel_never_overwrite_each_other_unawares(browser, samp
             wait_for_text(tab, r"voxel 1 of 5 \(open\)")
         first.bring_to_front()
         first.keyboard.press("i")
-        first.keyboard.press("4")  # truck on every point, not saved yet
+        first.keyboard.press(key[4])  # truck on every point, not saved yet
         wait_for_text(first, r"Labels: truck")
         second.bring_to_front()
-        second.keyboard.press("6")  # drawn before the first tab's edit: refused
+        second.keyboard.press(key[6])  # drawn before the first tab's edit: refused
         wait_for_text(second, "was changed in another tab")
         wait_for_text(second, r"Labels: truck")  # the current labels shown
         assert record_of(dataset, store).queries[0, 4] == 0
-        second.keyboard.press("6")  # now on what it shows: person, saved
+        second.keyboard.press(key[6])  # now on what it shows: person, saved
         wait_for_text(second, "1 of 5 voxels saved")
         first.bring_to_front()
         first.keyboard.press("z")  # its edit was overtaken: its undo is refused, said so
@@ -305,6 +311,7 @@ def test_a_forged_scan_id_from_the_tab_is_refused_in_the_page(browser, two_scans
     a hand-made client could send it): the page's messages to its websocket worker are
     forged."""
     dataset, store = two_scans
+    key = class_keys(dataset)  # the page's key of each class id
     server, address = start_server(dataset.root, store.root)
     try:
         context = browser.new_context(viewport=VIEWPORT)
@@ -319,7 +326,7 @@ def test_a_forged_scan_id_from_the_tab_is_refused_in_the_page(browser, two_scans
         assert page.evaluate("() => window.forged") == 1
         wait_for_text(page, r"Scan 00/000000 · voxel 1 of 2 \(open\)")  # where it was
         page.mouse.click(VIEWPORT["width"] // 3, VIEWPORT["height"] // 2)
-        page.keyboard.press("1")  # and not stuck: the next key labels and saves
+        page.keyboard.press(key[1])  # and not stuck: the next key labels and saves
         wait_for_text(page, "1 of 4 voxels saved")
     finally:
         output = stop_server(server)

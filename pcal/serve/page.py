@@ -22,11 +22,8 @@ import viser
 from pcal.errors import OptionError, PcalError
 from pcal.select.labelling import LabellingSession, ScanWork, VoxelQuery
 from pcal.serve import guard, view
+from pcal.serve.keys import DIGITS, IGNORED, IGNORED_KEY, KeyMap
 
-#: Keys of classes 1..10; with Shift held, classes 11..20.
-CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")
-#: The id and key of "ignored" (noise, or no class of the task fits).
-IGNORED, IGNORED_KEY = 0, "X"
 COLOR_MODES = ("intensity", "prediction")
 #: How long the camera takes to fly to a voxel.
 FLIGHT_SECONDS = 0.4
@@ -34,36 +31,39 @@ FLIGHT_SECONDS = 0.4
 BRUSH_RADIUS = 0.1
 #: The brush radii the slider offers (metres).
 BRUSH_RANGE = (0.01, 0.25)
-#: World-space point sizes (metres): the scan, the other queried voxels, the current voxel.
-SCAN_POINT, QUERY_POINT, VOXEL_POINT = 0.012, 0.04, 0.05
+#: World-space point sizes (metres): the scan, the other queried voxels, the current voxel
+#: (a 0.25 m voxel's points, about 5 cm apart, each still its own square).
+SCAN_POINT, QUERY_POINT, VOXEL_POINT = 0.012, 0.03, 0.03
+#: The points of the scan inside the neighbourhood box (smaller than the voxel's own).
+NEAR_POINT = 0.018
+#: The focus view: the neighbourhood box's side (metres: default, range), the point size
+#: factors the panel offers, the height slice's range (metres about the voxel's centre).
+BOX_SIZE, BOX_RANGE = 2.0, (0.5, 10.0)
+POINT_SCALE_RANGE = (0.25, 4.0)
+SLICE_RANGE = (-5.0, 5.0)
+#: How the scan outside the box is drawn: dimmed (faded) or not at all (hidden).
+REST_MODES = ("faded", "hidden")
+VIEWS = ("free", "top", "side")
+#: A selected point's halo: this much wider than the point, this far behind it (metres).
+HALO_SCALE, HALO_BEHIND = 1.8, 0.02
 KEY_HELP = """**Keys** (click the scene first)
 
 | key | does |
 |---|---|
-| 1..9, 0 | class 1..10 (Shift: 11..20): the selected points, or all points (then saved) |
+| 1..9, 0 | the class the palette shows by it (Shift: ten more): selected points, or all (saved) |
 | X | ignored (noise, no class fits), as a class key |
 | Enter | save the voxel as shown (accept the pre-filled labels) |
 | → / ← | next / previous voxel |
 | PgDn / PgUp | next / previous scan |
 | Shift + drag | select the points in a rectangle |
 | Shift + click | brush: select the points under the cursor |
+| Ctrl (or Alt) + drag / click | take a rectangle's / the brush's points out of the selection |
 | I / Esc | invert / clear the selection |
 | Z | undo (this tab's last edit) |
 | C | colour by intensity / prediction |
-| F | fly to the voxel again |
+| F / T / S | free / top / side view of the voxel |
+| H | hide / fade the scan outside the neighbourhood box |
 """
-
-
-def class_key(class_id: int) -> str:
-    """The key of class ``class_id`` (0: ignored, 1..20) as the page shows it, e.g. ``3``.
-
-    >>> class_key(3), class_key(10), class_key(11), class_key(0)
-    ('3', '0', 'Shift+1', 'X')
-    """
-    if class_id == IGNORED:
-        return IGNORED_KEY
-    key = CLASS_KEYS[(class_id - 1) % 10]
-    return key if class_id <= 10 else f"Shift+{key}"
 
 
 @dataclass
@@ -79,6 +79,12 @@ class ClientView:
     gui: dict = field(default_factory=dict)
     nodes: dict = field(default_factory=dict)
     flight: asyncio.Task | None = None
+    #: The focus view: box side, point size factor, height slice, the rest of the scan.
+    box: float = BOX_SIZE
+    point_scale: float = 1.0
+    heights: tuple[float, float] = SLICE_RANGE
+    rest: str = "faded"
+    camera_view: str = "free"
     #: The version of the current voxel this tab last drew (its edits are made on it).
     seen: int = 0
     limit: guard.RateLimit = field(default_factory=guard.RateLimit)
@@ -91,18 +97,19 @@ class ClientView:
 
 class LabellingPage:
     """The page of ``session`` on ``server`` for tabs that bring ``token``; ``lock`` guards
-    the session against the thread that closes it; ``on_refused`` hears why a connection was
-    refused."""
+    the session against the thread that closes it; ``keys`` label the classes (default: by
+    the dataset's point counts); ``on_refused`` hears why a connection was refused."""
 
     def __init__(self, server: viser.ViserServer, session: LabellingSession,
-                 lock: threading.Lock, token: str,
+                 lock: threading.Lock, token: str, keys: KeyMap | None = None,
                  on_refused: Callable[[str], None] | None = None) -> None:
         self.server = server
         self.session = session
         self.lock = lock
         self.token = token
         self.on_refused = on_refused
-        self.colors = [c["color"] for c in session.dataset.manifest.classes]
+        self.keys = keys or default_keys(session)
+        self.colors = [view.readable_rgb(c["color"]) for c in session.dataset.manifest.classes]
         self.views: dict[int, ClientView] = {}
         self.admitted: set[int] = set()
         server._websock_server.on_client_connect(self._admit)
@@ -141,9 +148,21 @@ class LabellingPage:
             self._go(v, *first)
             self._build_gui(v)
             self._bind_keys(v)
+            client.camera.on_update(self._camera_moved)
             client.scene.on_rect_select(modifier="shift")(self._on(self._rectangle))
             client.scene.on_click(modifier="shift")(self._on(self._brush))
+            for subtract in ("cmd/ctrl", "alt"):
+                client.scene.on_rect_select(modifier=subtract)(self._on(self._rectangle))
+                client.scene.on_click(modifier=subtract)(self._on(self._brush))
             self._refresh(v)
+
+    async def _camera_moved(self, camera) -> None:
+        """The selection's halo kept behind its points as the camera moves."""
+        v = self.views.get(camera.client.client_id)
+        if v is not None and v.selection.any():
+            with self.lock:
+                self._draw_halo(v, self._work(v).scan.points[self._query(v).points[v.selection],
+                                                              :3])
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         self.views.pop(client.client_id, None)
@@ -158,6 +177,18 @@ class LabellingPage:
         v.gui["scan"].on_update(self._on(self._choose_scan))
         v.gui["status"] = gui.add_markdown("")
         v.gui["palette"] = gui.add_html("")
+        with gui.add_folder("View"):
+            v.gui["box"] = gui.add_slider("Neighbourhood box (m)", *BOX_RANGE, 0.25, BOX_SIZE)
+            v.gui["box"].on_update(self._on(self._set_view))
+            v.gui["point_scale"] = gui.add_slider("Point size", *POINT_SCALE_RANGE, 0.25, 1.0)
+            v.gui["point_scale"].on_update(self._on(self._set_view))
+            v.gui["heights"] = gui.add_multi_slider("Height slice (m about the voxel)",
+                                                    *SLICE_RANGE, 0.05, SLICE_RANGE)
+            v.gui["heights"].on_update(self._on(self._set_view))
+            for label, action in (("Free view (F)", self._fly), ("Top view (T)", self._top),
+                                  ("Side view (S)", self._side),
+                                  ("Hide / fade the rest (H)", self._toggle_rest)):
+                gui.add_button(label).on_click(self._on(action))
         with gui.add_folder("Buttons", expand_by_default=False):
             for label, action in (("Save voxel (Enter)", self._accept),
                                   ("Next voxel (→)", self._next_voxel),
@@ -167,17 +198,18 @@ class LabellingPage:
                 gui.add_button(label).on_click(self._on(action))
             v.gui["brush"] = gui.add_slider("Brush radius (m)", *BRUSH_RANGE, 0.01,
                                             BRUSH_RADIUS)
-            for class_id in [*range(1, len(self.colors) + 1), IGNORED]:
-                gui.add_button(f"{class_key(class_id)}: {self._name(class_id)}",
+            for class_id in self._palette_order():
+                key = self.keys.label(class_id)
+                gui.add_button(f"{key}: {self._name(class_id)}" if key else self._name(class_id),
                                color=self._rgb(class_id)
                                ).on_click(self._on(self._class_action(class_id)))
         gui.add_markdown(KEY_HELP)
 
     def _bind_keys(self, v: ClientView) -> None:
         gui = v.client.gui
-        for class_id, name in enumerate(self.session.class_names[:20], start=1):
-            gui.add_command(f"Class {class_id}: {name}", hotkey=CLASS_KEYS[(class_id - 1) % 10],
-                            modifier=None if class_id <= 10 else "shift"
+        for class_id, key in sorted(self.keys.keys.items()):
+            gui.add_command(f"Class {class_id}: {self._name(class_id)}", hotkey=key.hotkey,
+                            modifier="shift" if key.shift else None
                             ).on_trigger(self._on(self._class_action(class_id)))
         gui.add_command("Ignored (noise, no class fits)", hotkey=IGNORED_KEY
                         ).on_trigger(self._on(self._class_action(IGNORED)))
@@ -190,7 +222,11 @@ class LabellingPage:
                                    ("Clear selection", "escape", self._clear),
                                    ("Undo", "Z", self._undo),
                                    ("Colour by intensity / prediction", "C", self._toggle_color),
-                                   ("Fly to the voxel", "F", self._fly)):
+                                   ("Free view of the voxel", "F", self._fly),
+                                   ("Top view of the voxel", "T", self._top),
+                                   ("Side view of the voxel", "S", self._side),
+                                   ("Hide / fade the scan outside the box", "H",
+                                    self._toggle_rest)):
             gui.add_command(label, hotkey=key).on_trigger(self._on(action))
 
     def _on(self, action):
@@ -278,10 +314,33 @@ class LabellingPage:
             v.message = "No model predictions to colour by (start with --checkpoint)"
             return
         v.color_mode = COLOR_MODES[1 - COLOR_MODES.index(v.color_mode)]
-        self._draw_scan_points(v)
+        self._draw_surroundings(v)
 
     def _fly(self, v: ClientView, event) -> None:
+        v.camera_view = "free"
         self._fly_to(v)
+
+    def _top(self, v: ClientView, event) -> None:
+        v.camera_view = "top"
+        self._fly_to(v)
+
+    def _side(self, v: ClientView, event) -> None:
+        v.camera_view = "side"
+        self._fly_to(v)
+
+    def _toggle_rest(self, v: ClientView, event) -> None:
+        v.rest = REST_MODES[1 - REST_MODES.index(v.rest)]
+        self._draw_surroundings(v)
+
+    def _set_view(self, v: ClientView, event) -> None:
+        """The panel's box side, point size and height slice, checked, then drawn."""
+        v.box = guard.number_in(v.gui["box"].value, *BOX_RANGE, "Neighbourhood box")
+        v.point_scale = guard.number_in(v.gui["point_scale"].value, *POINT_SCALE_RANGE,
+                                        "Point size")
+        low, high = (guard.number_in(h, *SLICE_RANGE, "Height slice")
+                     for h in guard.vector(v.gui["heights"].value, 2, "Height slice"))
+        v.heights = (min(low, high), max(low, high))
+        self._draw_surroundings(v)
 
     def _rectangle(self, v: ClientView, event) -> None:
         camera = v.client.camera
@@ -289,7 +348,7 @@ class LabellingPage:
         corners = [guard.vector(c, 2, "rectangle") for c in (event.screen_min,
                                                              event.screen_max)]
         xyz = self._work(v).scan.points[self._query(v).points, :3]
-        v.selection |= view.in_rectangle(pinhole, xyz, *corners)
+        _select(v, view.in_rectangle(pinhole, xyz, *corners), event)
 
     def _brush(self, v: ClientView, event) -> None:
         origin = guard.vector(event.ray_origin, 3, "click")
@@ -298,7 +357,7 @@ class LabellingPage:
             raise OptionError("click", "has no direction")
         radius = guard.number_in(v.gui["brush"].value, *BRUSH_RANGE, "Brush radius")
         xyz = self._work(v).scan.points[self._query(v).points, :3]
-        v.selection |= view.near_ray(xyz, origin, direction, radius)
+        _select(v, view.near_ray(xyz, origin, direction, radius), event)
 
     # ---- moving about ---------------------------------------------------------------------
 
@@ -348,11 +407,9 @@ class LabellingPage:
 
     def _go(self, v: ClientView, scan_id: str, voxel: int) -> None:
         self.session.voxel(scan_id, voxel)  # one the round has, before the tab moves
-        changed_scan = scan_id != v.scan_id
         v.scan_id, v.voxel = scan_id, voxel
         self._select_none(v)
-        if changed_scan:
-            self._draw_scan_points(v)
+        self._draw_surroundings(v)
         self._fly_to(v)
 
     def _select_none(self, v: ClientView) -> None:
@@ -360,15 +417,27 @@ class LabellingPage:
 
     # ---- drawing --------------------------------------------------------------------------
 
-    def _draw_scan_points(self, v: ClientView) -> None:
+    def _draw_surroundings(self, v: ClientView) -> None:
+        """The scan about the voxel: inside the neighbourhood box (and its height slice) in
+        full colour, the rest dimmed or hidden; the box's edges."""
         work = self._work(v)
         points = work.scan.points
         if v.color_mode == "prediction" and work.predicted is not None:
             colors = view.class_rgb(work.predicted, self.colors)
         else:
             colors = view.intensity_rgb(points[:, 3])
-        colors = (colors * view.SCAN_DIMMING).astype(np.uint8)
-        self._points(v, "/scan", points[:, :3], colors, SCAN_POINT)
+        center = self._query(v).center
+        near = view.in_box(points[:, :3], center, v.box, v.heights)
+        inside = view.in_box(points[:, :3], center, v.box)
+        rest = ~inside if v.rest == "faded" else np.zeros(len(points), bool)
+        self._points(v, "/near", points[near, :3], colors[near], NEAR_POINT * v.point_scale)
+        self._points(v, "/scan", points[rest, :3],
+                     (colors[rest] * view.SCAN_DIMMING).astype(np.uint8),
+                     SCAN_POINT * v.point_scale)
+        half = np.full(3, v.box / 2)
+        v.client.scene.add_line_segments(
+            "/box", view.box_edges(center - half, center + half), view.BOX_RGB,
+            thickness=1.5, thickness_units="screen")
 
     def _draw_queries(self, v: ClientView) -> None:
         """The queried voxels as boxes, their points (open ones highlighted, saved ones in
@@ -389,26 +458,45 @@ class LabellingPage:
             colors = np.concatenate([view.class_rgb(q.labels, self.colors) if q.saved else
                                      np.tile(np.array(view.OPEN_RGB, np.uint8), (len(q.points), 1))
                                      for q in others])
-            self._points(v, "/queried", xyz[points], colors, QUERY_POINT)
+            self._points(v, "/queried", xyz[points], colors, QUERY_POINT * v.point_scale)
         elif "/queried" in v.nodes:  # a scan with one voxel: none from the scan before
             v.nodes.pop("/queried").remove()
         query = work.voxels[v.voxel]
-        colors = view.class_rgb(query.labels, self.colors)
-        colors[v.selection] = view.SELECTED_RGB
-        self._points(v, "/voxel", xyz[query.points], colors, VOXEL_POINT)
+        voxel_xyz = xyz[query.points]
+        self._draw_halo(v, voxel_xyz[v.selection])
+        self._points(v, "/voxel", voxel_xyz, view.class_rgb(query.labels, self.colors),
+                     VOXEL_POINT * v.point_scale)
+
+    def _draw_halo(self, v: ClientView, xyz: np.ndarray) -> None:
+        """A ring in the selection's colour around each selected point: a wider point just
+        behind it as the camera sees it, drawn before the voxel's own points (which keep
+        their label colours)."""
+        try:
+            eye = np.asarray(v.client.camera.position, np.float64)
+        except AssertionError:  # the browser has not reported its camera yet
+            eye = np.asarray(view.camera_pose(self._query(v).center)[0])
+        away = xyz - eye
+        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-6)
+        self._points(v, "/halo", xyz + HALO_BEHIND * v.point_scale * away,
+                     np.tile(np.array(view.SELECTED_RGB, np.uint8), (len(xyz), 1)),
+                     VOXEL_POINT * v.point_scale * HALO_SCALE)
 
     def _points(self, v: ClientView, name: str, xyz: np.ndarray, colors: np.ndarray,
                 size: float) -> None:
         """Draw (or replace) the tab's point cloud ``name``, in float32 (float16, viser's
-        default, moves a point 40 m out by up to 3 cm)."""
+        default, moves a point 40 m out by up to 3 cm); none drawn where ``xyz`` is empty."""
+        if not len(xyz):
+            if name in v.nodes:
+                v.nodes.pop(name).remove()
+            return
         v.nodes[name] = v.client.scene.add_point_cloud(name, xyz, colors, point_size=size,
                                                        point_shading="flat",
                                                        precision="float32")
 
     def _fly_to(self, v: ClientView) -> None:
-        """Fly the tab's camera to frame the current voxel (a new flight replaces one on its
-        way; the first view of a tab jumps)."""
-        position, look_at = view.camera_pose(self._query(v).center)
+        """Fly the tab's camera to the tab's view of the current voxel (a new flight replaces
+        one on its way; the first view of a tab jumps)."""
+        position, look_at = view.view_pose(self._query(v).center, v.camera_view, v.box)
         if v.flight is not None:
             v.flight.cancel()
         camera = v.client.camera
@@ -466,14 +554,23 @@ class LabellingPage:
     def _rgb(self, class_id: int) -> tuple[int, int, int]:
         return view.IGNORED_RGB if class_id == IGNORED else tuple(self.colors[class_id - 1])
 
+    def _palette_order(self) -> list[int]:
+        """Class ids as the palette lists them: by key (digits, then Shift), the classes
+        without a key, then ignored."""
+        keyed = sorted(self.keys.keys, key=lambda c: (self.keys.keys[c].shift,
+                                                      _digit_order(self.keys.keys[c].hotkey)))
+        rest = [c for c in range(1, len(self.colors) + 1) if c not in self.keys.keys]
+        return [*keyed, *rest, IGNORED]
+
     def _palette(self, counts: np.ndarray) -> str:
         """The classes as a table: colour, key, name, points of the voxel (``counts`` per id
-        0..C); the classes first, then ignored."""
+        0..C), in :meth:`_palette_order`."""
         rows = "".join(
-            f'<tr><td style="background:rgb{self._rgb(i)};width:14px"></td>'
-            f"<td><b>{class_key(i)}</b></td><td>{self._name(i)}</td>"
+            f'<tr class="pcal-class" data-class="{i}"><td class="pcal-swatch" '
+            f'style="background:rgb{self._rgb(i)};width:14px"></td>'
+            f"<td><b>{self.keys.label(i)}</b></td><td>{self._name(i)}</td>"
             f"<td>{counts[i] or ''}</td></tr>"
-            for i in [*range(1, len(self.colors) + 1), IGNORED])
+            for i in self._palette_order())
         return f'<table style="font-size:12px;border-spacing:4px 1px">{rows}</table>'
 
     def _scan_option(self, scan_id: str) -> str:
@@ -482,3 +579,23 @@ class LabellingPage:
 
     def _scan_options(self) -> list[str]:
         return [self._scan_option(s) for s in self.session.scan_ids]
+
+
+def default_keys(session: LabellingSession) -> KeyMap:
+    """The digits for the classes with the most points in the dataset's statistics of the
+    store's split (the converted labels' counts)."""
+    counts = session.dataset.manifest.point_counts.get(session.store.split, {})
+    return KeyMap.by_frequency(session.class_names, counts)
+
+
+def _digit_order(hotkey: str) -> tuple[int, str]:
+    """1..9, 0 in keyboard order, then letters."""
+    return (DIGITS.index(hotkey), "") if hotkey in DIGITS else (10, hotkey)
+
+
+def _select(v: ClientView, picked: np.ndarray, event) -> None:
+    """Add ``picked`` to the tab's selection (Shift) or take it out (Ctrl / Alt)."""
+    if event.modifier == "shift":
+        v.selection |= picked
+    else:
+        v.selection &= ~picked

@@ -6,6 +6,7 @@ import contextlib
 import socket
 import threading
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -15,6 +16,7 @@ from pcal.errors import OptionError, os_reason, warn
 from pcal.select.labelling import LabellingSession
 from pcal.select.store import LabelStore
 from pcal.serve import guard
+from pcal.serve.keys import KeyMap
 from pcal.signals import on_sigterm
 
 DEFAULT_HOST = "127.0.0.1"
@@ -25,18 +27,22 @@ def serve(dataset: UnifiedDataset, store: LabelStore, host: str = DEFAULT_HOST,
           port: int = DEFAULT_PORT, predict: Callable[[Scan], np.ndarray] | None = None,
           on_ready: Callable[[str, LabellingSession], None] | None = None,
           stop: threading.Event | None = None,
-          on_refused: Callable[[str], None] | None = None) -> LabellingSession:
+          on_refused: Callable[[str], None] | None = None,
+          keys: Path | None = None) -> LabellingSession:
     """Serve the labelling page of ``store``'s open round until ``stop`` is set, Ctrl-C or
     SIGTERM; returns the closed session.
 
     The store's lock is held throughout (a second server or a training run on the same store
     is refused, naming this process). ``on_ready`` gets the page's address, with its random
-    token, once it is up; ``on_refused`` why a connection without it was refused. A ``host``
-    other than loopback is warned about (other machines reach the page, token and all).
+    token, once it is up; ``on_refused`` why a connection without it was refused. ``keys`` is
+    a key map file (:mod:`pcal.serve.keys`; default: the digits for the most frequent
+    classes). A ``host`` other than loopback is warned about (other machines reach the page,
+    token and all).
     """
     import viser  # loaded on first use
 
     check_address(host, port)
+    key_map = None if keys is None else KeyMap.load(keys, dataset.manifest.class_names)
     if not guard.is_loopback(host):
         warn("--host", f"{host} lets other machines reach the page: anyone who has its "
                        "address (the token in it) can label; share it with care")
@@ -49,7 +55,7 @@ def serve(dataset: UnifiedDataset, store: LabelStore, host: str = DEFAULT_HOST,
         try:
             from pcal.serve.page import LabellingPage
 
-            LabellingPage(server, session, lock, token, on_refused)
+            LabellingPage(server, session, lock, token, key_map, on_refused)
             if on_ready is not None:
                 on_ready(guard.page_url(host, server.get_port(), token), session)
             _wait(stop)

@@ -1,5 +1,6 @@
-"""What the labelling page draws and picks, in numpy: point colours, the camera pose that
-frames a voxel, and the points under a click (brush) or inside a dragged rectangle."""
+"""What the labelling page draws and picks, in numpy: point colours, the camera poses that
+frame a voxel (free, top, side), its neighbourhood box, and the points under a click (brush)
+or inside a dragged rectangle."""
 
 from __future__ import annotations
 
@@ -21,8 +22,14 @@ OPEN_RGB = (255, 140, 0)
 #: Box colours: the current voxel, open voxels, saved voxels.
 CURRENT_BOX_RGB = (255, 40, 40)
 SAVED_BOX_RGB = (40, 200, 90)
+#: The neighbourhood box of the focus view.
+BOX_RGB = (150, 150, 150)
 #: The scan's own points are drawn this much darker, so that the queried voxels stand out.
 SCAN_DIMMING = 0.6
+#: The scene's background (viser's dark theme), which every class colour must read against.
+BACKGROUND_RGB = (20, 20, 20)
+#: The least contrast (WCAG's ratio) of a class colour against the background.
+MIN_CONTRAST = 3.0
 #: How far the camera stands from the voxel it frames (metres, behind it as seen from the
 #: sensor, and above it).
 CAMERA_BACK, CAMERA_UP = 0.9, 1.3
@@ -33,6 +40,39 @@ def class_rgb(labels: np.ndarray, colors: list[list[int]]) -> np.ndarray:
     for :data:`UNLABELLED` and grey for 0 (ignored)."""
     table = np.array([IGNORED_RGB, *colors, UNLABELLED_RGB], np.uint8)
     return table[np.where(labels == UNLABELLED, len(table) - 1, labels)]
+
+
+def luminance(rgb) -> float:
+    """WCAG's relative luminance of an sRGB colour (0..255 channels).
+
+    >>> luminance((255, 255, 255)), luminance((0, 0, 0))
+    (1.0, 0.0)
+    """
+    c = np.asarray(rgb, np.float64) / 255
+    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return float(linear @ [0.2126, 0.7152, 0.0722])
+
+
+def contrast(a, b) -> float:
+    """WCAG's contrast ratio of two colours, 1 (none) to 21 (black on white)."""
+    high, low = sorted((luminance(a), luminance(b)), reverse=True)
+    return (high + 0.05) / (low + 0.05)
+
+
+def readable_rgb(rgb, background=BACKGROUND_RGB, minimum: float = MIN_CONTRAST
+                 ) -> tuple[int, int, int]:
+    """``rgb`` mixed with white in the least steps of 5% that give it ``minimum`` contrast
+    against ``background`` (the hue kept; a colour that reads already, unchanged).
+
+    >>> readable_rgb((75, 0, 75)), readable_rgb((255, 0, 0))
+    ((138, 89, 138), (255, 0, 0))
+    """
+    base = np.asarray(rgb, np.float64)
+    for step in range(21):
+        mixed = tuple(int(v) for v in np.rint(base + step / 20 * (255 - base)))
+        if contrast(mixed, background) >= minimum:
+            return mixed
+    return (255, 255, 255)
 
 
 def intensity_rgb(intensity: np.ndarray) -> np.ndarray:
@@ -50,6 +90,34 @@ def camera_pose(center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     norm = np.linalg.norm(outward)
     outward = outward / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
     return center - CAMERA_BACK * outward + np.array([0.0, 0.0, CAMERA_UP]), center
+
+
+def view_pose(center: np.ndarray, kind: str, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """(position, look_at) of a ``kind`` view of a voxel at ``center`` whose neighbourhood
+    box is ``size`` metres: ``free`` as :func:`camera_pose`; ``top`` from above (north up,
+    a hair off vertical so the up direction stays defined); ``side`` level with it, across
+    the sensor's line of sight, far enough back to take in the box."""
+    if kind == "free":
+        return camera_pose(center)
+    distance = 1.2 * size
+    if kind == "top":
+        return center + np.array([0.0, -1e-3 * distance, distance]), center
+    if kind == "side":
+        outward = np.array([center[0], center[1], 0.0])
+        norm = np.linalg.norm(outward)
+        outward = outward / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
+        across = np.array([-outward[1], outward[0], 0.0])
+        return center + distance * across, center
+    raise ValueError(f"no view {kind!r}")
+
+
+def in_box(xyz: np.ndarray, center: np.ndarray, size: float,
+           heights: tuple[float, float] = (-np.inf, np.inf)) -> np.ndarray:
+    """(N,) bool: points inside the cube of side ``size`` about ``center`` whose height above
+    the centre lies in ``heights`` (the box's height slice)."""
+    offset = np.asarray(xyz, np.float64) - center
+    return np.all(np.abs(offset) <= size / 2, axis=1) & (offset[:, 2] >= heights[0]) & \
+        (offset[:, 2] <= heights[1])
 
 
 def box_edges(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
