@@ -104,15 +104,17 @@ def dismiss_notifications(page) -> None:
     page.wait_for_timeout(500)  # the notice slides away
 
 
-def drag_rectangle(page, start: tuple[int, int], end: tuple[int, int]) -> None:
-    """Shift + drag from ``start`` to ``end`` (pixels): the page's rectangle selection."""
-    page.keyboard.down("Shift")
+def drag_rectangle(page, start: tuple[int, int], end: tuple[int, int],
+                   modifier: str = "Shift") -> None:
+    """``modifier`` + drag from ``start`` to ``end`` (pixels): the page's rectangle selection
+    (Shift adds to the selection, Control takes out)."""
+    page.keyboard.down(modifier)
     page.mouse.move(*start)
     page.mouse.down()
     page.mouse.move((start[0] + end[0]) // 2, (start[1] + end[1]) // 2, steps=5)
     page.mouse.move(*end, steps=5)
     page.mouse.up()
-    page.keyboard.up("Shift")
+    page.keyboard.up(modifier)
 
 
 def class_keys(dataset) -> dict[int, str]:

@@ -18,11 +18,13 @@ from pcal.datasets.unified import UnifiedDataset
 from pcal.select import rounds
 from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
+from pcal.serve import view
 from tests.browser import (
     CHROMIUM,
     VIEWPORT,
     chromium,
     class_keys,
+    dismiss_notifications,
     drag_rectangle,
     open_page,
     start_server,
@@ -349,3 +351,74 @@ Worker.prototype.postMessage = function (data, ...rest) {
   return post.call(this, forge(data), ...rest);
 };
 """
+
+
+def _screen(page) -> np.ndarray:
+    """The page's pixels (H, W, 3), the panel's columns left out."""
+    from io import BytesIO
+
+    from PIL import Image
+
+    image = np.asarray(Image.open(BytesIO(page.screenshot())).convert("RGB"))
+    return image[:, : image.shape[1] * 2 // 3]
+
+
+def _lit(image: np.ndarray, background: np.ndarray) -> int:
+    """How many pixels differ from the background."""
+    return int(np.any(np.abs(image.astype(int) - background) > 12, axis=2).sum())
+
+
+def test_the_focus_view_the_halo_subtracting_the_palette_and_a_key_map(browser, sample,
+                                                                      tmp_path):
+    dataset, store = sample
+    names = dataset.manifest.class_names
+    (tmp_path / "keys.yaml").write_text(f"q: {names[0]}\n1: {names[5]}\n")
+    server, address = start_server(dataset.root, store.root, "--keys", tmp_path / "keys.yaml")
+    try:
+        page = open_page(browser, address)
+        wait_for_text(page, r"voxel 1 of 5 \(open\)")
+        dismiss_notifications(page)
+        page.wait_for_timeout(1500)  # the camera's flight
+        image = _screen(page)
+        colours, counts = np.unique(image.reshape(-1, 3), axis=0, return_counts=True)
+        background = colours[counts.argmax()]
+        assert np.abs(background.astype(int) - view.BACKGROUND_RGB).max() <= 3
+        swatches = page.locator(".pcal-swatch").evaluate_all(
+            "cells => cells.map(c => getComputedStyle(c).backgroundColor)")
+        assert len(swatches) == len(names) + 1  # every class and ignored
+        for css in swatches:
+            rgb = [int(x) for x in re.findall(r"\d+", css)[:3]]
+            assert view.contrast(rgb, background) >= view.MIN_CONTRAST, css
+
+        faded = _lit(image, background)
+        page.keyboard.press("h")  # the scan outside the box hidden
+        page.wait_for_timeout(1000)
+        hidden = _lit(_screen(page), background)
+        assert hidden < 0.8 * faded, (hidden, faded)
+        page.keyboard.press("t")  # from above: the box's square outline about the voxel
+        page.wait_for_timeout(1500)
+        assert _lit(_screen(page), background) != hidden
+
+        page.keyboard.press("f")
+        page.wait_for_timeout(1500)
+        width, height = VIEWPORT["width"], VIEWPORT["height"]
+        drag_rectangle(page, (5, 5), (width - 5, height - 5))  # every point of the voxel
+        total = len(query_points(dataset, store)[0])
+        wait_for_text(page, f"Selected: {total} points")
+        page.wait_for_timeout(500)
+        shown = _screen(page)
+        cyan = np.all(np.abs(shown.astype(int) - view.SELECTED_RGB) < 40, axis=2).sum()
+        white = np.all(shown > 235, axis=2).sum()  # the unlabelled points keep their colour
+        assert cyan > 20 and white > 20, (cyan, white)
+        drag_rectangle(page, (5, 5), (width // 2, height - 5), modifier="Control")
+        left = total - int(re.search(r"Selected: (\d+)",
+                                     wait_for_text(page, r"Selected: \d+ points"))[1])
+        assert 0 < left < total, "Ctrl + drag should take the left half out"
+
+        assert "Q" in page.locator(".pcal-class[data-class='1']").inner_text()
+        page.keyboard.press("Escape")
+        page.keyboard.press("q")  # the key map's key of class 1: the voxel, saved
+        wait_for_text(page, "1 of 5 voxels saved")
+        assert np.all(record_of(dataset, store).labels[query_points(dataset, store)[0]] == 1)
+    finally:
+        stop_server(server)
