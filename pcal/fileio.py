@@ -10,6 +10,7 @@ import contextlib
 import fcntl
 import json
 import os
+import re
 import sys
 import tempfile
 import tokenize
@@ -51,6 +52,20 @@ def _temp_beside(path: Path) -> Path:
     os.fchmod(fd, _FILE_MODE)
     os.close(fd)
     return Path(name)
+
+
+#: The names :func:`_temp_beside` gives (".NAME.RANDOM.tmp.SUFFIX"), and the like.
+_TEMP_NAME = re.compile(r"\..+\.tmp(\.[A-Za-z0-9]+)?")
+
+
+def remove_leftover_temps(root: str | Path) -> int:
+    """Delete the temporary files of atomic writes under ``root`` that a killed process left
+    (call it holding the folder's lock, so that no write is under way); returns how many."""
+    leftovers = [p for p in Path(root).rglob(".*.tmp*") if _TEMP_NAME.fullmatch(p.name)
+                 and p.is_file()]
+    for path in leftovers:
+        path.unlink(missing_ok=True)
+    return len(leftovers)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = False) -> None:

@@ -43,14 +43,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(data, store, *extra: str) -> tuple[subprocess.Popen, str]:
-    """``pcal annotate --data DATA --store STORE --serve EXTRA`` in its own process; returns it
-    and the page's address. SIGINT stops it as Ctrl-C would, even where a script started the
-    suite with ``&`` (such a shell starts it with SIGINT ignored, and a child inherits that)."""
+def start_server(data, store, *extra: str, port: int | None = None
+                 ) -> tuple[subprocess.Popen, str]:
+    """``pcal annotate --data DATA --store STORE --serve EXTRA`` in its own process, on
+    ``port`` (default: a free one); returns it and the page's address. SIGINT stops it as
+    Ctrl-C would, even where a script started the suite with ``&`` (such a shell starts it
+    with SIGINT ignored, and a child inherits that)."""
     command = [sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, "
                "signal.default_int_handler); from cli.main import app; app()", "--threads", "1",
                "annotate", "--data", str(data), "--store", str(store), "--serve",
-               "--port", str(free_port()), *extra]
+               "--port", str(port or free_port()), *extra]
     server = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True,
                               env={**os.environ, "COLUMNS": "200", "PYTHONFAULTHANDLER": "1"})
@@ -91,8 +93,9 @@ def open_page(browser, address: str):
 
 
 def wait_for_text(page, pattern: str) -> str:
-    """The page's first text matching ``pattern`` (a regular expression), once it shows."""
-    locator = page.get_by_text(re.compile(pattern)).first
+    """The page's first shown text matching ``pattern`` (a regular expression), once it
+    shows (a tab that reconnected keeps its old panel, hidden, beside the new one)."""
+    locator = page.get_by_text(re.compile(pattern)).filter(visible=True).first
     locator.wait_for(timeout=30_000)
     return locator.inner_text()
 

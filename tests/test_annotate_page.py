@@ -26,6 +26,7 @@ from tests.browser import (
     class_keys,
     dismiss_notifications,
     drag_rectangle,
+    free_port,
     open_page,
     start_server,
     stop_server,
@@ -422,3 +423,43 @@ def test_the_focus_view_the_halo_subtracting_the_palette_and_a_key_map(browser, 
         assert np.all(record_of(dataset, store).labels[query_points(dataset, store)[0]] == 1)
     finally:
         stop_server(server)
+
+
+def test_a_restarted_server_takes_the_open_tab_back_and_nothing_is_lost(browser, sample):
+    """Killed (and its temporary files left behind), the server is started again on its port:
+    the tab says in large type that it is cut off and holds its keys back meanwhile, then
+    goes on with the store's token, and the voxels saved before and after are all there."""
+    dataset, store = sample
+    key = class_keys(dataset)
+    port = free_port()
+    server, address = start_server(dataset.root, store.root, port=port)
+    try:
+        page = open_page(browser, address)
+        page.keyboard.press(key[1])
+        wait_for_text(page, "1 of 5 voxels saved")
+    finally:
+        stop_server(server, signal.SIGKILL)
+    leftover = store.root / "scans" / ".000000.npz.k1ll3d00.tmp.npz"
+    leftover.parent.mkdir(parents=True, exist_ok=True)
+    leftover.write_bytes(b"half a write")
+    veil = page.locator("#pcal-offline")
+    veil.wait_for(state="visible", timeout=30_000)
+    assert "keys are not sent" in veil.inner_text()
+    assert veil.evaluate("v => parseFloat(getComputedStyle(v).fontSize)") >= 32
+    page.keyboard.press(key[2])  # held back: no server to take it
+    again, address_again = start_server(dataset.root, store.root, port=port)
+    try:
+        assert address_again == address  # the store kept the token
+        veil.wait_for(state="hidden", timeout=60_000)
+        wait_for_text(page, r"voxel 2 of 5 \(open\)")
+        assert not leftover.exists()  # swept at the start, under the store's lock
+        page.mouse.click(VIEWPORT["width"] // 3, VIEWPORT["height"] // 2)
+        page.keyboard.press(key[3])
+        wait_for_text(page, "2 of 5 voxels saved")
+    finally:
+        output = stop_server(again)
+    assert again.returncode == 0, output
+    points = query_points(dataset, store)
+    record = record_of(dataset, store)
+    assert np.all(record.labels[points[0]] == 1) and np.all(record.labels[points[1]] == 3)
+    assert record.queries[:, 4].tolist() == [1, 1, 0, 0, 0]

@@ -31,6 +31,7 @@ from pcal.fileio import (
     exclusive,
     parse_json,
     read_text,
+    remove_leftover_temps,
 )
 from pcal.schema import from_dict
 from pcal.select.options import SelectionGrid
@@ -299,6 +300,7 @@ class LabelStore:
             return
         with exclusive(self.root):
             self._lock_depth = 1
+            remove_leftover_temps(self.root)  # a killed writer's, now that none writes
             try:
                 yield self.reload()
             finally:

@@ -1,5 +1,6 @@
-"""Who may use the labelling page and what it takes from a browser: the page's token, the
-same-origin check of its websocket, a per-tab rate limit, and checks of values a tab sends.
+"""Who may use the labelling page and what it takes from a browser: the page's token (kept in
+the store, so that tabs get back in after a restart), the same-origin check of its websocket,
+a per-tab rate limit, and checks of values a tab sends.
 
 The page is viser's client; it opens its websocket at the address in the page URL's
 ``websocket`` parameter, so the token travels in that address's path (``/token=...``), and
@@ -8,12 +9,16 @@ the server refuses a connection without it or from a page of another origin.
 
 from __future__ import annotations
 
+import contextlib
 import hmac
 import ipaddress
 import math
+import os
+import re
 import secrets
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -24,9 +29,31 @@ from pcal.errors import OptionError
 BURST, PER_SECOND = 30, 15.0
 
 
+#: The store's file that keeps its page's token, so that a restarted server lets the tabs
+#: left open back in (readable by its owner only: it grants what the store's files do).
+TOKEN_NAME = "page-token"
+_TOKEN = re.compile(r"[A-Za-z0-9_-]{32,}")
+
+
 def new_token() -> str:
     """A random token for the page's address (as Jupyter's)."""
     return secrets.token_urlsafe(24)
+
+
+def store_token(root: Path) -> str:
+    """The page token of the store at ``root``: the one kept in ``root/page-token``, or a new
+    one, kept there (mode 0600)."""
+    path = Path(root) / TOKEN_NAME
+    with contextlib.suppress(OSError, UnicodeDecodeError):
+        kept = path.read_text().strip()
+        if _TOKEN.fullmatch(kept):
+            return kept
+    token = new_token()
+    temp = path.with_name(f".{TOKEN_NAME}.{os.getpid()}.tmp")
+    with os.fdopen(os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "w") as f:
+        f.write(token + "\n")
+    os.replace(temp, path)  # never readable by others, even for a moment
+    return token
 
 
 def page_url(host: str, port: int, token: str) -> str:

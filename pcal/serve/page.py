@@ -46,6 +46,26 @@ REST_MODES = ("faded", "hidden")
 VIEWS = ("free", "top", "side")
 #: A selected point's halo: this much wider than the point, this far behind it (metres).
 HALO_SCALE, HALO_BEHIND = 1.8, 0.02
+#: A script the page runs (from an image's error handler: viser draws HTML, not scripts): while
+#: the websocket is down, a notice in large type covers the page and keys are held back, not
+#: lost silently; viser reconnects by itself and the notice goes.
+OFFLINE_GUARD = """<img src="data:," style="display:none" onerror="if (!window.pcalOffline) {
+window.pcalOffline = true;
+const veil = document.createElement('div');
+veil.id = 'pcal-offline';
+veil.style.cssText = 'position:fixed;inset:0;z-index:100000;display:none;align-items:center;' +
+  'justify-content:center;text-align:center;background:rgba(0,0,0,0.8);color:#fff;' +
+  'font:bold 44px sans-serif;padding:40px';
+veil.textContent = 'Not connected to pcal: keys are not sent. Every saved voxel is in the ' +
+  'store; this page goes on by itself when the server is back.';
+document.body.appendChild(veil);
+const offline = () => [...document.querySelectorAll('div')].some((d) =>
+  !d.childElementCount && (d.textContent === 'Connecting...' || d.textContent === 'Inactive'));
+setInterval(() => { veil.style.display = offline() ? 'flex' : 'none'; }, 250);
+window.addEventListener('keydown', (e) => {
+  if (offline()) { e.preventDefault(); e.stopImmediatePropagation(); }
+}, true);
+}">"""
 KEY_HELP = """**Keys** (click the scene first)
 
 | key | does |
@@ -170,6 +190,7 @@ class LabellingPage:
 
     def _build_gui(self, v: ClientView) -> None:
         gui = v.client.gui
+        gui.add_html(OFFLINE_GUARD)
         v.gui["title"] = gui.add_markdown("")
         v.gui["progress"] = gui.add_progress_bar(0.0)
         v.gui["scan"] = gui.add_dropdown("Scan", self._scan_options(),

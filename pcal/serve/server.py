@@ -33,8 +33,9 @@ def serve(dataset: UnifiedDataset, store: LabelStore, host: str = DEFAULT_HOST,
     SIGTERM; returns the closed session.
 
     The store's lock is held throughout (a second server or a training run on the same store
-    is refused, naming this process). ``on_ready`` gets the page's address, with its random
-    token, once it is up; ``on_refused`` why a connection without it was refused. ``keys`` is
+    is refused, naming this process). ``on_ready`` gets the page's address, with the store's
+    token (random, kept in the store: a tab left open gets back in after a restart on the same
+    port), once it is up; ``on_refused`` why a connection without it was refused. ``keys`` is
     a key map file (:mod:`pcal.serve.keys`; default: the digits for the most frequent
     classes). A ``host`` other than loopback is warned about (other machines reach the page,
     token and all).
@@ -48,8 +49,8 @@ def serve(dataset: UnifiedDataset, store: LabelStore, host: str = DEFAULT_HOST,
                        "address (the token in it) can label; share it with care")
     stop = stop or threading.Event()
     lock = threading.Lock()
-    token = guard.new_token()
     with store.locked():
+        token = guard.store_token(store.root)
         session = LabellingSession(dataset, store, predict)
         server = viser.ViserServer(host=host, port=port, verbose=False)
         try:
