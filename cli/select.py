@@ -21,7 +21,7 @@ from cli.common import (
     reports_errors,
 )
 from pcal.datasets.unified import UnifiedDataset
-from pcal.errors import OptionError
+from pcal.errors import OptionError, PcalError
 from pcal.fileio import atomic_write_text
 from pcal.select.store import LabelStore
 from pcal.select.strategies import REDUCTIONS, STRATEGIES, strategy_label
@@ -248,3 +248,25 @@ def store_info_cmd(
     console.print(table)
     if index.totals:
         print_totals(index.totals, "Totals")
+        return
+    label_store = LabelStore(store)
+    dataset = _dataset_of(label_store)
+    if dataset is None:
+        console.print(f"Totals: not counted (an annotation stopped before counting them, and "
+                      f"the store's dataset {index.data or '(not recorded)'} is not there to "
+                      "count them now)", highlight=False)
+    else:
+        print_totals(label_store.count(dataset).to_dict(), "Totals (counted now: the last "
+                     "annotation stopped before it counted them)")
+
+
+def _dataset_of(store: LabelStore) -> UnifiedDataset | None:
+    """The converted dataset the store records, where it is still there and is the store's."""
+    if not store.index.data:
+        return None
+    try:
+        dataset = UnifiedDataset(store.index.data)
+        store.check(dataset)
+    except PcalError:
+        return None
+    return dataset

@@ -3,7 +3,12 @@ import os
 import numpy as np
 import pytest
 
-from pcal.fileio import atomic_write_array, atomic_write_bytes, atomic_write_text
+from pcal.fileio import (
+    atomic_write_array,
+    atomic_write_bytes,
+    atomic_write_text,
+    remove_leftover_temps,
+)
 
 
 def test_atomic_write_replaces_whole_file(tmp_path):
@@ -39,3 +44,16 @@ def test_failed_write_keeps_old_file_and_leaves_no_temp(tmp_path):
         atomic_write_array(path, Boom())
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["a.bin"]
+
+
+def test_leftover_temps_are_swept_and_nothing_else(tmp_path):
+    (tmp_path / "scans" / "00").mkdir(parents=True)
+    left = [tmp_path / ".store.json.ab12cd34.tmp.json",
+            tmp_path / "scans" / "00" / ".000001.npz.x_y9z0qq.tmp.npz",
+            tmp_path / ".page-token.4242.tmp"]
+    kept = [tmp_path / "store.json", tmp_path / "scans" / "00" / "000001.npz",
+            tmp_path / "notes.tmp", tmp_path / ".hidden"]
+    for path in left + kept:
+        path.write_text("x")
+    assert remove_leftover_temps(tmp_path) == len(left)
+    assert not any(p.exists() for p in left) and all(p.exists() for p in kept)

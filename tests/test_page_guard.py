@@ -51,6 +51,16 @@ def test_the_page_url_carries_the_token_to_the_websocket():
     assert len(guard.new_token()) >= 32 and guard.new_token() != guard.new_token()
 
 
+def test_the_store_keeps_its_page_token_for_its_owner_alone(tmp_path):
+    token = guard.store_token(tmp_path)
+    assert guard.store_token(tmp_path) == token  # a restarted server: the same address
+    assert (tmp_path / guard.TOKEN_NAME).stat().st_mode & 0o777 == 0o600
+    (tmp_path / guard.TOKEN_NAME).write_text("short")  # damaged: replaced by a new one
+    fresh = guard.store_token(tmp_path)
+    assert fresh != token and len(fresh) >= 32
+    assert [p.name for p in tmp_path.iterdir()] == [guard.TOKEN_NAME]  # no temporary left
+
+
 @pytest.mark.parametrize("host, loopback", [("127.0.0.1", True), ("127.5.0.1", True),
                                             ("::1", True), ("localhost", True),
                                             ("0.0.0.0", False), ("192.168.1.2", False),

@@ -1,6 +1,7 @@
 """Selection and annotation rounds, the label store, export and import, through API and CLI."""
 
 import json
+import shutil
 
 import numpy as np
 import open3d as o3d
@@ -210,6 +211,18 @@ def test_select_cli_with_probs_dir_and_store_info(pool, tmp_path, run_cli):
     text = " ".join(info.stdout.split())
     assert f"dataset {pool.root} (converted from" in text and "No labelled point yet:" in text
     assert json.loads((tmp_path / "index.json").read_text())["totals"]["scans"] == 3
+    with LabelStore(store).locked() as held:  # as a killed annotation leaves it: not counted
+        held.begin_annotation()
+    recounted = " ".join(run_cli("store-info", "--store", store).stdout.split())
+    assert "Totals (counted now: the last annotation stopped before it counted them): 3 " \
+        "voxels annotated" in recounted
+    shutil.move(pool.root, tmp_path / "moved")
+    try:
+        gone = " ".join(run_cli("store-info", "--store", store).stdout.split())
+    finally:
+        shutil.move(tmp_path / "moved", pool.root)
+    assert f"Totals: not counted (an annotation stopped before counting them, and the " \
+        f"store's dataset {pool.root} is not there to count them now)" in gone
 
 
 def test_select_cli_errors(pool, tmp_path, run_cli):
