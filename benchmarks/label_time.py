@@ -36,11 +36,11 @@ from pcal.select import rounds
 from pcal.select.options import RoundOptions
 from pcal.select.store import LabelStore
 from pcal.select.strategies import STRATEGIES
-from pcal.serve.page import class_key
 from pcal.train.predictor import Predictor, predicted_ids
 from tests.browser import (
     VIEWPORT,
     chromium,
+    class_keys,
     dismiss_notifications,
     drag_rectangle,
     open_page,
@@ -94,11 +94,12 @@ def label_once(browser, data: Path, store: Path, voxels: list[dict], checkpoint:
         wait_for_text(page, r"voxel 1 of 5 \(open\)")
         if screenshots is not None:
             take_screenshots(page, screenshots)
+        class_key = {**class_keys(UnifiedDataset(data)), 0: "x"}  # the page's keys
         keys, start = [], time.perf_counter()
         for number, voxel in enumerate(voxels, start=1):
             wait_for_text(page, fr"voxel {number} of 5 \(open\)")
             right = checkpoint is not None and voxel["prefill_right"] == 1.0
-            key = "Enter" if right else class_key(voxel["majority"]).replace("X", "x")
+            key = "Enter" if right else class_key[voxel["majority"]]
             page.keyboard.press(key)
             keys.append(key)
             wait_for_text(page, f"{number} of 5 voxels saved")

@@ -160,9 +160,29 @@ def test_class_colours_keep_unlabelled_and_ignored_apart():
 
 def test_the_camera_frames_the_voxel_from_the_sensors_side():
     center = np.array([10.0, 0.0, -1.0])
-    position, look_at = view.camera_pose(center)
+    position, look_at = view.camera_pose(center, 2.0)
     assert np.array_equal(look_at, center)
     assert position[0] < center[0] and position[2] > center[2]  # between sensor and voxel, above
+    assert not view.in_box(position[None], center, 2.0)[0]  # outside the neighbourhood box
+
+
+@pytest.mark.parametrize("kind", ["free", "top", "side"])
+def test_each_view_looks_at_the_voxel_from_outside_its_box(kind):
+    center = np.array([3.0, 4.0, 0.5])
+    position, look_at = view.view_pose(center, kind, 3.0)
+    assert np.array_equal(look_at, center) and not view.in_box(position[None], center, 3.0)[0]
+    direction = (center - position) / np.linalg.norm(center - position)
+    if kind == "top":
+        assert direction[2] < -0.99  # straight down
+    if kind == "side":
+        assert abs(direction[2]) < 1e-9 and abs(direction @ [0.6, 0.8, 0]) < 1e-9  # across
+
+
+def test_the_box_and_its_height_slice_pick_the_neighbourhood():
+    xyz = np.array([[0, 0, 0], [0.9, -0.9, 0.9], [1.1, 0, 0], [0, 0, -0.5], [0, 0, 0.5]])
+    assert view.in_box(xyz, np.zeros(3), 2.0).tolist() == [True, True, False, True, True]
+    assert view.in_box(xyz, np.zeros(3), 2.0, (-0.2, 0.6)).tolist() == \
+        [True, False, False, False, True]
 
 
 def looking_along_x(position=(0.0, 0.0, 0.0)):

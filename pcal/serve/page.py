@@ -495,7 +495,7 @@ class LabellingPage:
         try:
             eye = np.asarray(v.client.camera.position, np.float64)
         except AssertionError:  # the browser has not reported its camera yet
-            eye = np.asarray(view.camera_pose(self._query(v).center)[0])
+            eye = np.asarray(view.camera_pose(self._query(v).center, v.box)[0])
         away = xyz - eye
         away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-6)
         self._points(v, "/halo", xyz + HALO_BEHIND * v.point_scale * away,

@@ -30,9 +30,9 @@ SCAN_DIMMING = 0.6
 BACKGROUND_RGB = (20, 20, 20)
 #: The least contrast (WCAG's ratio) of a class colour against the background.
 MIN_CONTRAST = 3.0
-#: How far the camera stands from the voxel it frames (metres, behind it as seen from the
-#: sensor, and above it).
-CAMERA_BACK, CAMERA_UP = 0.9, 1.3
+#: How far the camera stands from the voxel it frames, in sides of the neighbourhood box
+#: (behind the voxel as seen from the sensor, and above it): outside the box, taking it in.
+CAMERA_BACK, CAMERA_UP = 0.8, 0.6
 
 
 def class_rgb(labels: np.ndarray, colors: list[list[int]]) -> np.ndarray:
@@ -83,13 +83,19 @@ def intensity_rgb(intensity: np.ndarray) -> np.ndarray:
     return (colormaps["viridis"](scaled)[:, :3] * 255).astype(np.uint8)
 
 
-def camera_pose(center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(position, look_at) of a camera framing a voxel at ``center``: behind it on the line
-    from the sensor (at the origin) and above it, so the view is the sensor's, closer."""
+def camera_pose(center: np.ndarray, size: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """(position, look_at) of a camera framing a voxel at ``center`` in its neighbourhood box
+    of side ``size``: behind it on the line from the sensor (at the origin) and above it, so
+    the view is the sensor's, closer."""
+    return center - CAMERA_BACK * size * _outward(center) + \
+        np.array([0.0, 0.0, CAMERA_UP * size]), center
+
+
+def _outward(center: np.ndarray) -> np.ndarray:
+    """The horizontal unit vector from the sensor (the origin) towards ``center``."""
     outward = np.array([center[0], center[1], 0.0])
     norm = np.linalg.norm(outward)
-    outward = outward / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
-    return center - CAMERA_BACK * outward + np.array([0.0, 0.0, CAMERA_UP]), center
+    return outward / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
 
 
 def view_pose(center: np.ndarray, kind: str, size: float) -> tuple[np.ndarray, np.ndarray]:
@@ -98,16 +104,13 @@ def view_pose(center: np.ndarray, kind: str, size: float) -> tuple[np.ndarray, n
     a hair off vertical so the up direction stays defined); ``side`` level with it, across
     the sensor's line of sight, far enough back to take in the box."""
     if kind == "free":
-        return camera_pose(center)
+        return camera_pose(center, size)
     distance = 1.2 * size
     if kind == "top":
         return center + np.array([0.0, -1e-3 * distance, distance]), center
     if kind == "side":
-        outward = np.array([center[0], center[1], 0.0])
-        norm = np.linalg.norm(outward)
-        outward = outward / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
-        across = np.array([-outward[1], outward[0], 0.0])
-        return center + distance * across, center
+        outward = _outward(center)
+        return center + distance * np.array([-outward[1], outward[0], 0.0]), center
     raise ValueError(f"no view {kind!r}")
 
 
