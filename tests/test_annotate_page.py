@@ -463,3 +463,61 @@ def test_a_restarted_server_takes_the_open_tab_back_and_nothing_is_lost(browser,
     record = record_of(dataset, store)
     assert np.all(record.labels[points[0]] == 1) and np.all(record.labels[points[1]] == 3)
     assert record.queries[:, 4].tolist() == [1, 1, 0, 0, 0]
+
+
+def _drag_path(page, path: list[tuple[int, int]], modifier: str = "Shift") -> None:
+    """``modifier`` + drag along ``path`` (pixels), the pointer moving in a few steps (each
+    costs a frame of software rendering)."""
+    page.keyboard.down(modifier)
+    page.mouse.move(*path[0])
+    page.mouse.down()
+    for point in path[1:]:
+        page.mouse.move(*point, steps=4)
+    page.mouse.up()
+    page.keyboard.up(modifier)
+
+
+def _selected(page) -> int:
+    page.wait_for_timeout(800)  # the drag's last update on its way
+    return int(re.search(r"Selected: (\d+)", wait_for_text(page, r"Selected: \d+ points"))[1])
+
+
+def test_brush_strokes_and_a_lasso_select_and_subtract_while_dragging(browser, sample):
+    dataset, store = sample
+    key = class_keys(dataset)
+    server, address = start_server(dataset.root, store.root)
+    try:
+        page = open_page(browser, address)
+        wait_for_text(page, r"voxel 1 of 5 \(open\)")
+        dismiss_notifications(page)
+        page.wait_for_timeout(1500)  # the camera's flight
+        total = len(query_points(dataset, store)[0])
+        x, y = VIEWPORT["width"] // 2, VIEWPORT["height"] // 2  # the voxel, in the middle
+        page.keyboard.press("b")  # the brush: painting while dragging
+        wait_for_text(page, "brush")
+        stroke = [(x - 60, y), (x, y), (x + 60, y)]  # begun on the voxel's cube
+        _drag_path(page, stroke)
+        painted = _selected(page)
+        assert painted > 0, "a stroke across the voxel should paint some of its points"
+        _drag_path(page, stroke, modifier="Control")  # the same stroke takes them out
+        assert _selected(page) < painted
+        page.keyboard.down("Shift")  # and a click is still the brush's dab
+        page.mouse.click(x, y)
+        page.keyboard.up("Shift")
+        assert _selected(page) > 0
+        page.keyboard.press("Escape")
+        page.keyboard.press("b")  # the lasso, begun on the voxel: the left half of the view
+        wait_for_text(page, "lasso")
+        bottom = VIEWPORT["height"] - 5
+        _drag_path(page, [(x, y - 20), (x, 5), (5, 5), (5, bottom), (x, bottom), (x, y - 15)])
+        lassoed = _selected(page)
+        assert 0 < lassoed < total, (lassoed, total)
+        page.keyboard.press(key[4])  # the lasso's points, then the others, then saved
+        page.keyboard.press("i")
+        page.keyboard.press(key[6])
+        page.keyboard.press("Enter")
+        wait_for_text(page, "1 of 5 voxels saved")
+    finally:
+        stop_server(server)
+    labels = record_of(dataset, store).labels[query_points(dataset, store)[0]]
+    assert (labels == 4).sum() == lassoed and (labels == 6).sum() == total - lassoed

@@ -24,8 +24,8 @@ DIGITS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")
 #: The id and key of "ignored" (noise, or no class of the task fits).
 IGNORED, IGNORED_KEY = 0, "X"
 #: Letters the page's own commands take: ignored, invert, undo, colour, the free / top / side
-#: views, hiding the rest of the scan.
-PAGE_LETTERS = frozenset("XIZCFTSH")
+#: views, hiding the rest of the scan, the selection tool.
+PAGE_LETTERS = frozenset("XIZCFTSHB")
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ import numpy as np
 import viser
 
 from pcal.errors import OptionError, PcalError
-from pcal.select.labelling import LabellingSession, ScanWork, VoxelQuery
+from pcal.select.labelling import UNLABELLED, LabellingSession, ScanWork, VoxelQuery
 from pcal.serve import guard, view
 from pcal.serve.keys import DIGITS, IGNORED, IGNORED_KEY, KeyMap
 
@@ -43,6 +43,12 @@ POINT_SCALE_RANGE = (0.25, 4.0)
 SLICE_RANGE = (-5.0, 5.0)
 #: How the scan outside the box is drawn: dimmed (faded) or not at all (hidden).
 REST_MODES = ("faded", "hidden")
+#: What Shift / Ctrl + drag does: a rectangle, brush strokes while dragging, or a lasso.
+TOOLS = ("rectangle", "brush", "lasso")
+#: The points a lasso keeps (its path, sampled as the pointer moves).
+LASSO_POINTS = 2000
+#: The side of the cube about the voxel on which a brush stroke or a lasso begins (metres).
+PAINT_CUBE = 1.0
 VIEWS = ("free", "top", "side")
 #: A selected point's halo: this much wider than the point, this far behind it (metres).
 HALO_SCALE, HALO_BEHIND = 1.8, 0.02
@@ -75,9 +81,10 @@ KEY_HELP = """**Keys** (click the scene first)
 | Enter | save the voxel as shown (accept the pre-filled labels) |
 | → / ← | next / previous voxel |
 | PgDn / PgUp | next / previous scan |
-| Shift + drag | select the points in a rectangle |
+| Shift + drag | select: a rectangle, brush strokes or a lasso (the tool, B) |
 | Shift + click | brush: select the points under the cursor |
-| Ctrl (or Alt) + drag / click | take a rectangle's / the brush's points out of the selection |
+| Ctrl (or Alt) + drag / click | the same, taking the points out of the selection |
+| B | selection tool: rectangle / brush / lasso |
 | I / Esc | invert / clear the selection |
 | Z | undo (this tab's last edit) |
 | C | colour by intensity / prediction |
@@ -105,6 +112,9 @@ class ClientView:
     heights: tuple[float, float] = SLICE_RANGE
     rest: str = "faded"
     camera_view: str = "free"
+    #: The selection tool, and the lasso's path while one is drawn.
+    tool: str = "rectangle"
+    lasso: list = field(default_factory=list)
     #: The version of the current voxel this tab last drew (its edits are made on it).
     seen: int = 0
     limit: guard.RateLimit = field(default_factory=guard.RateLimit)
@@ -206,6 +216,8 @@ class LabellingPage:
             v.gui["heights"] = gui.add_multi_slider("Height slice (m about the voxel)",
                                                     *SLICE_RANGE, 0.05, SLICE_RANGE)
             v.gui["heights"].on_update(self._on(self._set_view))
+            v.gui["tool"] = gui.add_dropdown("Selection tool (B)", TOOLS, initial_value=TOOLS[0])
+            v.gui["tool"].on_update(self._on(self._choose_tool))
             for label, action in (("Free view (F)", self._fly), ("Top view (T)", self._top),
                                   ("Side view (S)", self._side),
                                   ("Hide / fade the rest (H)", self._toggle_rest)):
@@ -247,18 +259,22 @@ class LabellingPage:
                                    ("Top view of the voxel", "T", self._top),
                                    ("Side view of the voxel", "S", self._side),
                                    ("Hide / fade the scan outside the box", "H",
-                                    self._toggle_rest)):
+                                    self._toggle_rest),
+                                   ("Selection tool: rectangle / brush / lasso", "B",
+                                    self._next_tool)):
             gui.add_command(label, hotkey=key).on_trigger(self._on(action))
 
-    def _on(self, action):
+    def _on(self, action, drag: bool = False):
         """A viser callback running ``action(view, event)`` for the tab that sent the event,
-        under the lock; a refused edit becomes the tab's message; the tab is redrawn."""
+        under the lock; a refused edit becomes the tab's message; the tab is redrawn. A
+        ``drag``'s updates (~20 a second) are not counted against the tab's rate, and redraw
+        only the selection."""
 
         async def callback(event) -> None:
             v = self.views.get(event.client.client_id) if event.client is not None else None
             if v is None:  # a tab gone, a refused one, or a value the server set (no client)
                 return
-            if not v.limit.take():  # one tab must not starve the others
+            if not drag and not v.limit.take():  # one tab must not starve the others
                 v.message = "Too many commands at once: some were dropped"
                 return
             with self.lock:
@@ -267,7 +283,7 @@ class LabellingPage:
                     action(v, event)
                 except PcalError as e:
                     v.message = f"Not done: {e.reason}"
-                self._refresh(v)
+                (self._refresh_selection if drag else self._refresh)(v)
 
         return callback
 
@@ -352,6 +368,38 @@ class LabellingPage:
     def _toggle_rest(self, v: ClientView, event) -> None:
         v.rest = REST_MODES[1 - REST_MODES.index(v.rest)]
         self._draw_surroundings(v)
+
+    def _next_tool(self, v: ClientView, event) -> None:
+        v.tool = TOOLS[(TOOLS.index(v.tool) + 1) % len(TOOLS)]
+        v.gui["tool"].value = v.tool
+        self._draw_surroundings(v)
+
+    def _choose_tool(self, v: ClientView, event) -> None:
+        tool = v.gui["tool"].value
+        if tool not in TOOLS:
+            raise OptionError("Selection tool", f"{str(tool)[:40]!r} is not one of "
+                                                f"{', '.join(TOOLS)}")
+        v.tool = tool
+        self._draw_surroundings(v)
+
+    def _drag(self, v: ClientView, event) -> None:
+        """A brush stroke (the points under the pointer, as it moves) or a lasso (its path,
+        the points inside it at the end) of Shift / Ctrl / Alt + drag."""
+        screen = guard.vector(event.end_screen_pos, 2, "drag")
+        camera = v.client.camera
+        pinhole = view.Camera(camera.position, camera.wxyz, camera.fov, camera.aspect)
+        xyz = self._work(v).scan.points[self._query(v).points, :3]
+        if v.tool == "brush":
+            radius = guard.number_in(v.gui["brush"].value, *BRUSH_RANGE, "Brush radius")
+            _select(v, view.near_ray(xyz, *pinhole.ray(screen), radius), event)
+            return
+        if event.phase == "start":
+            v.lasso = []
+        if len(v.lasso) < LASSO_POINTS:
+            v.lasso.append(screen)
+        if event.phase == "end" and len(v.lasso) >= 3:
+            _select(v, view.in_polygon(pinhole, xyz, np.array(v.lasso)), event)
+            v.lasso = []
 
     def _set_view(self, v: ClientView, event) -> None:
         """The panel's box side, point size and height slice, checked, then drawn."""
@@ -459,6 +507,23 @@ class LabellingPage:
         v.client.scene.add_line_segments(
             "/box", view.box_edges(center - half, center + half), view.BOX_RGB,
             thickness=1.5, thickness_units="screen")
+        self._draw_paint_surface(v)
+
+    def _draw_paint_surface(self, v: ClientView) -> None:
+        """For the brush and lasso tools, an invisible cube about the voxel that takes
+        Shift / Ctrl / Alt + drags begun on it (viser reports drags on meshes, not on points
+        or empty space); kept small, as a software renderer pays for every pixel it covers.
+        None for the rectangle, which viser draws itself."""
+        if "/paint" in v.nodes:
+            v.nodes.pop("/paint").remove()
+        if v.tool == "rectangle":
+            return
+        cube = v.client.scene.add_box("/paint", dimensions=(PAINT_CUBE,) * 3, opacity=0.0,
+                                      cast_shadow=False, receive_shadow=False,
+                                      position=self._query(v).center)
+        for modifier in ("shift", "cmd/ctrl", "alt"):
+            cube.on_drag("left", modifier=modifier)(self._on(self._drag, drag=True))
+        v.nodes["/paint"] = cube
 
     def _draw_queries(self, v: ClientView) -> None:
         """The queried voxels as boxes, their points (open ones highlighted, saved ones in
@@ -550,19 +615,35 @@ class LabellingPage:
         if tuple(options) != tuple(v.gui["scan"].options):  # only when progress changed
             v.gui["scan"].options = options
         v.gui["scan"].value = self._scan_option(v.scan_id)
-        counts = np.bincount(query.labels + 1, minlength=len(session.class_names) + 2)
-        labelled = ", ".join(f"{self._name(c)} {counts[c + 1]}"
-                             for c in range(len(session.class_names) + 1) if counts[c + 1])
-        state = "saved" if query.saved else "open"
-        unlabelled = f", unlabelled {counts[0]}" if counts[0] else ""
-        v.gui["status"].content = (
-            f"Scan **{v.scan_id}** · voxel **{v.voxel + 1} of {len(self._work(v).voxels)}** "
-            f"({state}) · {len(query.points)} points\n\n"
-            f"Labels: {labelled or 'none'}{unlabelled}\n\n"
-            f"Selected: {int(v.selection.sum())} points\n\n"
-            f"{v.message}")
-        v.gui["palette"].content = self._palette(counts[1:])
+        v.gui["status"].content = self._status(v)
+        v.gui["palette"].content = self._palette(self._counts(query))
         self._draw_queries(v)
+
+    def _refresh_selection(self, v: ClientView) -> None:
+        """Redraw what a drag's update changes: the selection's count and halo."""
+        v.gui["status"].content = self._status(v)
+        query = self._query(v)
+        self._draw_halo(v, self._work(v).scan.points[query.points[v.selection], :3])
+
+    def _counts(self, query: VoxelQuery) -> np.ndarray:
+        """Points of the voxel per class id 0..C."""
+        return np.bincount(query.labels + 1, minlength=len(self.session.class_names) + 2)[1:]
+
+    def _status(self, v: ClientView) -> str:
+        """The tab's status lines: where it is, the voxel's labels, the selection, the
+        message."""
+        query = self._query(v)
+        counts = self._counts(query)
+        labelled = ", ".join(f"{self._name(c)} {counts[c]}"
+                             for c in range(len(self.session.class_names) + 1) if counts[c])
+        state = "saved" if query.saved else "open"
+        unlabelled = np.count_nonzero(query.labels == UNLABELLED)
+        return (f"Scan **{v.scan_id}** · voxel **{v.voxel + 1} of {len(self._work(v).voxels)}** "
+                f"({state}) · {len(query.points)} points\n\n"
+                f"Labels: {labelled or 'none'}"
+                f"{f', unlabelled {unlabelled}' if unlabelled else ''}\n\n"
+                f"Selected: {int(v.selection.sum())} points\n\n"
+                f"{v.message}")
 
     def _refresh_others(self, v: ClientView) -> None:
         for other in list(self.views.values()):

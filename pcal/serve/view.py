@@ -177,6 +177,14 @@ class Camera:
         v = 0.5 + local[:, 1] / safe / (2 * half_height)
         return np.column_stack([u, v]), depth > 1e-6
 
+    def ray(self, screen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(origin, direction) in the world of the ray through screen position ``screen``
+        (0..1, origin top left): the inverse of :meth:`screen`."""
+        half_height = np.tan(self.fov / 2)
+        local = np.array([(screen[0] - 0.5) * 2 * half_height * self.aspect,
+                          (screen[1] - 0.5) * 2 * half_height, 1.0])
+        return np.asarray(self.position, np.float64), self.rotation() @ local
+
 
 def in_rectangle(camera: Camera, xyz: np.ndarray, corner_a: tuple[float, float],
                  corner_b: tuple[float, float]) -> np.ndarray:
@@ -184,6 +192,20 @@ def in_rectangle(camera: Camera, xyz: np.ndarray, corner_a: tuple[float, float],
     screen, ahead = camera.screen(xyz)
     low, high = np.minimum(corner_a, corner_b), np.maximum(corner_a, corner_b)
     return ahead & np.all((screen >= low) & (screen <= high), axis=1)
+
+
+def in_polygon(camera: Camera, xyz: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """(N,) bool: points that project inside the screen ``polygon`` ((M, 2), closed by its
+    last edge; even-odd rule), a lasso."""
+    screen, ahead = camera.screen(xyz)
+    x, y = screen[:, 0], screen[:, 1]
+    inside = np.zeros(len(xyz), bool)
+    for (x0, y0), (x1, y1) in zip(polygon, np.roll(polygon, -1, axis=0)):
+        crosses = (y0 > y) != (y1 > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            at = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+        inside ^= crosses & (x < at)
+    return ahead & inside
 
 
 def near_ray(xyz: np.ndarray, origin: np.ndarray, direction: np.ndarray,
