@@ -521,3 +521,20 @@ def test_brush_strokes_and_a_lasso_select_and_subtract_while_dragging(browser, s
         stop_server(server)
     labels = record_of(dataset, store).labels[query_points(dataset, store)[0]]
     assert (labels == 4).sum() == lassoed and (labels == 6).sum() == total - lassoed
+
+
+def test_class_keys_work_while_the_scan_dropdown_has_focus(browser, two_scans):
+    dataset, store = two_scans
+    key = class_keys(dataset)
+    server, address = start_server(dataset.root, store.root)
+    try:
+        page = open_page(browser, address)
+        wait_for_text(page, r"Scan 00/000000 · voxel 1 of 2 \(open\)")
+        scans = page.locator('input[role="combobox"][value="00/000000 (0/2)"]')
+        scans.click()
+        page.keyboard.press("Escape")  # the list closed, the dropdown still focused
+        assert scans.evaluate("e => e === document.activeElement")
+        page.keyboard.press(key[1])
+        wait_for_text(page, "1 of 4 voxels saved")
+    finally:
+        stop_server(server)

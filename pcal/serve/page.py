@@ -54,7 +54,9 @@ VIEWS = ("free", "top", "side")
 HALO_SCALE, HALO_BEHIND = 1.8, 0.02
 #: A script the page runs (from an image's error handler: viser draws HTML, not scripts): while
 #: the websocket is down, a notice in large type covers the page and keys are held back, not
-#: lost silently; viser reconnects by itself and the notice goes.
+#: lost silently (viser reconnects by itself and the notice goes); and a key pressed on a
+#: control that is not a text field (the Scan or tool dropdown, whose typing would only filter
+#: its list) goes to the page's keys.
 OFFLINE_GUARD = """<img src="data:," style="display:none" onerror="if (!window.pcalOffline) {
 window.pcalOffline = true;
 const veil = document.createElement('div');
@@ -70,6 +72,16 @@ const offline = () => [...document.querySelectorAll('div')].some((d) =>
 setInterval(() => { veil.style.display = offline() ? 'flex' : 'none'; }, 250);
 window.addEventListener('keydown', (e) => {
   if (offline()) { e.preventDefault(); e.stopImmediatePropagation(); }
+}, true);
+const own = ['ArrowUp', 'ArrowDown', 'Enter', 'Escape', 'Tab', ' '];
+window.addEventListener('keydown', (e) => {
+  const t = e.target;
+  if (!e.isTrusted || !(t instanceof HTMLInputElement) || own.includes(e.key) ||
+      !(t.readOnly || t.getAttribute('role') === 'combobox')) return;
+  e.preventDefault(); e.stopImmediatePropagation(); t.blur();
+  document.body.dispatchEvent(new KeyboardEvent('keydown', {key: e.key, code: e.code,
+    shiftKey: e.shiftKey, ctrlKey: e.ctrlKey, altKey: e.altKey, metaKey: e.metaKey,
+    bubbles: true}));
 }, true);
 }">"""
 KEY_HELP = """**Keys** (click the scene first)
