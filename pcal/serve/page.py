@@ -124,6 +124,8 @@ class ClientView:
     heights: tuple[float, float] = SLICE_RANGE
     rest: str = "faded"
     camera_view: str = "free"
+    #: What the dimmed whole scan was last drawn for (scan, colouring, point size).
+    drawn_scan: tuple = ()
     #: The selection tool, and the lasso's path while one is drawn.
     tool: str = "rectangle"
     lasso: list = field(default_factory=list)
@@ -500,21 +502,24 @@ class LabellingPage:
 
     def _draw_surroundings(self, v: ClientView) -> None:
         """The scan about the voxel: inside the neighbourhood box (and its height slice) in
-        full colour, the rest dimmed or hidden; the box's edges."""
+        full colour and larger, over the whole scan dimmed (sent once per scan, colouring
+        and point size: a voxel's move sends only its box) or hidden; the box's edges."""
         work = self._work(v)
         points = work.scan.points
         if v.color_mode == "prediction" and work.predicted is not None:
             colors = view.class_rgb(work.predicted, self.colors)
         else:
             colors = view.intensity_rgb(points[:, 3])
+        drawn = (v.scan_id, v.color_mode, v.point_scale)
+        if v.drawn_scan != drawn:
+            self._points(v, "/scan", points[:, :3], (colors * view.SCAN_DIMMING).astype(np.uint8),
+                         SCAN_POINT * v.point_scale)
+            v.drawn_scan = drawn
+        if "/scan" in v.nodes:
+            v.nodes["/scan"].visible = v.rest == "faded"
         center = self._query(v).center
         near = view.in_box(points[:, :3], center, v.box, v.heights)
-        inside = view.in_box(points[:, :3], center, v.box)
-        rest = ~inside if v.rest == "faded" else np.zeros(len(points), bool)
         self._points(v, "/near", points[near, :3], colors[near], NEAR_POINT * v.point_scale)
-        self._points(v, "/scan", points[rest, :3],
-                     (colors[rest] * view.SCAN_DIMMING).astype(np.uint8),
-                     SCAN_POINT * v.point_scale)
         half = np.full(3, v.box / 2)
         v.client.scene.add_line_segments(
             "/box", view.box_edges(center - half, center + half), view.BOX_RGB,
