@@ -29,6 +29,7 @@ from pcal.experiments.results import (
     fmt,
     gain_of_longer,
     mious,
+    start_mious,
 )
 from pcal.experiments.simulated import SIMULATED_TASKS
 from pcal.fileio import atomic_write_text
@@ -108,9 +109,12 @@ def claims_of(task: str, table: Table) -> list[Claim]:
         return difference(mious(table, a), mious(table, b))
 
     rows = {row["cell"]: row for row in cell_rows(table)}
-    found = []
-    for a, b, claim in (("asfda-vcd", "source-only", "ASFDA above Source-only"),
-                        ("ada-vcd", "asfda-vcd", "ADA above ASFDA"),
+    # ASFDA against the very model it started from (its recorded start), not the Source-only
+    # result file, which a fresh checkout may have made again since
+    above_start = difference(mious(table, "asfda-vcd"), start_mious(table, "asfda-vcd"))
+    found = [Claim("ASFDA above Source-only (VCD, points)", task, "> 0", above_start,
+                   ordering(above_start))]
+    for a, b, claim in (("ada-vcd", "asfda-vcd", "ADA above ASFDA"),
                         ("asfda-vcd", "al-vcd", "ASFDA above AL")):
         value = diff(a, b)
         found.append(Claim(f"{claim} (VCD, points)", task, "> 0", value, ordering(value)))

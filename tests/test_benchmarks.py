@@ -54,11 +54,11 @@ def test_the_fair_protocol_gives_active_cells_target_onlys_steps(fair, monkeypat
         "voxels", "online", "k+1")  # the official recipe underneath
 
 
-def _write(results, task, cell, seed, miou):
+def _write(results, task, cell, seed, miou, start_miou=None):
     path = results / "base" / task / cell / f"seed{seed}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     RunResult(cell=cell, seed=seed, val_miou=miou, curve=[miou], loss_curve=[1.0], epochs=1,
-              steps=1, seconds=1.0, threads=[1], config={}).write(path)
+              steps=1, seconds=1.0, threads=[1], config={}, start_miou=start_miou).write(path)
 
 
 def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
@@ -68,8 +68,12 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
                "ada-vcd": 0.55, "ada-random": 0.50, "asfda-vcd+official-lr": 0.2}
     for cell, miou in figures.items():
         for seed in range(3):
+            start = figures["source-only"] + 0.01 * seed if cell.startswith(("asfda", "ada")) \
+                else None
             _write(results, "synthetic-kitti64", cell, seed, miou + 0.01 * seed
-                   + (0.02 * seed if cell == "al-vcd" else 0))
+                   + (0.02 * seed if cell == "al-vcd" else 0), start)
+    _write(results, "synthetic-kitti64", "source-only", 1, 0.45)  # made again since: ASFDA's
+    # claim stays with the model each run started from
     for scale, share in (("many", 0.9), ("many-48", 0.6)):
         for seed in range(3):
             for cell, miou in (("target-only", 0.5), ("al-vcd", 0.5 * share + 0.01 * seed)):

@@ -83,6 +83,13 @@ def mious(table: Table, cell: str) -> dict[int, float]:
             if r.val_miou is not None}
 
 
+def start_mious(table: Table, cell: str) -> dict[int, float]:
+    """seed -> val mIoU in points of the model each run of ``cell`` started from (ASFDA, ADA:
+    its Source-only, as it was when the run began, whatever was made again since)."""
+    return {s: 100 * r.start_miou for s, r in table.get(cell, {}).items()
+            if r.start_miou is not None}
+
+
 def interval(values: Mapping[int, float]) -> Interval | None:
     """The mean of ``values`` over seeds with its 95% interval; None where there is none."""
     return mean_interval(list(values.values())) if values else None
