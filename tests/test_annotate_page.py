@@ -393,14 +393,17 @@ def test_the_focus_view_the_halo_subtracting_the_palette_and_a_key_map(browser, 
 
         faded = _lit(image, background)
         page.keyboard.press("h")  # the scan outside the box hidden
+        wait_for_text(page, "the rest hidden")
         page.wait_for_timeout(1000)
         hidden = _lit(_screen(page), background)
         assert hidden < 0.8 * faded, (hidden, faded)
         page.keyboard.press("t")  # from above: the box's square outline about the voxel
+        wait_for_text(page, "View: top")
         page.wait_for_timeout(1500)
         assert _lit(_screen(page), background) != hidden
 
         page.keyboard.press("f")
+        wait_for_text(page, "View: free")
         page.wait_for_timeout(1500)
         width, height = VIEWPORT["width"], VIEWPORT["height"]
         drag_rectangle(page, (5, 5), (width - 5, height - 5))  # every point of the voxel
@@ -494,11 +497,11 @@ def test_brush_strokes_and_a_lasso_select_and_subtract_while_dragging(browser, s
         total = len(query_points(dataset, store)[0])
         x, y = VIEWPORT["width"] // 2, VIEWPORT["height"] // 2  # the voxel, in the middle
         page.keyboard.press("b")  # the brush: painting while dragging
-        wait_for_text(page, "brush")
+        page.locator('input[role="combobox"][value="brush"]').wait_for()  # the server's tool
         stroke = [(x - 60, y), (x, y), (x + 60, y)]  # begun on the voxel's cube
         _drag_path(page, stroke)
+        wait_for_text(page, r"Selected: [1-9]")  # a stroke across the voxel paints some
         painted = _selected(page)
-        assert painted > 0, "a stroke across the voxel should paint some of its points"
         _drag_path(page, stroke, modifier="Control")  # the same stroke takes them out
         assert _selected(page) < painted
         page.keyboard.down("Shift")  # and a click is still the brush's dab
@@ -507,7 +510,7 @@ def test_brush_strokes_and_a_lasso_select_and_subtract_while_dragging(browser, s
         assert _selected(page) > 0
         page.keyboard.press("Escape")
         page.keyboard.press("b")  # the lasso, begun on the voxel: the left half of the view
-        wait_for_text(page, "lasso")
+        page.locator('input[role="combobox"][value="lasso"]').wait_for()
         bottom = VIEWPORT["height"] - 5
         _drag_path(page, [(x, y - 20), (x, 5), (5, 5), (5, bottom), (x, bottom), (x, y - 15)])
         lassoed = _selected(page)

@@ -659,7 +659,8 @@ class LabellingPage:
                 f"({state}) · {len(query.points)} points\n\n"
                 f"Labels: {labelled or 'none'}"
                 f"{f', unlabelled {unlabelled}' if unlabelled else ''}\n\n"
-                f"Selected: {int(v.selection.sum())} points\n\n"
+                f"Selected: {int(v.selection.sum())} points ({v.tool})\n\n"
+                f"View: {v.camera_view}, box {v.box:g} m, the rest {v.rest}\n\n"
                 f"{v.message}")
 
     def _refresh_others(self, v: ClientView) -> None:
