@@ -205,8 +205,7 @@ class LabellingPage:
         v = self.views.get(camera.client.client_id)
         if v is not None and v.selection.any():
             with self.lock:
-                self._draw_halo(v, self._work(v).scan.points[self._query(v).points[v.selection],
-                                                              :3])
+                self._draw_halo(v)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         self.views.pop(client.client_id, None)
@@ -565,15 +564,15 @@ class LabellingPage:
         elif "/queried" in v.nodes:  # a scan with one voxel: none from the scan before
             v.nodes.pop("/queried").remove()
         query = work.voxels[v.voxel]
-        voxel_xyz = xyz[query.points]
-        self._draw_halo(v, voxel_xyz[v.selection])
-        self._points(v, "/voxel", voxel_xyz, view.class_rgb(query.labels, self.colors),
+        self._draw_halo(v)
+        self._points(v, "/voxel", xyz[query.points], view.class_rgb(query.labels, self.colors),
                      VOXEL_POINT * v.point_scale)
 
-    def _draw_halo(self, v: ClientView, xyz: np.ndarray) -> None:
+    def _draw_halo(self, v: ClientView) -> None:
         """A ring in the selection's colour around each selected point: a wider point just
         behind it as the camera sees it, drawn before the voxel's own points (which keep
         their label colours)."""
+        xyz = self._work(v).scan.points[self._query(v).points[v.selection], :3]
         try:
             eye = np.asarray(v.client.camera.position, np.float64)
         except AssertionError:  # the browser has not reported its camera yet
@@ -639,8 +638,7 @@ class LabellingPage:
     def _refresh_selection(self, v: ClientView) -> None:
         """Redraw what a drag's update changes: the selection's count and halo."""
         v.gui["status"].content = self._status(v)
-        query = self._query(v)
-        self._draw_halo(v, self._work(v).scan.points[query.points[v.selection], :3])
+        self._draw_halo(v)
 
     def _counts(self, query: VoxelQuery) -> np.ndarray:
         """Points of the voxel per class id 0..C."""
