@@ -124,8 +124,10 @@ class ClientView:
     heights: tuple[float, float] = SLICE_RANGE
     rest: str = "faded"
     camera_view: str = "free"
-    #: What the dimmed whole scan was last drawn for (scan, colouring, point size).
+    #: What the dimmed whole scan was last drawn for (scan, colouring, point size), and its
+    #: points' colours then (the box's points take theirs from them).
     drawn_scan: tuple = ()
+    scan_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
     #: The selection tool, and the lasso's path while one is drawn.
     tool: str = "rectangle"
     lasso: list = field(default_factory=list)
@@ -385,7 +387,7 @@ class LabellingPage:
     def _next_tool(self, v: ClientView, event) -> None:
         v.tool = TOOLS[(TOOLS.index(v.tool) + 1) % len(TOOLS)]
         v.gui["tool"].value = v.tool
-        self._draw_surroundings(v)
+        self._draw_paint_surface(v)
 
     def _choose_tool(self, v: ClientView, event) -> None:
         tool = v.gui["tool"].value
@@ -393,7 +395,7 @@ class LabellingPage:
             raise OptionError("Selection tool", f"{str(tool)[:40]!r} is not one of "
                                                 f"{', '.join(TOOLS)}")
         v.tool = tool
-        self._draw_surroundings(v)
+        self._draw_paint_surface(v)
 
     def _drag(self, v: ClientView, event) -> None:
         """A brush stroke (the points under the pointer, as it moves) or a lasso (its path,
@@ -505,20 +507,22 @@ class LabellingPage:
         and point size: a voxel's move sends only its box) or hidden; the box's edges."""
         work = self._work(v)
         points = work.scan.points
-        if v.color_mode == "prediction" and work.predicted is not None:
-            colors = view.class_rgb(work.predicted, self.colors)
-        else:
-            colors = view.intensity_rgb(points[:, 3])
         drawn = (v.scan_id, v.color_mode, v.point_scale)
-        if v.drawn_scan != drawn:
-            self._points(v, "/scan", points[:, :3], (colors * view.SCAN_DIMMING).astype(np.uint8),
+        if v.drawn_scan != drawn:  # colours over the whole scan: once, not at every voxel
+            if v.color_mode == "prediction" and work.predicted is not None:
+                v.scan_colors = view.class_rgb(work.predicted, self.colors)
+            else:
+                v.scan_colors = view.intensity_rgb(points[:, 3])
+            self._points(v, "/scan", points[:, :3],
+                         (v.scan_colors * view.SCAN_DIMMING).astype(np.uint8),
                          SCAN_POINT * v.point_scale)
             v.drawn_scan = drawn
         if "/scan" in v.nodes:
             v.nodes["/scan"].visible = v.rest == "faded"
         center = self._query(v).center
         near = view.in_box(points[:, :3], center, v.box, v.heights)
-        self._points(v, "/near", points[near, :3], colors[near], NEAR_POINT * v.point_scale)
+        self._points(v, "/near", points[near, :3], v.scan_colors[near],
+                     NEAR_POINT * v.point_scale)
         half = np.full(3, v.box / 2)
         v.client.scene.add_line_segments(
             "/box", view.box_edges(center - half, center + half), view.BOX_RGB,
