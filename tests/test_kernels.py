@@ -90,6 +90,15 @@ def _norm_step(norm, feats, grad):
     return out.detach(), grads, norm.running_mean.clone(), norm.running_var.clone()
 
 
+def _near(value, reference, torch32, rtol, atol):
+    """``value`` within (rtol, atol) of the float64 ``reference``, or at most twice as far
+    from it as torch's own float32 result ``torch32`` (a batch of two nearly equal rows is
+    ill-conditioned: there float32 itself cannot hold the tolerance)."""
+    value, torch32 = value.double(), torch32.double()
+    return (torch.allclose(value, reference, rtol=rtol, atol=atol)
+            or (value - reference).abs().max() <= 2 * (torch32 - reference).abs().max())
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 10_000), st.integers(2, 3000), st.sampled_from([1, 3, 8, 24, 64]),
        st.floats(-50, 50), st.sampled_from([0.1, None]))
@@ -103,19 +112,19 @@ def test_the_compiled_batch_norm_matches_torchs(seed, rows, channels, centre, mo
     with torch.no_grad():
         norm.weight.uniform_(0.5, 2, generator=g)
         norm.bias.uniform_(-1, 1, generator=g)
-    reference = copy.deepcopy(norm).double()
+    reference, torch32 = copy.deepcopy(norm).double(), copy.deepcopy(norm)
     assert ops._compiled(feats)
     for _ in range(2):  # the running statistics over two batches
         compiled = _norm_step(norm, feats, grad)
         with kernels.torch_path():
             expected = _norm_step(reference, feats.double(), grad.double())
-    out, grads, mean, var = compiled
-    out_ref, grads_ref, mean_ref, var_ref = expected
-    assert torch.allclose(out.double(), out_ref, rtol=1e-4, atol=1e-4)
-    for a, b in zip(grads, grads_ref):
-        assert torch.allclose(a.double(), b, rtol=1e-3, atol=1e-3 * rows ** 0.5)
-    assert torch.allclose(mean.double(), mean_ref, rtol=1e-5, atol=1e-4)
-    assert torch.allclose(var.double(), var_ref, rtol=1e-4, atol=1e-4)
+            float32 = _norm_step(torch32, feats, grad)
+    (out, grads, mean, var), (out_ref, grads_ref, mean_ref, var_ref) = compiled, expected
+    assert _near(out, out_ref, float32[0], rtol=1e-4, atol=1e-4)
+    for a, b, c in zip(grads, grads_ref, float32[1]):
+        assert _near(a, b, c, rtol=1e-3, atol=1e-3 * rows ** 0.5)
+    assert _near(mean, mean_ref, float32[2], rtol=1e-5, atol=1e-4)
+    assert _near(var, var_ref, float32[3], rtol=1e-4, atol=1e-4)
     assert norm.num_batches_tracked == reference.num_batches_tracked == 2
 
 

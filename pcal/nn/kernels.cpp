@@ -63,35 +63,47 @@ inline void rows_block(const float* const* x, float* const* a, const float* w, i
 
 constexpr int64_t kAhead = 16;  // pairs ahead whose input rows are prefetched
 
-// The pairs [lo, hi) of one segment (weight w, ci x co), R at a time, CW vectors a pass.
+// The pairs [p, p + n) (n < R) of one segment, a block of n rows, columns [col, col + 8 * CW).
+template <int CW, int R>
+void tail_block(const float* feats, int64_t ci, const float* w, int64_t co, const int32_t* src,
+                const int32_t* dst, int64_t p, int64_t n, int64_t col, float* out) {
+  if constexpr (R > 1) {
+    if (n == R - 1) {
+      const float* x[R - 1];
+      float* a[R - 1];
+      for (int r = 0; r < R - 1; ++r) {
+        x[r] = feats + static_cast<int64_t>(src[p + r]) * ci;
+        a[r] = out + static_cast<int64_t>(dst[p + r]) * co + col;
+      }
+      rows_block<CW, R - 1>(x, a, w + col, ci, co);
+    } else {
+      tail_block<CW, R - 1>(feats, ci, w, co, src, dst, p, n, col, out);
+    }
+  }
+}
+
+// The pairs [lo, hi) of one segment (weight w, ci x co): for each CW vectors of columns (the
+// weight's columns stay in the L1 cache), the pairs R at a time, then the last n < R as a
+// block of n.
 template <int CW, int R>
 void segment_sum(const float* feats, int64_t ci, const float* w, int64_t co,
                  const int32_t* src, const int32_t* dst, int64_t lo, int64_t hi, float* out) {
   const float* x[R];
   float* a[R];
-  int64_t p = lo;
-  for (; p + R <= hi; p += R) {
-    for (int r = 0; r < R; ++r) {
-      x[r] = feats + static_cast<int64_t>(src[p + r]) * ci;
-      a[r] = out + static_cast<int64_t>(dst[p + r]) * co;
-      if (p + kAhead + r < hi)  // the rows of a later block, on their way to the cache
-        _mm_prefetch(reinterpret_cast<const char*>(
-                         feats + static_cast<int64_t>(src[p + kAhead + r]) * ci),
-                     _MM_HINT_T0);
+  for (int64_t col = 0; col < co; col += 8 * CW) {
+    int64_t p = lo;
+    for (; p + R <= hi; p += R) {
+      for (int r = 0; r < R; ++r) {
+        x[r] = feats + static_cast<int64_t>(src[p + r]) * ci;
+        a[r] = out + static_cast<int64_t>(dst[p + r]) * co + col;
+        if (col == 0 && p + kAhead + r < hi)  // the rows of a later block, on their way
+          _mm_prefetch(reinterpret_cast<const char*>(
+                           feats + static_cast<int64_t>(src[p + kAhead + r]) * ci),
+                       _MM_HINT_T0);
+      }
+      rows_block<CW, R>(x, a, w + col, ci, co);
     }
-    for (int64_t col = 0; col < co; col += 8 * CW) {
-      float* ac[R];
-      for (int r = 0; r < R; ++r) ac[r] = a[r] + col;
-      rows_block<CW, R>(x, ac, w + col, ci, co);
-    }
-  }
-  for (; p < hi; ++p) {
-    const float* x1[1] = {feats + static_cast<int64_t>(src[p]) * ci};
-    float* a1 = out + static_cast<int64_t>(dst[p]) * co;
-    for (int64_t col = 0; col < co; col += 8 * CW) {
-      float* ac[1] = {a1 + col};
-      rows_block<CW, 1>(x1, ac, w + col, ci, co);
-    }
+    tail_block<CW, R>(feats, ci, w, co, src, dst, p, hi - p, col, out);
   }
 }
 

@@ -91,8 +91,9 @@ class _CompiledPairConv(torch.autograd.Function):
 
 
 def _tile_rows(channels: int) -> int:
-    """The compiled kernel's rows a tile for sums of ``channels`` wide: 16 KB of them."""
-    return max(16, 4096 // channels)
+    """The compiled kernel's rows a tile for sums of ``channels`` wide: 64 KB of them (a
+    tile's rows stay in the L2 cache while its offsets' weights pass over them)."""
+    return max(16, 16384 // channels)
 
 
 def _compiled(feats: torch.Tensor) -> bool:
