@@ -204,6 +204,20 @@ def test_points_project_where_a_pinhole_camera_puts_them():
     assert ahead.tolist() == [True, True, True, False]
 
 
+def test_a_camera_looking_at_a_point_matches_the_browsers_axes():
+    camera = view.Camera.looking_at((0, 0, 0), (5, 0, 0), fov=np.pi / 2, aspect=2.0)
+    assert np.allclose(camera.rotation(), looking_along_x().rotation())
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(
+    lambda q: np.linalg.norm(q) > 0.1))
+def test_a_cameras_orientation_survives_the_round_trip_through_its_matrix(q):
+    camera = view.Camera(np.zeros(3), np.array(q) / np.linalg.norm(q), 1.0, 1.0)
+    again = view.Camera(np.zeros(3), view.wxyz_of(camera.rotation()), 1.0, 1.0)
+    assert np.allclose(again.rotation(), camera.rotation(), atol=1e-9)
+
+
 def test_a_rectangle_picks_the_points_it_covers_on_screen():
     camera = looking_along_x()
     xyz = np.array([[5.0, 1, 0], [5, -1, 0], [-5, 1, 0]])

@@ -158,6 +158,26 @@ class Camera:
     fov: float
     aspect: float
 
+    @classmethod
+    def looking_at(cls, position, look_at, fov: float, aspect: float,
+                   up=(0.0, 0.0, 1.0)) -> Camera:
+        """The camera at ``position`` looking at ``look_at`` with world ``up`` at the top of
+        its screen, as the browser places one.
+
+        >>> top = Camera.looking_at((0, 0, 5), (0, 0, 0), 1.0, 1.0)
+        >>> top.screen(np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))[0].round(3).tolist()
+        [[0.5, 0.5], [0.5, 0.317]]
+        """
+        position = np.asarray(position, np.float64)
+        forward = np.asarray(look_at, np.float64) - position
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, up)
+        if np.linalg.norm(right) < 1e-9:  # looking along `up`: any right will do
+            right = np.cross(forward, (0.0, 1.0, 0.0))
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        return cls(position, wxyz_of(np.column_stack([right, down, forward])), fov, aspect)
+
     def rotation(self) -> np.ndarray:
         """(3, 3) camera-to-world rotation."""
         w, x, y, z = self.wxyz
@@ -184,6 +204,23 @@ class Camera:
         local = np.array([(screen[0] - 0.5) * 2 * half_height * self.aspect,
                           (screen[1] - 0.5) * 2 * half_height, 1.0])
         return np.asarray(self.position, np.float64), self.rotation() @ local
+
+
+def wxyz_of(rotation: np.ndarray) -> np.ndarray:
+    """The unit quaternion (w, x, y, z) of a (3, 3) rotation matrix."""
+    m = rotation
+    trace = np.trace(m)
+    if trace > 0:
+        s = 2 * np.sqrt(1 + trace)
+        q = [s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(m)))  # the largest diagonal term keeps the root away from 0
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2 * np.sqrt(1 + m[i, i] - m[j, j] - m[k, k])
+        q = np.zeros(4)
+        q[0], q[1 + i] = (m[k, j] - m[j, k]) / s, s / 4
+        q[1 + j], q[1 + k] = (m[j, i] + m[i, j]) / s, (m[k, i] + m[i, k]) / s
+    return np.asarray(q, np.float64)
 
 
 def in_rectangle(camera: Camera, xyz: np.ndarray, corner_a: tuple[float, float],
