@@ -114,6 +114,16 @@ def train_cmd(
                                       "spvcnn.")] = None,
     width: Annotated[float | None, _opt("Channel width multiplier (default 1.0; 0.5 or 0.25 "
                                         "for CPU). E.g. --width 0.5.")] = None,
+    range_rows: Annotated[int | None, _opt("salsanext: the range image's rows, elevation "
+                                           "bins (default 64). E.g. --range-rows 40.")] = None,
+    range_cols: Annotated[int | None, _opt("salsanext: the range image's columns, azimuth "
+                                           "bins (default 1024). E.g. --range-cols 512.")
+                          ] = None,
+    fov_up: Annotated[float | None, _opt("salsanext: the top of the vertical field of view, "
+                                         "degrees (default 3). E.g. --fov-up 7.")] = None,
+    fov_down: Annotated[float | None, _opt("salsanext: the bottom of the vertical field of "
+                                           "view, degrees (default -25). E.g. --fov-down "
+                                           "-16.")] = None,
     outputs: Annotated[str | None, _opt(f"{listed(OUTPUTS)} logits: one per class (default), "
                                         "or with class 0 (ignored) as the official code. "
                                         "E.g. --outputs k+1.")] = None,
@@ -172,7 +182,7 @@ def train_cmd(
                                        "on CPU, nccl on CUDA); launches torchrun. E.g. "
                                        "--nproc 2.")] = 1,
 ) -> None:
-    """Train a MinkUNet / SPVCNN: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling), from options or a run config."""  # noqa: E501
+    """Train a MinkUNet / SPVCNN / SalsaNext: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling), from options or a run config."""  # noqa: E501
     from pcal.train.config import command_config
     from pcal.train.loop import fit
 

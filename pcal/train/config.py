@@ -61,13 +61,18 @@ class DataOptions:
 
 @dataclass(frozen=True)
 class ModelOptions:
-    """The network, its channel width, the checkpoint it starts from (ASFDA / ADA), and its
-    outputs (:data:`OUTPUTS`)."""
+    """The network, its channel width, the checkpoint it starts from (ASFDA / ADA), its
+    outputs (:data:`OUTPUTS`), and a range-view network's image (rows, columns, vertical
+    field of view in degrees)."""
 
     name: str = "minkunet"
     width: float = 1.0
     init: str | None = None
     outputs: str = "k"
+    range_rows: int = 64
+    range_cols: int = 1024
+    fov_up: float = 3.0
+    fov_down: float = -25.0
 
 
 @dataclass(frozen=True)
@@ -120,7 +125,9 @@ OPTIONS: dict[str, tuple[str | None, str]] = {
     "voxel_features": ("data", "voxel_features"),
     "augment": ("data", "augment"), "workers": ("data", "workers"),
     "model": ("model", "name"), "width": ("model", "width"), "init": ("model", "init"),
-    "outputs": ("model", "outputs"),
+    "outputs": ("model", "outputs"), "range_rows": ("model", "range_rows"),
+    "range_cols": ("model", "range_cols"), "fov_up": ("model", "fov_up"),
+    "fov_down": ("model", "fov_down"),
     "epochs": ("schedule", "epochs"), "batch_size": ("schedule", "batch_size"),
     "lr": ("schedule", "lr"), "lr_per_sample": ("schedule", "lr_per_sample"),
     "schedule": ("schedule", "name"), "finetune_lr_factor": ("schedule", "finetune_lr_factor"),
@@ -294,6 +301,13 @@ class TrainConfig:
                              (("loss", "clip_grad_norm"), self.loss.clip_grad_norm or 1.0)):
             if not 0 < value < float("inf"):
                 raise OptionError(_option(*where), f"must be a positive number, got {value}")
+        for where, value in ((("model", "range_rows"), self.model.range_rows),
+                             (("model", "range_cols"), self.model.range_cols)):
+            if value < 1:
+                raise OptionError(_option(*where), f"must be at least 1, got {value}")
+        if not self.model.fov_down < self.model.fov_up:
+            raise OptionError("--fov-down", f"must be below --fov-up ({self.model.fov_up}), "
+                                            f"got {self.model.fov_down}")
         if not 0 <= self.loss.label_smoothing < 1:
             raise OptionError("--label-smoothing", f"must be 0 to 1 (not 1), got "
                                                    f"{self.loss.label_smoothing}")
