@@ -16,7 +16,7 @@ from pcal.train.config import TrainConfig
 from pcal.train.data import ScanDataset, collate
 from pcal.train.loop import fit
 from pcal.train.losses import segmentation_loss
-from tests.helpers import small_dataset
+from tests.helpers import SAMPLE_DATA, small_dataset
 
 SMALL = {"range_rows": 32, "range_cols": 128}  # 2 rows left after 4 poolings
 
@@ -123,3 +123,27 @@ def test_a_salsanext_run_records_its_image_and_repeats(tmp_path):
     assert (again.model.name, again.model.range_rows, again.model.range_cols,
             again.model.fov_up) == ("salsanext", 16, 64, 10.0)
     assert results[0] == results[1]
+
+
+def test_an_active_round_with_salsanext_on_the_sample(tmp_path, run_cli):
+    """convert -> train -> select --checkpoint -> annotate -> train ASFDA from the model."""
+    image = ["--model", "salsanext", "--width", "0.25", "--range-rows", "32",
+             "--range-cols", "128", "--batch-size", "2", "--device", "cpu"]
+    data = tmp_path / "k_u"
+    assert run_cli("convert", "--data", SAMPLE_DATA / "kitti64", "--out", data, "--format",
+                   "semantickitti", "--task", "syn2kitti").exit_code == 0
+    source = tmp_path / "source"
+    result = run_cli("train", "--setting", "target-only", "--data", data, "--out", source,
+                     "--epochs", "1", *image)
+    assert result.exit_code == 0, result.output
+    store = tmp_path / "labels"
+    result = run_cli("select", "--checkpoint", source / "best.pt", "--data", data, "--store",
+                     store, "--strategy", "vcd", "--per-round", "2", "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    assert run_cli("annotate", "--data", data, "--store", store, "--oracle").exit_code == 0
+    result = run_cli("train", "--setting", "asfda", "--data", data, "--out", tmp_path / "asfda",
+                     "--init", source / "best.pt", "--epochs", "1", "--budget", "1",
+                     "--per-round", "1", *image)
+    assert result.exit_code == 0, result.output
+    config = json.loads((tmp_path / "asfda" / "config.json").read_text())
+    assert config["model"]["name"] == "salsanext" and config["model"]["range_cols"] == 128
