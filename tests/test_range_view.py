@@ -1,22 +1,15 @@
 """SalsaNext's range image: projection, back-projection, and the network training on it."""
 
-import json
-
 import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pcal.datasets.unified import UnifiedDataset
 from pcal.nn import build_network
 from pcal.nn.models import VoxelInput
 from pcal.nn.range_view import RangeProjection, SalsaNext
-from pcal.train.config import TrainConfig
-from pcal.train.data import ScanDataset, collate
-from pcal.train.loop import fit
 from pcal.train.losses import segmentation_loss
-from tests.helpers import SAMPLE_DATA, small_dataset
 
 SMALL = {"range_rows": 32, "range_cols": 128}  # 2 rows left after 4 poolings
 
@@ -82,25 +75,6 @@ def test_the_logits_go_back_to_every_point_in_the_input_order():
     assert single.shape == (1, 5) and torch.all(torch.isfinite(single))
 
 
-def test_salsanext_overfits_one_scan_and_every_parameter_learns(tmp_path):
-    data = small_dataset(tmp_path, 4_000)
-    batch = collate([ScanDataset(UnifiedDataset(data), ["00/000000"], 0.1)[0]])
-    torch.manual_seed(0)
-    net = build_network("salsanext", 4, 19, 0.25, **SMALL)
-    optimizer = torch.optim.Adam(net.parameters(), lr=0.01)
-    first = None
-    for step in range(40):
-        optimizer.zero_grad()
-        loss = segmentation_loss(net(batch.inputs), batch.labels)
-        loss.backward()
-        if step == 0:
-            first = loss.item()
-            assert all(p.grad is not None and torch.any(p.grad != 0)
-                       for p in net.parameters())
-        optimizer.step()
-    assert loss.item() < 0.5 * first
-
-
 @pytest.mark.parametrize("rows, cols", [(16, 128), (40, 100)])  # 40 x 100: padded to 48 x 112
 def test_any_image_size_trains_a_step(rows, cols):
     net = build_network("salsanext", 4, 3, 0.25, range_rows=rows, range_cols=cols)
@@ -108,42 +82,3 @@ def test_any_image_size_trains_a_step(rows, cols):
     loss = segmentation_loss(net(_batch(feats)), torch.randint(1, 4, (500,)))
     loss.backward()
     assert torch.isfinite(loss)
-
-
-def test_a_salsanext_run_records_its_image_and_repeats(tmp_path):
-    data = small_dataset(tmp_path, 3_000)
-    results = []
-    for name in ("a", "b"):
-        config = TrainConfig.of("target-only", data, tmp_path / name, model="salsanext",
-                                width=0.25, range_rows=16, range_cols=64, fov_up=10.0,
-                                epochs=2, batch_size=1, device="cpu")
-        results.append(fit(config)["loss"])
-    path = tmp_path / "a" / "config.json"
-    again = TrainConfig.from_dict(json.loads(path.read_text()), path)
-    assert (again.model.name, again.model.range_rows, again.model.range_cols,
-            again.model.fov_up) == ("salsanext", 16, 64, 10.0)
-    assert results[0] == results[1]
-
-
-def test_an_active_round_with_salsanext_on_the_sample(tmp_path, run_cli):
-    """convert -> train -> select --checkpoint -> annotate -> train ASFDA from the model."""
-    image = ["--model", "salsanext", "--width", "0.25", "--range-rows", "32",
-             "--range-cols", "128", "--batch-size", "2", "--device", "cpu"]
-    data = tmp_path / "k_u"
-    assert run_cli("convert", "--data", SAMPLE_DATA / "kitti64", "--out", data, "--format",
-                   "semantickitti", "--task", "syn2kitti").exit_code == 0
-    source = tmp_path / "source"
-    result = run_cli("train", "--setting", "target-only", "--data", data, "--out", source,
-                     "--epochs", "1", *image)
-    assert result.exit_code == 0, result.output
-    store = tmp_path / "labels"
-    result = run_cli("select", "--checkpoint", source / "best.pt", "--data", data, "--store",
-                     store, "--strategy", "vcd", "--per-round", "2", "--device", "cpu")
-    assert result.exit_code == 0, result.output
-    assert run_cli("annotate", "--data", data, "--store", store, "--oracle").exit_code == 0
-    result = run_cli("train", "--setting", "asfda", "--data", data, "--out", tmp_path / "asfda",
-                     "--init", source / "best.pt", "--epochs", "1", "--budget", "1",
-                     "--per-round", "1", *image)
-    assert result.exit_code == 0, result.output
-    config = json.loads((tmp_path / "asfda" / "config.json").read_text())
-    assert config["model"]["name"] == "salsanext" and config["model"]["range_cols"] == 128

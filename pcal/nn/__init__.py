@@ -9,7 +9,7 @@ import inspect
 #: is built, so that listing the names (as ``pcal --help`` does) does not load torch. Each
 #: takes a batch of points (a :class:`pcal.nn.models.VoxelInput`) and returns per-point logits.
 MODELS = {"minkunet": ("models", "MinkUNet"), "spvcnn": ("models", "SPVCNN"),
-          "salsanext": ("range_view", "SalsaNext")}
+          "salsanext": ("range_view", "SalsaNext"), "polarnet": ("bev", "PolarNet")}
 
 
 def build_network(name: str, in_channels: int, num_classes: int, width: float = 1.0,

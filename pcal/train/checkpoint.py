@@ -206,6 +206,5 @@ def build_model(config: TrainConfig, num_classes: int) -> torch.nn.Module:
     """The network a config describes (4 input features: x, y, z, intensity; K or K + 1
     outputs)."""
     outputs = num_classes + (config.model.outputs == "k+1")
-    m = config.model
-    return build_network(m.name, 4, outputs, m.width, range_rows=m.range_rows,
-                         range_cols=m.range_cols, fov_up=m.fov_up, fov_down=m.fov_down)
+    options = asdict(config.model)
+    return build_network(options.pop("name"), 4, outputs, options.pop("width"), **options)

@@ -62,8 +62,9 @@ class DataOptions:
 @dataclass(frozen=True)
 class ModelOptions:
     """The network, its channel width, the checkpoint it starts from (ASFDA / ADA), its
-    outputs (:data:`OUTPUTS`), and a range-view network's image (rows, columns, vertical
-    field of view in degrees)."""
+    outputs (:data:`OUTPUTS`), a range-view network's image (rows, columns, vertical field of
+    view in degrees) and a BEV network's polar grid (cells along distance, angle and height;
+    the bounds of distance and height in metres)."""
 
     name: str = "minkunet"
     width: float = 1.0
@@ -73,6 +74,13 @@ class ModelOptions:
     range_cols: int = 1024
     fov_up: float = 3.0
     fov_down: float = -25.0
+    polar_rho_cells: int = 480
+    polar_phi_cells: int = 360
+    polar_z_cells: int = 32
+    polar_rho_min: float = 3.0
+    polar_rho_max: float = 50.0
+    polar_z_min: float = -3.0
+    polar_z_max: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -128,6 +136,8 @@ OPTIONS: dict[str, tuple[str | None, str]] = {
     "outputs": ("model", "outputs"), "range_rows": ("model", "range_rows"),
     "range_cols": ("model", "range_cols"), "fov_up": ("model", "fov_up"),
     "fov_down": ("model", "fov_down"),
+    **{f"polar_{name}": ("model", f"polar_{name}") for name in (
+        "rho_cells", "phi_cells", "z_cells", "rho_min", "rho_max", "z_min", "z_max")},
     "epochs": ("schedule", "epochs"), "batch_size": ("schedule", "batch_size"),
     "lr": ("schedule", "lr"), "lr_per_sample": ("schedule", "lr_per_sample"),
     "schedule": ("schedule", "name"), "finetune_lr_factor": ("schedule", "finetune_lr_factor"),
@@ -301,13 +311,7 @@ class TrainConfig:
                              (("loss", "clip_grad_norm"), self.loss.clip_grad_norm or 1.0)):
             if not 0 < value < float("inf"):
                 raise OptionError(_option(*where), f"must be a positive number, got {value}")
-        for where, value in ((("model", "range_rows"), self.model.range_rows),
-                             (("model", "range_cols"), self.model.range_cols)):
-            if value < 1:
-                raise OptionError(_option(*where), f"must be at least 1, got {value}")
-        if not self.model.fov_down < self.model.fov_up:
-            raise OptionError("--fov-down", f"must be below --fov-up ({self.model.fov_up}), "
-                                            f"got {self.model.fov_down}")
+        self._check_projections()
         if not 0 <= self.loss.label_smoothing < 1:
             raise OptionError("--label-smoothing", f"must be 0 to 1 (not 1), got "
                                                    f"{self.loss.label_smoothing}")
@@ -318,6 +322,20 @@ class TrainConfig:
         if self.active:
             self._check_active()
         return self
+
+    def _check_projections(self) -> None:
+        """The range image's and the polar grid's sizes and bounds."""
+        m = self.model
+        for name in ("range_rows", "range_cols", "polar_rho_cells", "polar_phi_cells",
+                     "polar_z_cells"):
+            if getattr(m, name) < 2:
+                raise OptionError(_option("model", name),
+                                  f"must be at least 2, got {getattr(m, name)}")
+        for low, high in (("fov_down", "fov_up"), ("polar_rho_min", "polar_rho_max"),
+                          ("polar_z_min", "polar_z_max")):
+            if not getattr(m, low) < getattr(m, high):
+                raise OptionError(_option("model", low), f"must be below {_option('model', high)}"
+                                  f" ({getattr(m, high)}), got {getattr(m, low)}")
 
     def _check_active(self) -> None:
         s = self.selection.check()
