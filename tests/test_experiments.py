@@ -64,7 +64,9 @@ def test_cells_are_named_as_the_paper_names_them():
 
 def test_the_recipes_ship_with_the_package_for_every_task_and_setting():
     names = recipe_names()
-    assert len(names) == 2 * len(TASKS) * 5 and "minkunet/syn2kitti/asfda" in names
+    official = [n for n in names if n.split("/")[0] in ("minkunet", "spvcnn")]
+    assert len(official) == 2 * len(TASKS) * 5 and "minkunet/syn2kitti/asfda" in names
+    assert {"salsanext/syn2poss/al", "polarnet/syn2poss/target-only"} <= set(names)
     ada = recipe("minkunet", "syn2kitti", "ada")
     assert (ada.schedule.epochs, ada.selection.rounds_every, ada.model.outputs) == (50, 3, "k+1")
     assert not set(recipe_options("spvcnn", "nus2kitti", "al")) & set(RUN_OPTIONS)

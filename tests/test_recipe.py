@@ -24,7 +24,11 @@ from pcal.train.predictor import Predictor
 from pcal.voxel import first_points, point_cap, voxelize
 from tests.helpers import REPO, small_dataset
 
-CONFIGS = sorted((REPO / "configs").rglob("*.yaml"))
+#: The official code's recipes (its two voxel networks), and pcal's for the paper's range-view
+#: and BEV backbones (no official config).
+CONFIGS = sorted(p for m in ("minkunet", "spvcnn") for p in (REPO / "configs" / m).rglob("*.yaml"))
+BACKBONE_CONFIGS = sorted(p for m in ("salsanext", "polarnet")
+                          for p in (REPO / "configs" / m).rglob("*.yaml"))
 
 
 def tiny(data, out, **kw):
@@ -56,6 +60,24 @@ def test_every_recipe_in_configs_loads_and_builds_its_model():
         assert cfg.num_epochs == (10 if setting in ("source-only", "target-only") else 50)
         assert cfg.data.voxel_features == "first"
         assert cfg.ada.keep_source_forward == (setting == "ada")
+
+
+def test_the_backbones_recipes_take_the_official_training_recipe_and_table_4s_budget():
+    assert len(BACKBONE_CONFIGS) == 2 * 2
+    for path in BACKBONE_CONFIGS:
+        model, setting = path.parts[-3], path.stem
+        assert "No official config" in path.read_text().splitlines()[1], path
+        cfg = load_config(path, data="target_u", out="run").check()
+        assert (cfg.setting, cfg.model.name, cfg.model.outputs) == (setting, model, "k+1")
+        assert cfg.peak_lr() == 0.16 and cfg.loss.over == "points"
+        assert cfg.num_epochs == (10 if setting == "target-only" else 50)
+        if cfg.active:
+            assert (cfg.selection.budget, cfg.rounds) == (10, 5)
+    salsanext = load_config(REPO / "configs/salsanext/syn2poss/al.yaml", data="d", out="r")
+    assert (salsanext.model.range_rows, salsanext.model.fov_up) == (40, 7.0)  # Pandora 40
+    polarnet = load_config(REPO / "configs/polarnet/syn2poss/al.yaml", data="d", out="r")
+    assert (polarnet.model.polar_rho_cells, polarnet.model.polar_phi_cells,
+            polarnet.model.polar_z_cells) == (480, 360, 32)
 
 
 def test_a_config_file_and_the_command_line_combine(tmp_path):
