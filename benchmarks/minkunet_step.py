@@ -1,5 +1,8 @@
 """One MinkUNet training step (forward + cross-entropy on all points + backward + SGD): pcal's
-compiled kernel, pcal's pure-torch path and spconv in the same run.
+compiled kernel, pcal's pure-torch path and spconv in the same run; with ``--models``, the
+range-view and BEV backbones' steps beside it (SalsaNext on a 64 x 1024 range image, PolarNet
+on the 480 x 360 x 32 polar grid; dense 2D convolutions, torch's own), as seconds and scans per
+second of a training epoch at batch 1.
 
 Scans: the real SemanticKITTI scan at 0.05 m, and the simulated kitti64 sample at the
 label-efficiency benchmark's grid (0.2 m). For each scan and width: pcal-compiled (where the
@@ -11,6 +14,7 @@ pcal-torch to pcal-compiled. Each finished cell goes to
 ``benchmarks/results/minkunet_step.json``.
 
     python -m benchmarks.minkunet_step [--widths 0.25 0.5] [--threads 1 2] [--runs 3]
+    python -m benchmarks.minkunet_step --models minkunet salsanext polarnet --widths 0.25
     python -m benchmarks.minkunet_step --device cuda --widths 0.25 0.5 1.0   # a GPU machine
 """
 
@@ -35,6 +39,8 @@ from pcal.nn import build_network, kernels
 from pcal.train.data import Batch, collate, voxelize_scan
 
 RESULTS = Path(__file__).resolve().parent / "results" / "minkunet_step.json"
+#: The range-view and BEV backbones, at their default projections.
+BACKBONES = ("salsanext", "polarnet")
 SAMPLE = Path(__file__).resolve().parents[1] / "data_samples" / "kitti64" / "sequences" / "00"
 SCANS = {"real SemanticKITTI, 0.05 m": (REAL_SEQUENCE, 0.05),
          "simulated kitti64, 0.2 m": (SAMPLE, 0.2)}
@@ -48,11 +54,11 @@ def load_batch(sequence: Path, voxel_size: float) -> Batch:
 
 
 def pcal_step(batch: Batch, width: float, device: str = "cpu",
-              path: str = "compiled") -> Callable[[], None]:
-    """One training step of pcal's MinkUNet on ``batch``; ``path`` torch runs the pure-torch
-    sparse convolution even where the compiled kernel is built."""
+              path: str = "compiled", network: str = "minkunet") -> Callable[[], None]:
+    """One training step of pcal's ``network`` (MinkUNet) on ``batch``; ``path`` torch runs
+    the pure-torch sparse convolution even where the compiled kernel is built."""
     torch.manual_seed(0)
-    model = build_network("minkunet", 4, 19, width)
+    model = build_network(network, 4, 19, width)
     step = _training_step(model, lambda inputs: model(inputs), batch, device)
     if path == "compiled":
         return step
@@ -117,6 +123,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--pairs", type=int, default=2)
+    parser.add_argument("--models", nargs="+", default=["minkunet"],
+                        choices=["minkunet", *BACKBONES],
+                        help="minkunet: pcal-compiled, pcal-torch and spconv; the backbones: "
+                             "pcal's one path")
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
                         help="cuda: one figure per width (no thread counts)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="the JSON results file")
@@ -139,18 +149,25 @@ def main() -> None:
         batch = load_batch(sequence, voxel_size)
         for width in args.widths:
             cell = {"scan": scan, "voxels": len(batch.inputs.coords), "width": width}
-            steps = {_name(f"pcal-{path}", args.device, t):
-                     (pcal_step(batch, width, args.device, path), t)
-                     for path in _pcal_paths(args.device) for t in threads}
+            steps = {}
+            if "minkunet" in args.models:
+                steps = {_name(f"pcal-{path}", args.device, t):
+                         (pcal_step(batch, width, args.device, path), t)
+                         for path in _pcal_paths(args.device) for t in threads}
+            for network in (m for m in args.models if m in BACKBONES):
+                steps.update({_name(network, args.device, t):
+                              (pcal_step(batch, width, args.device, "torch", network), t)
+                              for t in threads})
             baseline = _name("spconv", args.device, 1 if args.device == "cpu" else threads[0])
-            if missing is None:
+            if missing is None and "minkunet" in args.models:
                 steps[baseline] = (spconv_step(batch, width, args.device), threads[0])
             times: dict[str, list[float]] = {name: [] for name in steps}
             for _ in range(args.pairs):
                 for name, (step, count) in steps.items():
                     times[name].append(timed(step, count, args.runs))
             cell["seconds"] = {name: statistics.median(t) for name, t in times.items()}
-            if missing is None:
+            cell["scans_per_s"] = {name: 1 / s for name, s in cell["seconds"].items()}
+            if baseline in cell["seconds"]:
                 base = cell["seconds"][baseline]
                 cell["ratio_to_spconv"] = {name: s / base for name, s in cell["seconds"].items()
                                            if name.startswith("pcal")}
