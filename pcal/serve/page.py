@@ -164,23 +164,26 @@ class LabellingPage:
 
     # ---- per tab set-up -------------------------------------------------------------------
 
-    async def _admit(self, connection) -> None:
+    async def _admit(self, connection) -> bool:
         """At a websocket's handshake (before it can send anything): refuse and close one
-        without the token or from another origin."""
+        without the token or from another origin; returns whether it is admitted."""
         # viser 1.1 keeps the handshake on its connection and offers no public way to it
         socket = self.server._websock_server._live_connections.get(connection.client_id)
         reason = "no connection" if socket is None else guard.refusal(
             self.token, socket.request.path, socket.request.headers)
         if reason is None:
             self.admitted.add(connection.client_id)
-            return
+            return True
         if self.on_refused is not None:
             self.on_refused(reason)
         if socket is not None:
             await socket.close(1008, "refused by pcal")
+        return False
 
     async def _connect(self, client: viser.ClientHandle) -> None:
-        if client.client_id not in self.admitted:
+        # a tab that reconnected while this page was being set up (a restarted server takes
+        # connections before it registers _admit) is let in or refused here
+        if client.client_id not in self.admitted and not await self._admit(client):
             return
         with self.lock:
             first = self._next_open(self.session.scan_ids[0], -1) or \
