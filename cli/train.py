@@ -124,6 +124,10 @@ def train_cmd(
     fov_down: Annotated[float | None, _opt("salsanext: the bottom of the vertical field of "
                                            "view, degrees (default -25). E.g. --fov-down "
                                            "-16.")] = None,
+    range_knn: Annotated[bool | None, _opt(
+        "salsanext: refine each point's prediction from the range image's pixels nearest to "
+        "it in range (SalsaNext's k-nearest-neighbour post-processing; default off).",
+        "--range-knn/--no-range-knn")] = None,
     outputs: Annotated[str | None, _opt(f"{listed(OUTPUTS)} logits: one per class (default), "
                                         "or with class 0 (ignored) as the official code. "
                                         "E.g. --outputs k+1.")] = None,

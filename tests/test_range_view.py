@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from pcal.nn import build_network
 from pcal.nn.models import VoxelInput
-from pcal.nn.range_view import RangeProjection, SalsaNext
+from pcal.nn.range_view import RangeProjection, SalsaNext, knn_log_probabilities
 from pcal.train.losses import segmentation_loss
 
 SMALL = {"range_rows": 32, "range_cols": 128}  # 2 rows left after 4 poolings
@@ -82,3 +82,37 @@ def test_any_image_size_trains_a_step(rows, cols):
     loss = segmentation_loss(net(_batch(feats)), torch.randint(1, 4, (500,)))
     loss.backward()
     assert torch.isfinite(loss)
+
+
+def test_knn_labels_a_hidden_point_by_the_surface_it_lies_on():
+    """A wall at 20 m behind a pole at 5 m that hides one wall point: with the
+    post-processing the hidden point takes the wall's class, the pole keeps its own."""
+    rows, cols = 5, 7
+    ranges = torch.full((1, rows, cols), 20.0)
+    ranges[0, 2, 3] = 5.0  # the pole's pixel
+    logits = torch.zeros(1, 2, rows, cols)
+    logits[0, 0] = 4.0  # the wall: class 0
+    logits[0, :, 2, 3] = torch.tensor([0.0, 4.0])  # the pole: class 1
+    pixel = torch.tensor([2 * cols + 3, 2 * cols + 3, 0])  # the pole, the hidden point, a corner
+    depth = torch.tensor([5.0, 20.0, 20.0])
+    probabilities = knn_log_probabilities(logits, ranges, pixel, depth).exp()
+    assert probabilities.argmax(dim=1).tolist() == [1, 0, 0]
+    assert torch.allclose(probabilities.sum(dim=1), torch.ones(3))
+    assert torch.allclose(probabilities[0], logits[0, :, 2, 3].softmax(0))  # only its own
+
+
+def test_knn_is_a_switch_of_evaluation_only():
+    torch.manual_seed(0)
+    plain = SalsaNext(4, 5, 0.25, **SMALL)
+    knn = SalsaNext(4, 5, 0.25, **SMALL, range_knn=True)
+    knn.load_state_dict(plain.state_dict())
+    feats = _points(np.random.default_rng(0).normal(0, 10, (300, 3)))
+    plain.train(), knn.train()
+    torch.manual_seed(1)
+    a = plain(_batch(feats))
+    torch.manual_seed(1)
+    assert torch.equal(a, knn(_batch(feats)))  # training: the network's own logits
+    plain.eval(), knn.eval()
+    refined = knn(_batch(feats))
+    assert refined.shape == (300, 5) and torch.allclose(refined.exp().sum(dim=1),
+                                                        torch.ones(300), atol=1e-5)

@@ -5,7 +5,10 @@ sensor's ``fov_up`` and ``fov_down``; columns: azimuth, straight ahead in the mi
 takes the nearest of its points, and its channels are that point's range, x, y, z and
 intensity (standardised) and a validity mask. The network's logits go back to every point
 through its pixel, including the points a nearer one hid. Points above or below the vertical
-field of view go to the top or bottom row.
+field of view go to the top or bottom row. With ``range_knn``, evaluation refines them as
+SalsaNext does (RangeNet++'s k-nearest-neighbour post-processing, :func:`knn_log_probabilities`):
+each point takes the mean probabilities of the pixels of its window nearest to it in range, so a
+point hidden behind a nearer one is labelled by the surface it lies on.
 
 The architecture is the authors' (a context module of three residual blocks, five dilated
 residual blocks with average pooling and 2D dropout, four pixel-shuffle decoder blocks);
@@ -33,6 +36,9 @@ STRIDE = 16
 #: Channels of the context module and the residual blocks 1-5 at width 1.0.
 WIDTHS = (32, 64, 128, 256, 256, 256)
 DROPOUT = 0.2
+#: The k-nearest-neighbour post-processing (RangeNet++'s defaults): neighbours, window side,
+#: the Gaussian's sigma (pixels) and the range cutoff (metres).
+KNN = (5, 5, 1.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -80,6 +86,40 @@ def _nearest_per_pixel(pixel: torch.Tensor, depth: torch.Tensor) -> torch.Tensor
     first = torch.ones(len(order), dtype=torch.bool, device=pixel.device)
     first[1:] = pixel[order[1:]] != pixel[order[:-1]]
     return order[first]
+
+
+def knn_log_probabilities(logits: torch.Tensor, ranges: torch.Tensor, pixel: torch.Tensor,
+                          depth: torch.Tensor) -> torch.Tensor:
+    """(P, C) log of each point's mean class probabilities over the :data:`KNN` pixels of its
+    window nearest to it in range (``logits`` (B, C, H, W), the pixels' ``ranges`` (B, H, W),
+    0 where empty; each point's flat ``pixel`` and ``depth``). As RangeNet++: a neighbour's
+    distance is its range difference times one minus a Gaussian of its offset, the point's own
+    pixel counts at distance 0, neighbours past the cutoff do not count; the mean of the
+    probabilities replaces the original's vote, so that the output stays a distribution for
+    scoring."""
+    k, window, sigma, cutoff = KNN
+    classes, rows, cols = logits.shape[1:]
+    half = window // 2
+    dy, dx = (d.flatten() for d in torch.meshgrid(
+        torch.arange(-half, half + 1, device=pixel.device),
+        torch.arange(-half, half + 1, device=pixel.device), indexing="ij"))
+    row, col = (pixel // cols) % rows, pixel % cols
+    r, c = row[:, None] + dy, col[:, None] + dx
+    inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    flat = ((pixel // (rows * cols))[:, None] * rows + r.clamp(0, rows - 1)) * cols + \
+        c.clamp(0, cols - 1)
+    neighbour = ranges.reshape(-1)[flat]
+    offset_weight = 1 - torch.exp(-(dy ** 2 + dx ** 2).to(depth.dtype) / (2 * sigma ** 2))
+    distance = (neighbour - depth[:, None]).abs() * offset_weight
+    counts = inside & (neighbour > 0) & (distance <= cutoff)
+    counts[:, dy.numel() // 2] = True  # the point's own pixel
+    distance = torch.where(counts, distance, torch.inf)
+    distance[:, dy.numel() // 2] = 0
+    nearest = distance.topk(min(k, dy.numel()), dim=1, largest=False).indices
+    chosen = counts.gather(1, nearest).to(logits.dtype)
+    probabilities = logits.permute(0, 2, 3, 1).reshape(-1, classes).softmax(dim=1)
+    mean = (probabilities[flat.gather(1, nearest)] * chosen[..., None]).sum(dim=1)
+    return (mean / chosen.sum(dim=1, keepdim=True)).clamp_min(1e-12).log()
 
 
 def _conv(cin: int, cout: int, kernel: int, dilation: int = 1) -> nn.Sequential:
@@ -162,11 +202,12 @@ class SalsaNext(nn.Module):
 
     def __init__(self, in_channels: int, num_classes: int, width: float = 1.0,
                  range_rows: int = 64, range_cols: int = 1024, fov_up: float = 3.0,
-                 fov_down: float = -25.0) -> None:
+                 fov_down: float = -25.0, range_knn: bool = False) -> None:
         super().__init__()
         if in_channels != 4:
             raise ValueError("SalsaNext takes points of x, y, z, intensity")
         self.projection = RangeProjection(range_rows, range_cols, fov_up, fov_down)
+        self.knn = range_knn
         c = widths(width)
         self.context = nn.Sequential(ContextBlock(CHANNELS, c[0]), ContextBlock(c[0], c[0]),
                                      ContextBlock(c[0], c[0]))
@@ -184,6 +225,10 @@ class SalsaNext(nn.Module):
         scans = int(batch.coords[:, 0].max()) + 1 if len(batch.coords) else 0
         image, pixel = self.projection.images(batch.point_feats, scan, scans)
         logits = self.classifier(self._unet(image))
+        if self.knn and not self.training:
+            ranges = (image[:, 0] * STDS[0] + MEANS[0]) * image[:, CHANNELS - 1]
+            return knn_log_probabilities(logits, ranges, pixel,
+                                         batch.point_feats[:, :3].norm(dim=1))
         return logits.permute(0, 2, 3, 1).reshape(-1, logits.shape[1]).index_select(0, pixel)
 
     def _unet(self, image: torch.Tensor) -> torch.Tensor:

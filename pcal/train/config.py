@@ -63,8 +63,9 @@ class DataOptions:
 class ModelOptions:
     """The network, its channel width, the checkpoint it starts from (ASFDA / ADA), its
     outputs (:data:`OUTPUTS`), a range-view network's image (rows, columns, vertical field of
-    view in degrees) and a BEV network's polar grid (cells along distance, angle and height;
-    the bounds of distance and height in metres)."""
+    view in degrees; k-nearest-neighbour post-processing in evaluation) and a BEV network's
+    polar grid (cells along distance, angle and height; the bounds of distance and height in
+    metres)."""
 
     name: str = "minkunet"
     width: float = 1.0
@@ -74,6 +75,7 @@ class ModelOptions:
     range_cols: int = 1024
     fov_up: float = 3.0
     fov_down: float = -25.0
+    range_knn: bool = False
     polar_rho_cells: int = 480
     polar_phi_cells: int = 360
     polar_z_cells: int = 32
@@ -135,7 +137,7 @@ OPTIONS: dict[str, tuple[str | None, str]] = {
     "model": ("model", "name"), "width": ("model", "width"), "init": ("model", "init"),
     "outputs": ("model", "outputs"), "range_rows": ("model", "range_rows"),
     "range_cols": ("model", "range_cols"), "fov_up": ("model", "fov_up"),
-    "fov_down": ("model", "fov_down"),
+    "fov_down": ("model", "fov_down"), "range_knn": ("model", "range_knn"),
     **{f"polar_{name}": ("model", f"polar_{name}") for name in (
         "rho_cells", "phi_cells", "z_cells", "rho_min", "rho_max", "z_min", "z_max")},
     "epochs": ("schedule", "epochs"), "batch_size": ("schedule", "batch_size"),
