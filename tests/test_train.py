@@ -257,3 +257,15 @@ def test_evaluation_reports_both_miou_conventions():
     assert result["iou"]["c"] is None
     assert result["miou"] == pytest.approx((4 / 6 + 2 / 4) / 2)
     assert result["miou_absent_as_zero"] == pytest.approx((4 / 6 + 2 / 4) / 3)
+
+
+def test_salsanexts_weighted_cross_entropy_weighs_the_rare_classes_of_the_batch():
+    logits = torch.randn(8, 3, generator=torch.Generator().manual_seed(0))
+    labels = torch.tensor([1, 1, 1, 1, 1, 1, 2, 0])  # six of class 1, one of class 2, ignored
+    target = torch.tensor([0, 0, 0, 0, 0, 0, 1])
+    weight = 1 / (torch.tensor([6 / 7, 1 / 7, 0]) + 0.001)
+    expected = torch.nn.functional.cross_entropy(logits[:7], target, weight=weight)
+    plain = segmentation_loss(logits, labels, "ce")
+    assert torch.allclose(segmentation_loss(logits, labels, "wce+lovasz"),
+                          expected + lovasz_softmax(logits[:7], target))
+    assert not torch.allclose(expected, plain)

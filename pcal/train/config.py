@@ -23,7 +23,7 @@ from pcal.voxel import check_voxel_size
 SUPERVISED = ("source-only", "target-only")
 ACTIVE = ("al", "asfda", "ada")
 SETTINGS = SUPERVISED + ACTIVE
-LOSSES = ("ce", "ce+lovasz")
+LOSSES = ("ce", "ce+lovasz", "wce+lovasz")
 #: Where the loss is taken: on every point, or on the training voxels (each voxel's label
 #: and mask those of its first point, as the official code).
 LOSS_ON = ("points", "voxels")

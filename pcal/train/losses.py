@@ -31,20 +31,35 @@ def lovasz_softmax(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.stack(losses).mean() if losses else logits.sum() * 0.0
 
 
+def class_weights(target: torch.Tensor, columns: int, epsilon: float = 0.001) -> torch.Tensor:
+    """SalsaNext's class weights, 1 / (share + ``epsilon``), from the shares of the labelled
+    points of ``target`` (IGNORE left out) among ``columns`` classes.
+
+    >>> [round(w, 2) for w in class_weights(torch.tensor([0, 0, 0, 1, IGNORE]), 3).tolist()]
+    [1.33, 3.98, 1000.0]
+    """
+    counts = torch.bincount(target[target != IGNORE], minlength=columns).float()
+    return 1 / (counts / counts.sum().clamp_min(1) + epsilon)
+
+
 def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce",
                       label_smoothing: float = 0.0, class_zero: bool = False) -> torch.Tensor:
     """Loss of ``logits`` (P, C) against unified ``labels`` (P,) with 0 = ignored.
 
-    ``kind`` is "ce" or "ce+lovasz" (weights 1 and 1, as the official code); the
-    cross-entropy's targets are smoothed by ``label_smoothing``. With ``class_zero`` the
-    logits are (P, C + 1), class 0 (ignored) first: never a target, but in every softmax.
+    ``kind`` is "ce" or "ce+lovasz" (weights 1 and 1, as the official code), or
+    "wce+lovasz" (SalsaNext's: the cross-entropy weighted per class by 1 / (share + 0.001),
+    the shares those of the labelled points in the batch, since an active run knows no
+    others); the cross-entropy's targets are smoothed by ``label_smoothing``. With
+    ``class_zero`` the logits are (P, C + 1), class 0 (ignored) first: never a target, but in
+    every softmax.
     """
     # unified 1..C -> column 0..C-1 (or 1..C with class_zero); 0 (ignored) -> IGNORE
     target = torch.where(labels > 0, labels - int(not class_zero), IGNORE)
     if not (target != IGNORE).any():
         return logits.sum() * 0.0
-    loss = F.cross_entropy(logits.float(), target, ignore_index=IGNORE,
+    weight = class_weights(target, logits.shape[1]) if kind == "wce+lovasz" else None
+    loss = F.cross_entropy(logits.float(), target, weight=weight, ignore_index=IGNORE,
                            label_smoothing=label_smoothing)
-    if kind == "ce+lovasz":
+    if kind.endswith("+lovasz"):
         loss = loss + lovasz_softmax(logits, target)
     return loss
