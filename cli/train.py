@@ -186,7 +186,7 @@ def train_cmd(
                                        "on CPU, nccl on CUDA); launches torchrun. E.g. "
                                        "--nproc 2.")] = 1,
 ) -> None:
-    """Train a MinkUNet / SPVCNN / SalsaNext: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling), from options or a run config."""  # noqa: E501
+    """Train a MinkUNet / SPVCNN / SalsaNext / PolarNet: fully supervised (Source-only, Target-only) or actively (AL, ASFDA, ADA: rounds of voxel selection and labelling), from options or a run config."""  # noqa: E501
     from pcal.train.config import command_config
     from pcal.train.loop import fit
 
