@@ -292,8 +292,9 @@ void segment_grad_any(const float* feats, int64_t ci, const float* grad, int64_t
 // The blocking for ci x co: CW vectors of co a pass, RC rows of ci (RC * CW + CW + 1 <= 16
 // registers), RC chosen to waste few padded rows (under 7% from 64 rows on).
 SegmentFn grad_for(int64_t ci, int64_t co) {
+  if (co % 16 == 0 && (ci % 6 == 0 || ci >= 64)) return segment_grad<2, 6>;
   if (co % 24 == 0) return segment_grad<3, 4>;
-  if (co % 16 == 0) return ci % 6 == 0 || ci >= 64 ? segment_grad<2, 6> : segment_grad<2, 4>;
+  if (co % 16 == 0) return segment_grad<2, 4>;
   if (co % 8 == 0) return segment_grad<1, 8>;
   return segment_grad_any;
 }
