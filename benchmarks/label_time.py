@@ -238,21 +238,21 @@ class Annotator:
         self.log["keys"] += 1
 
 
-def label_once(browser, data: Path, store: Path, scan: tuple[str, int], voxels: list[Voxel],
-               checkpoint: Path | None, screenshots: Path | None) -> dict:
+def label_once(browser, dataset: UnifiedDataset, store: Path, scan: tuple[str, int],
+               voxels: list[Voxel], checkpoint: Path | None, screenshots: Path | None) -> dict:
     """Label the round once on a fresh copy of the store; returns the annotator's actions,
     the seconds and the share of points labelled right (read from the store)."""
     copy = Path(tempfile.mkdtemp()) / "labels"
     shutil.copytree(store, copy)
     extra = ["--checkpoint", str(checkpoint), "--device", "cpu"] if checkpoint else []
-    server, address = start_server(data, copy, *extra)
+    server, address = start_server(dataset.root, copy, *extra)
     page = None
     try:
         page = open_page(browser, address)
         wait_for_text(page, fr"voxel 1 of {len(voxels)} \(open\)")
         if screenshots is not None:
             take_screenshots(page, screenshots, len(voxels))
-        annotator = Annotator(page, UnifiedDataset(data), len(voxels))
+        annotator = Annotator(page, dataset, len(voxels))
         start = time.perf_counter()
         for number, voxel in enumerate(voxels, start=1):
             annotator.label(number, voxel, checkpoint is not None)
@@ -313,7 +313,7 @@ def main() -> None:
         for run in range(args.runs):
             for name, checkpoint in (("prefilled", args.checkpoint), ("no_prefill", None)):
                 shots = args.screenshots if run == 0 and checkpoint else None
-                runs[name].append(label_once(browser, dataset.root, store, scan, voxels,
+                runs[name].append(label_once(browser, dataset, store, scan, voxels,
                                              checkpoint, shots))
                 print(name, run, runs[name][-1], flush=True)
     summary = {name: {"median_seconds": statistics.median(r["seconds"] for r in rs),

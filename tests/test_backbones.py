@@ -1,14 +1,16 @@
 """The range-view and BEV backbones through pcal's seam: points in, per-point logits out,
 trained, recorded in their runs and used by an active round like the voxel networks."""
 
+import importlib
+import inspect
 import json
 
 import pytest
 import torch
 
 from pcal.datasets.unified import UnifiedDataset
-from pcal.nn import build_network
-from pcal.train.config import TrainConfig
+from pcal.nn import MODELS, build_network
+from pcal.train.config import ModelOptions, TrainConfig
 from pcal.train.data import ScanDataset, collate
 from pcal.train.loop import fit
 from pcal.train.losses import segmentation_loss
@@ -82,3 +84,15 @@ def test_an_active_round_on_the_sample(tmp_path, run_cli, model):
     config = json.loads((tmp_path / "asfda" / "config.json").read_text())
     assert config["model"]["name"] == model
     assert all(config["model"][k] == v for k, v in SMALL[model].items())
+
+
+@pytest.mark.parametrize("model", SMALL)
+def test_the_run_configs_defaults_are_the_networks_own(model):
+    """``ModelOptions`` (imported without torch's networks) repeats each backbone's defaults:
+    a run config that leaves an option out builds the network its authors' defaults give."""
+    module, cls = MODELS[model]
+    network = getattr(importlib.import_module(f"pcal.nn.{module}"), cls)
+    defaults = {name: p.default for name, p in inspect.signature(network).parameters.items()
+                if name not in ("in_channels", "num_classes", "width")}
+    options = ModelOptions()
+    assert defaults == {name: getattr(options, name) for name in defaults}

@@ -8,8 +8,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pcal.nn.bev import MAX_POINTS, PolarGrid, PolarNet, _first_of_column
-from pcal.nn.models import VoxelInput
+from pcal.nn.bev import MAX_POINTS, PolarGrid, PolarNet
+from pcal.nn.models import VoxelInput, first_in_groups
 
 SMALL = {"polar_rho_cells": 32, "polar_phi_cells": 48, "polar_z_cells": 8}
 
@@ -43,7 +43,7 @@ def test_each_column_keeps_its_first_points_up_to_the_cap(n, columns, seed):
     rng = np.random.default_rng(seed)
     column = torch.as_tensor(rng.integers(0, columns, n))
     order = torch.as_tensor(rng.permutation(n))
-    kept = _first_of_column(column, MAX_POINTS, order)
+    kept = first_in_groups(column, MAX_POINTS, order)
     for c in torch.unique(column):
         mine = order[column[order] == c]  # the column's points in `order`
         expected = torch.zeros(n, dtype=torch.bool)

@@ -10,8 +10,9 @@ from pcal.nn import build_network
 from pcal.nn.models import VoxelInput
 from pcal.nn.range_view import RangeProjection, SalsaNext, knn_log_probabilities
 from pcal.train.losses import segmentation_loss
+from tests.test_backbones import SMALL as BACKBONES_SMALL
 
-SMALL = {"range_rows": 32, "range_cols": 128}  # 2 rows left after 4 poolings
+SMALL = BACKBONES_SMALL["salsanext"]
 
 
 def _points(xyz, intensity=None) -> torch.Tensor:

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pcal.nn.models import VoxelInput
+from pcal.nn.models import VoxelInput, first_in_groups
 
 #: Points a column encodes at most (the official ``MAX_PT_PER_ENCODE``).
 MAX_POINTS = 64
@@ -72,20 +72,6 @@ class PolarGrid:
 
     def _shape(self, like: torch.Tensor) -> torch.Tensor:
         return like.new_tensor([self.rho_cells, self.phi_cells, self.z_cells])
-
-
-def _first_of_column(column: torch.Tensor, keep: int, order: torch.Tensor) -> torch.Tensor:
-    """(P,) bool: at most ``keep`` points of each column, the first ones in ``order`` (a
-    permutation of the points)."""
-    order = order[torch.argsort(column[order], stable=True)]
-    sorted_column = column[order]
-    starts = torch.ones(len(order), dtype=torch.bool, device=column.device)
-    starts[1:] = sorted_column[1:] != sorted_column[:-1]
-    position = torch.arange(len(order), device=column.device)
-    rank = position - torch.cummax(torch.where(starts, position, 0), dim=0).values
-    kept = torch.zeros(len(order), dtype=torch.bool, device=column.device)
-    kept[order] = rank < keep
-    return kept
 
 
 class DropBlock(nn.Module):
@@ -165,10 +151,11 @@ class PolarNet(nn.Module):
     """PolarNet on each scan's polar BEV grid (:class:`PolarGrid`); C logits per point."""
 
     def __init__(self, in_channels: int, num_classes: int, width: float = 1.0,
-                 polar_rho_cells: int = 480, polar_phi_cells: int = 360,
-                 polar_z_cells: int = 32, polar_rho_min: float = 3.0,
-                 polar_rho_max: float = 50.0, polar_z_min: float = -3.0,
-                 polar_z_max: float = 1.5) -> None:
+                 polar_rho_cells: int = PolarGrid.rho_cells,
+                 polar_phi_cells: int = PolarGrid.phi_cells,
+                 polar_z_cells: int = PolarGrid.z_cells, polar_rho_min: float = PolarGrid.rho_min,
+                 polar_rho_max: float = PolarGrid.rho_max, polar_z_min: float = PolarGrid.z_min,
+                 polar_z_max: float = PolarGrid.z_max) -> None:
         super().__init__()
         if in_channels != 4:
             raise ValueError("PolarNet takes points of x, y, z, intensity")
@@ -185,13 +172,12 @@ class PolarNet(nn.Module):
 
     def forward(self, batch: VoxelInput) -> torch.Tensor:
         g = self.grid
-        scan = batch.coords[:, 0].index_select(0, batch.inverse)
-        scans = int(batch.coords[:, 0].max()) + 1 if len(batch.coords) else 0
+        scan, scans = batch.point_scans()
         features, cell = g.point_features(batch.point_feats)
         column = (scan * g.rho_cells + cell[:, 0]) * g.phi_cells + cell[:, 1]
         order = (torch.randperm(len(column), device=column.device) if self.training
                  else torch.arange(len(column), device=column.device))
-        kept = _first_of_column(column, MAX_POINTS, order)
+        kept = first_in_groups(column, MAX_POINTS, order)
         codes = self.pointnet(features[kept])
         columns, slot = torch.unique(column[kept], return_inverse=True)
         pooled = codes.new_full((len(columns), codes.shape[1]), -torch.inf)

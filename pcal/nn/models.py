@@ -38,6 +38,26 @@ class VoxelInput:
         return VoxelInput(*(t.to(device, non_blocking=True) for t in
                             (self.coords, self.feats, self.inverse, self.point_feats)))
 
+    def point_scans(self) -> tuple[torch.Tensor, int]:
+        """Each point's scan in the batch (P,), and the number of scans."""
+        scans = int(self.coords[:, 0].max()) + 1 if len(self.coords) else 0
+        return self.coords[:, 0].index_select(0, self.inverse), scans
+
+
+def first_in_groups(group: torch.Tensor, keep: int, order: torch.Tensor) -> torch.Tensor:
+    """(P,) bool: at most ``keep`` points of each ``group`` (P,), the first ones in ``order``
+    (a permutation of the points): a range image's nearest point of each pixel, the points a
+    BEV column encodes."""
+    order = order[torch.argsort(group[order], stable=True)]
+    sorted_group = group[order]
+    starts = torch.ones(len(order), dtype=torch.bool, device=group.device)
+    starts[1:] = sorted_group[1:] != sorted_group[:-1]
+    position = torch.arange(len(order), device=group.device)
+    rank = position - torch.cummax(torch.where(starts, position, 0), dim=0).values
+    kept = torch.zeros(len(order), dtype=torch.bool, device=group.device)
+    kept[order] = rank < keep
+    return kept
+
 
 def _conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(SubmanifoldConv3d(cin, cout, 3), BatchNorm(cout), ReLU(True))

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pcal.nn.models import VoxelInput
+from pcal.nn.models import VoxelInput, first_in_groups
 
 #: The image's channels: range, x, y, z, intensity, validity.
 CHANNELS = 6
@@ -69,7 +69,7 @@ class RangeProjection:
         row, col = self.pixels(xyz)
         pixel = (scan * self.rows + row) * self.cols + col
         depth = xyz.norm(dim=1)
-        nearest = _nearest_per_pixel(pixel, depth)
+        nearest = first_in_groups(pixel, 1, torch.argsort(depth, stable=True))  # ties: first
         values = torch.cat([depth[:, None], point_feats[:, :4]], dim=1)
         values = (values - values.new_tensor(MEANS)) / values.new_tensor(STDS)
         values = torch.cat([values, values.new_ones(len(values), 1)], dim=1)
@@ -77,15 +77,6 @@ class RangeProjection:
         image = image.index_copy(0, pixel[nearest], values[nearest])
         image = image.view(scans, self.rows, self.cols, CHANNELS).permute(0, 3, 1, 2)
         return image.contiguous(), pixel
-
-
-def _nearest_per_pixel(pixel: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-    """Indices of the nearest point of each occupied pixel (ties: the first point)."""
-    by_depth = torch.argsort(depth, stable=True)
-    order = by_depth[torch.argsort(pixel[by_depth], stable=True)]
-    first = torch.ones(len(order), dtype=torch.bool, device=pixel.device)
-    first[1:] = pixel[order[1:]] != pixel[order[:-1]]
-    return order[first]
 
 
 def knn_log_probabilities(logits: torch.Tensor, ranges: torch.Tensor, pixel: torch.Tensor,
@@ -201,8 +192,10 @@ class SalsaNext(nn.Module):
     """SalsaNext on each scan's range image (:class:`RangeProjection`); C logits per point."""
 
     def __init__(self, in_channels: int, num_classes: int, width: float = 1.0,
-                 range_rows: int = 64, range_cols: int = 1024, fov_up: float = 3.0,
-                 fov_down: float = -25.0, range_knn: bool = False) -> None:
+                 range_rows: int = RangeProjection.rows,
+                 range_cols: int = RangeProjection.cols,
+                 fov_up: float = RangeProjection.fov_up,
+                 fov_down: float = RangeProjection.fov_down, range_knn: bool = False) -> None:
         super().__init__()
         if in_channels != 4:
             raise ValueError("SalsaNext takes points of x, y, z, intensity")
@@ -221,8 +214,7 @@ class SalsaNext(nn.Module):
         self.classifier = nn.Conv2d(c[0], num_classes, 1)
 
     def forward(self, batch: VoxelInput) -> torch.Tensor:
-        scan = batch.coords[:, 0].index_select(0, batch.inverse)
-        scans = int(batch.coords[:, 0].max()) + 1 if len(batch.coords) else 0
+        scan, scans = batch.point_scans()
         image, pixel = self.projection.images(batch.point_feats, scan, scans)
         logits = self.classifier(self._unet(image))
         if self.knn and not self.training:
