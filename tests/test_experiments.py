@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
+from pcal.datasets.unified import UnifiedDataset
 from pcal.errors import BadFileError, OptionError
 from pcal.experiments import Cell, Experiment, ExperimentConfig, Run, RunResult, parse_cells
 from pcal.experiments.recipes import RUN_OPTIONS, recipe, recipe_names, recipe_options
@@ -235,6 +236,9 @@ def test_pcal_experiment_plans_runs_and_reports(samples, tmp_path, run_cli):
     for cell in ("Source-only", "Target-only", "AL-vcd", "ASFDA-vcd"):
         assert f"| {cell} | 1 |" in report
     assert "ASFDA-vcd - Source-only" in report
+    result = RunResult.read(tmp_path / "exp" / "results" / "al-vcd" / "seed0.json")
+    assert list(result.class_iou) == UnifiedDataset(samples / "kitti_u").manifest.class_names
+    assert all(v is None or 0 <= v <= 1 for v in result.class_iou.values())
     again = run_cli(*_command(samples, tmp_path / "exp"), "--plan")
     assert "0 of 4 runs to do" in again.stdout
     (samples / "changed.yaml").write_text(EXPERIMENT_YAML.replace("target-only: {epochs: 5}",

@@ -26,8 +26,9 @@ from pcal.stats import Interval, mean_interval, paired_difference
 
 @dataclass(frozen=True)
 class RunResult:
-    """One finished run: its cell and seed, its final val mIoU (0-1) and curves per epoch,
-    what it labelled, what it started from, and what it cost."""
+    """One finished run: its cell and seed, its final val mIoU (0-1), IoU per class (0-1,
+    None: n/a; None for runs made before it was recorded) and curves per epoch, what it
+    labelled, what it started from, and what it cost."""
 
     cell: str
     seed: int
@@ -44,6 +45,7 @@ class RunResult:
     labelled_share: float | None = None
     start_miou: float | None = None
     machine: dict = field(default_factory=dict)
+    class_iou: dict[str, float | None] | None = None
 
     @property
     def parsed(self) -> Cell:

@@ -114,6 +114,7 @@ def result_of(run: Run, cfg: TrainConfig, lines: list[dict], seconds: float) -> 
     start = metrics_of(Path(cfg.model.init).parent)[-1] if cfg.model.init else {}
     return RunResult(
         cell=run.cell.name, seed=run.seed, val_miou=lines[-1].get("val_miou"),
+        class_iou=lines[-1].get("val_iou"),
         curve=[line.get("val_miou") for line in lines],
         loss_curve=[line.get("loss") for line in lines], epochs=len(lines),
         steps=lines[-1]["step"], seconds=round(seconds, 1),

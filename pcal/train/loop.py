@@ -332,8 +332,10 @@ def _end_epoch(cfg, val, predictor: Predictor, optimizer, scaler, metrics: dict,
     if run.initial_val_miou is not None:
         metrics["initial_val_miou"] = run.initial_val_miou
     if val is not None:
-        miou = evaluate_split(predictor, val, "val").miou
+        evaluation = evaluate_split(predictor, val, "val")
+        miou = evaluation.miou
         metrics["val_miou"] = miou if math.isfinite(miou) else None  # None: no labelled point
+        metrics["val_iou"] = dict(zip(evaluation.class_names, evaluation.ious.tolist()))
     # best.pt: the best val mIoU where it is defined, else the lowest training loss
     metrics["best_by"] = "val_miou" if metrics.get("val_miou") is not None else "loss"
     score = metrics["val_miou"] if metrics["best_by"] == "val_miou" else -metrics["loss"]
