@@ -15,11 +15,11 @@ seeds reach 90% within the budgets run.
 from __future__ import annotations
 
 import json
-import math
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 
+from benchmarks import backbone_table
+from benchmarks.claims import MEASURE, Claim, ordering, reaches
 from pcal.experiments.report import budget_rows, cell_rows, share_by_seed
 from pcal.experiments.results import (
     RunResult,
@@ -54,26 +54,6 @@ re-warming it to the from-scratch peak on a few hundred labelled voxels undoes w
 (the earlier protocol's first fine-tuning epoch lost a median 16-18 points); a tenth is the
 usual factor for fine-tuning a trained network. The official rule is the `+official-lr`
 ablation, and a third and three times the factor are the sensitivity rows."""
-#: The verdict of a row that measures the protocol rather than testing a claim.
-MEASURE = "a measure, no claim"
-
-
-@dataclass(frozen=True)
-class Claim:
-    """One row: what is claimed, where, the paper's figure, pcal's, and the verdict."""
-
-    claim: str
-    task: str
-    paper: str
-    value: Interval | None
-    verdict: str
-
-    def to_dict(self) -> dict:
-        return {"claim": self.claim, "task": self.task, "paper": self.paper,
-                "value": None if self.value is None else self.value.to_dict(),
-                "verdict": self.verdict}
-
-
 def load_tables(results: Path) -> dict[str, Table]:
     """task folder (e.g. ``base/synthetic-kitti64``) -> its results by cell."""
     tables: dict[str, list[RunResult]] = {}
@@ -81,26 +61,6 @@ def load_tables(results: Path) -> dict[str, Table]:
         key = f"{path.parents[2].name}/{path.parents[1].name}"
         tables.setdefault(key, []).append(RunResult.read(path))
     return {key: by_cell(rows) for key, rows in tables.items()}
-
-
-def ordering(value: Interval | None) -> str:
-    if value is None:
-        return "not run yet"
-    if value.n < 2 or math.isnan(value.low):
-        return "inconclusive (one seed)"
-    if value.low > 0:
-        return "reproduced"
-    return "not reproduced" if value.high < 0 else "inconclusive"
-
-
-def reaches(value: Interval | None, low: float) -> str:
-    if value is None:
-        return "not run yet"
-    if value.n < 2 or math.isnan(value.low):
-        return "inconclusive (one seed)"
-    if value.low >= low:
-        return "reproduced"
-    return "not reproduced" if value.high < low else "inconclusive"
 
 
 def claims_of(task: str, table: Table) -> list[Claim]:
@@ -191,29 +151,50 @@ def write_claims(results: Path, readme: Path | None = None,
     """Write ``RESULTS.md`` and ``RESULTS.json`` (beside the folder ``results``) from its
     result files, with rows "not run yet" for the ``planned`` task folders (``base/TASK``)
     that have none; with ``readme``, replace its claims section by the table's claims."""
-    tables = load_tables(results)
+    found = load_tables(results)
+    tables = {key: found.get(key, {}) for key in dict.fromkeys([*planned, *found])}
     claims = []
-    for key in dict.fromkeys([*planned, *tables]):
-        table = tables.get(key, {})
+    for key, table in tables.items():
         sizes, slug = key.split("/")
+        if sizes in backbone_table.BACKBONES:
+            continue
         task = _TASKS.get(slug, slug) + ("" if sizes == "base" else f" ({sizes})")
         claims += [*claims_of(task, table), *budget_claims(task, table),
                    *protocol_rows(task, table)]
-    claims += many_scans_claims(tables)
+    claims += many_scans_claims(found)
+    backbone_claims = backbone_table.backbone_claims(tables)
+    claims += backbone_claims
     table_md = markdown(claims)
     atomic_write_text(results.with_suffix(".json"),
                       json.dumps([c.to_dict() for c in claims], indent=1))
-    runs = [r for table in tables.values() for cell in table.values() for r in cell.values()]
+    runs = [r for table in found.values() for cell in table.values() for r in cell.values()]
     hours = sum(r.seconds * max(r.threads or [1]) for r in runs) / 3600
     paths = Counter(r.machine.get("sparse_conv", "pure torch") for r in runs)
     atomic_write_text(results.with_suffix(".md"), "# Label efficiency: the paper's claims\n\n"
                       + PROTOCOL + "\n\n" + (__doc__ or "").split("\n\n", 1)[1] + "\n"
                       + f"{len(runs)} runs finished, {hours:.1f} core-hours; the sparse "
                       "convolution: " + ", ".join(f"{n} runs {p}" for p, n in paths.items())
-                      + " (the paths agree within float32 rounding).\n\n" + table_md)
+                      + " (the paths agree within float32 rounding).\n\n" + table_md
+                      + backbone_section(tables))
     if readme is not None:  # the claims, a column per task; the measures stay in the report
-        copy_into_readme(readme, by_task([c for c in claims if c.verdict != MEASURE]))
+        copy_into_readme(readme, by_task([c for c in claims if c.verdict != MEASURE
+                                          and c not in backbone_claims]),
+                         README_START, README_END)
+        if backbone_table.backbone_tables(tables):
+            copy_into_readme(readme, backbone_table.summary(tables),
+                             backbone_table.README_START, backbone_table.README_END)
     return claims
+
+
+def backbone_section(tables: dict[str, Table]) -> str:
+    """The report's Table 4 section: the summary and the per-class IoU (none where the
+    campaign plans no backbone stage)."""
+    if not backbone_table.backbone_tables(tables):
+        return ""
+    claim = (backbone_table.__doc__ or "").split("\n\n")[1].strip()
+    return ("\n## Table 4: the backbones\n\n" + claim + "\n\n" + backbone_table.summary(tables)
+            + "\nIoU per class (%, the mean over seeds):\n\n"
+            + (backbone_table.class_table(tables) or "(no run yet)\n"))
 
 
 def by_task(claims: list[Claim]) -> str:
@@ -239,8 +220,8 @@ def markdown(claims: list[Claim]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def copy_into_readme(readme: Path, table_md: str) -> None:
-    """Replace the text between the README's claims markers by ``table_md``."""
+def copy_into_readme(readme: Path, table_md: str, start_marker: str, end_marker: str) -> None:
+    """Replace the text between the README's markers by ``table_md``."""
     text = readme.read_text()
-    start, end = text.index(README_START) + len(README_START), text.index(README_END)
+    start, end = text.index(start_marker) + len(start_marker), text.index(end_marker)
     atomic_write_text(readme, text[:start] + "\n" + table_md + text[end:])

@@ -11,7 +11,8 @@ ablation ``+official-lr``. The stages run in the order that answers the most if 
 early: (1) every task's cells at 5 voxels per scan, (2) the fine-tuning rate's ablation and
 sensitivity, (3) the budget curve on synthetic->kitti64, (4, 5) the many-scans regime (480
 target train scans) and its 48-scan reference at the same scale, (6) the second task's
-budget curve.
+budget curve, (7-9) the paper's Table 4: AL with MinkUNet, SalsaNext and PolarNet at 10
+voxels per scan on synthetic->poss40.
 
 Each finished run is a result file under ``results/label_efficiency_PRESET/TASK/CELL/``
 (commit them as they come); a rerun skips them, and a run stopped part-way (``--minutes``,
@@ -90,10 +91,12 @@ class Stage:
 
 @dataclass(frozen=True)
 class Scale:
-    """Simulated data and the options over the recipes that fit them."""
+    """Simulated data and the options over the recipes that fit them; ``data`` names the
+    scale whose simulated data it trains on (None: its own)."""
 
     sizes: SimulatedSizes
     config: ExperimentConfig
+    data: str | None = None
 
 
 @dataclass(frozen=True)
@@ -121,6 +124,16 @@ def _config(width: float, voxel_size: float, batch_size: int, source_epochs: int
                   "lr-high": {"finetune_lr_factor": FINETUNE_LR_FACTOR * 3}})
 
 
+def _backbone(model: str, base: Scale, **options) -> Scale:
+    """``model`` (its ``pcal/configs/MODEL/`` recipes) on ``base``'s data at its width, grid
+    and steps, with ``options`` over the model's recipe (its image or polar grid)."""
+    config = base.config
+    return Scale(base.sizes, ExperimentConfig(
+        model=model, options={**config.options, **options},
+        settings={k: v for k, v in config.settings.items() if k in ("target-only", "al")}),
+        data="base")
+
+
 ALL_TASKS = tuple(SIMULATED_TASKS)
 PAIRED_TASK, SECOND_TASK = "synthetic->kitti64", "kitti64->nuscenes32"
 #: The many-scans regime: 480 target train scans (5 sequences of 120, the last val), out to
@@ -128,20 +141,32 @@ PAIRED_TASK, SECOND_TASK = "synthetic->kitti64", "kitti64->nuscenes32"
 MANY = Scale(SimulatedSizes(64, 600, sequences=5, range_max=10.0),
              _config(0.25, 0.3, 2, source_epochs=60, epochs=50, long_epochs=100))
 MANY_48 = Scale(SimulatedSizes(64, 60, sequences=5, range_max=10.0), MANY.config)
+#: 48 target train + 16 val scans (4 sequences of 16), out to 15 m, a 0.2 m grid
+BASE = Scale(SimulatedSizes(64, 64, sequences=4, range_max=15.0),
+             _config(0.25, 0.2, 2, source_epochs=60, epochs=50, long_epochs=100))
+#: The paper's Table 4 at CPU scale: AL with 10 voxels per scan (5 rounds of 2) on
+#: synthetic->poss40, each backbone at the base scale's width and steps, on its data. SalsaNext's
+#: image is the simulated Pandora's 40 beams by 1024 columns (the sensor has 1800, as the
+#: paper's 1024 of the HDL-64E's 2048); PolarNet's grid keeps the official 0.1 m of distance
+#: per cell out to the data's 15 m (120 cells from 3 m), 2 degrees of angle (180) and 0.28 m
+#: of height (16 cells from -3 to 1.5 m).
+TABLE4_TASK, TABLE4_CELLS = "synthetic->poss40", "target-only,al-vcd@10,al-random@10,al-vcd@20"
+BACKBONES = {"minkunet": _backbone("minkunet", BASE),
+             "salsanext": _backbone("salsanext", BASE, range_cols=1024),
+             "polarnet": _backbone("polarnet", BASE, polar_rho_cells=120, polar_phi_cells=180,
+                                   polar_z_cells=16, polar_rho_max=15.0)}
 PRESETS = {
-    # 48 target train + 16 val scans (4 sequences of 16), out to 15 m, a 0.2 m grid
     "fair": Preset(
-        scales={"base": Scale(SimulatedSizes(64, 64, sequences=4, range_max=15.0),
-                              _config(0.25, 0.2, 2, source_epochs=60, epochs=50,
-                                      long_epochs=100)),
-                "many": MANY, "many-48": MANY_48},
+        scales={"base": BASE, "many": MANY, "many-48": MANY_48, **BACKBONES},
         stages=(Stage("5 voxels per scan", ALL_TASKS, MAIN_CELLS),
                 Stage("fine-tuning rate", (PAIRED_TASK,), LR_CELLS),
                 Stage("budget curve", (PAIRED_TASK,), BUDGET_CELLS),
                 Stage("many scans, the 48-scan reference", (PAIRED_TASK,), MANY_CELLS,
                       scale="many-48"),
                 Stage("many scans", (PAIRED_TASK,), MANY_CELLS, scale="many"),
-                Stage("second budget curve", (SECOND_TASK,), BUDGET_CELLS))),
+                Stage("second budget curve", (SECOND_TASK,), BUDGET_CELLS),
+                *(Stage(f"Table 4, {model}", (TABLE4_TASK,), TABLE4_CELLS, scale=model)
+                  for model in BACKBONES))),
     "tiny": Preset(
         scales={"base": Scale(SimulatedSizes(4, 6, sequences=2, range_max=15.0),
                               _config(0.25, 0.3, 1, source_epochs=2, epochs=13,
@@ -164,12 +189,14 @@ def experiments(preset_name: str, work: Path, results: Path, device: str,
     for stage in stages:
         for task in stage.tasks:
             for seed in stage.seeds:
+                scale = preset.scales[stage.scale]
                 folder = work / stage.scale / task_slug(task) / f"seed{seed}"
-                data = task_data(folder / "data", task)
+                data = task_data(work / (scale.data or stage.scale) / task_slug(task)
+                                 / f"seed{seed}" / "data", task)
                 made.append(Experiment(
                     SIMULATED_TASKS[task].class_map, target=data.target, source=data.source,
                     out=folder, cells=tuple(parse_cells(stage.cells)), seeds=(seed,),
-                    config=preset.scales[stage.scale].config, device=device,
+                    config=scale.config, device=device,
                     results=results / stage.scale / task_slug(task)))
     return made
 
@@ -249,7 +276,7 @@ def main() -> None:
         for task, stage, exp in chosen:
             if not pending(exp):
                 continue
-            make_task_data(exp.out / "data", task, preset.scales[stage.scale].sizes,
+            make_task_data(exp.target.parent, task, preset.scales[stage.scale].sizes,
                            exp.seeds[0])
             try:
                 run_experiment(exp, deadline=deadline,

@@ -6,6 +6,7 @@ import json
 import pytest
 
 from benchmarks import label_efficiency
+from benchmarks.claims import MEASURE
 from benchmarks.label_claims import README_END, README_START, write_claims
 from benchmarks.label_efficiency import PRESETS, experiments
 from pcal.experiments import Cell, Run, RunResult
@@ -175,3 +176,49 @@ def test_the_gpu_check_stops_at_once_without_a_gpu(tmp_path):
                                                                 "OUT": str(tmp_path)})
     assert result.returncode == 3 and "no NVIDIA GPU here" in result.stderr
     assert not any(tmp_path.iterdir())  # nothing half-written
+
+
+def test_table_4_gives_each_backbone_its_claims_classes_and_budget(tmp_path):
+    results = tmp_path / "results"
+    figures = {"minkunet": {"target-only": 0.60, "al-random@10": 0.40, "al-vcd@10": 0.54,
+                            "al-vcd@20": 0.58},
+               "salsanext": {"target-only": 0.50, "al-random@10": 0.36, "al-vcd@10": 0.38,
+                             "al-vcd@20": 0.44}}
+    for model, cells in figures.items():
+        for cell, miou in cells.items():
+            for seed in range(3):
+                path = results / model / "synthetic-poss40" / cell / f"seed{seed}.json"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                value = miou + 0.01 * seed * (cell == "al-vcd@10")
+                RunResult(cell=cell, seed=seed, val_miou=value, curve=[value],
+                          loss_curve=[1.0], epochs=1, steps=1, seconds=1.0, threads=[1],
+                          config={}, class_iou={"car": value, "pole": None}).write(path)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{README_START}\n{README_END}\n<!-- table 4: start -->\nold\n"
+                      "<!-- table 4: end -->\n")
+    claims = write_claims(results, readme, ("minkunet/synthetic-poss40",
+                                            "salsanext/synthetic-poss40",
+                                            "polarnet/synthetic-poss40"))
+    rows = {(c.claim, c.task): c for c in claims}
+    vcd = rows["VCD above Random, AL, 10 voxels/scan (points)", "synthetic->poss40 (MinkUNet)"]
+    assert vcd.verdict == "reproduced" and vcd.value.mean == pytest.approx(15.0)
+    lead = rows["AL-VCD@10 % of Target-only: MinkUNet minus this backbone (points of %)",
+                "synthetic->poss40 (SalsaNext)"]
+    assert lead.verdict == "reproduced" and lead.value.mean == pytest.approx(
+        100 * 0.55 / 0.6 - 100 * 0.39 / 0.5)
+    # MinkUNet reaches 85% at 10 voxels per scan (91%); SalsaNext at neither 10 nor 20 (88%)
+    budget = rows["AL-VCD voxels per scan for 85% of Target-only",
+                  "synthetic->poss40 (MinkUNet)"]
+    assert budget.value.mean == 10
+    salsanext = rows["AL-VCD voxels per scan for 85% of Target-only",
+                     "synthetic->poss40 (SalsaNext)"]  # 76-80% at 10, 88% at 20
+    assert 10 < salsanext.value.mean < 20 and salsanext.verdict == MEASURE
+    assert rows["VCD above Random, AL, 10 voxels/scan (points)",
+                "synthetic->poss40 (PolarNet)"].verdict == "not run yet"
+    report = (tmp_path / "results.md").read_text()
+    assert "| backbone | cell | seeds | car | pole | mIoU |" in report
+    assert "| MinkUNet | AL-vcd@10 | 3 | 55.0 | - | 55.0 |" in report
+    copied = readme.read_text()
+    assert "old" not in copied and "| SalsaNext | 50.0 [50.0, 50.0] | 36.0 [36.0, 36.0] |" \
+        in copied
+    assert "(MinkUNet)" not in copied.split(README_END)[0]  # not in the claims' columns
