@@ -60,8 +60,8 @@ def test_a_run_records_its_projection_and_repeats(tmp_path, model):
 
 @pytest.mark.parametrize("model", SMALL)
 def test_an_active_round_on_the_sample(tmp_path, run_cli, model):
-    """convert -> train -> select --checkpoint -> annotate -> train ASFDA from the model, the
-    backbone and its projection from a config file."""
+    """convert -> train -> select --checkpoint -> annotate -> train ASFDA and ADA from the
+    model, the backbone and its projection from a config file."""
     recipe = tmp_path / "recipe.yaml"
     recipe.write_text(json.dumps({"model": {"name": model, "width": 0.25, **SMALL[model]},
                                   "schedule": {"batch_size": 2}, "device": "cpu"}))
@@ -81,9 +81,14 @@ def test_an_active_round_on_the_sample(tmp_path, run_cli, model):
                      "--out", tmp_path / "asfda", "--init", source / "best.pt", "--epochs", "1",
                      "--budget", "1", "--per-round", "1")
     assert result.exit_code == 0, result.output
-    config = json.loads((tmp_path / "asfda" / "config.json").read_text())
-    assert config["model"]["name"] == model
-    assert all(config["model"][k] == v for k, v in SMALL[model].items())
+    result = run_cli("train", "--config", recipe, "--setting", "ada", "--data", data,
+                     "--source", data, "--out", tmp_path / "ada", "--init", source / "best.pt",
+                     "--epochs", "1", "--budget", "1", "--per-round", "1")
+    assert result.exit_code == 0, result.output
+    for run in ("asfda", "ada"):
+        config = json.loads((tmp_path / run / "config.json").read_text())
+        assert config["model"]["name"] == model
+        assert all(config["model"][k] == v for k, v in SMALL[model].items())
 
 
 @pytest.mark.parametrize("model", SMALL)

@@ -63,14 +63,17 @@ def test_every_recipe_in_configs_loads_and_builds_its_model():
 
 
 def test_the_backbones_recipes_take_the_official_training_recipe_and_table_4s_budget():
-    assert len(BACKBONE_CONFIGS) == 2 * 2
+    assert len(BACKBONE_CONFIGS) == 2 * 5
     for path in BACKBONE_CONFIGS:
         model, setting = path.parts[-3], path.stem
         assert "No official config" in path.read_text().splitlines()[1], path
-        cfg = load_config(path, data="target_u", out="run").check()
+        cfg = load_config(path, data="target_u", out="run", init="src/last.pt",
+                          source="source_u").check()
         assert (cfg.setting, cfg.model.name, cfg.model.outputs) == (setting, model, "k+1")
-        assert cfg.peak_lr() == 0.16 and cfg.loss.over == "points"
-        assert cfg.num_epochs == (10 if setting == "target-only" else 50)
+        assert cfg.peak_lr() == (0.08 if setting == "ada" else 0.16)
+        assert cfg.loss.over == "points"
+        assert cfg.num_epochs == (10 if setting in ("source-only", "target-only") else 50)
+        assert cfg.ada.keep_source_forward == (setting == "ada")
         if cfg.active:
             assert (cfg.selection.budget, cfg.rounds) == (10, 5)
     salsanext = load_config(REPO / "configs/salsanext/syn2poss/al.yaml", data="d", out="r")
