@@ -1,8 +1,8 @@
 """One MinkUNet training step (forward + cross-entropy on all points + backward + SGD): pcal's
 compiled kernel, pcal's pure-torch path and spconv in the same run; with ``--models``, the
-range-view and BEV backbones' steps beside it (SalsaNext on a 64 x 1024 range image, PolarNet
-on the 480 x 360 x 32 polar grid; dense 2D convolutions, torch's own), as seconds and scans per
-second of a training epoch at batch 1.
+other networks' steps beside it on pcal's active path (SPVCNN; SalsaNext on a 64 x 1024 range
+image, PolarNet on the 480 x 360 x 32 polar grid: dense 2D convolutions, torch's own), as
+seconds and scans per second of a training epoch at batch 1.
 
 Scans: the real SemanticKITTI scan at 0.05 m, and the simulated kitti64 sample at the
 label-efficiency benchmark's grid (0.2 m). For each scan and width: pcal-compiled (where the
@@ -14,7 +14,8 @@ pcal-torch to pcal-compiled. Each finished cell goes to
 ``benchmarks/results/minkunet_step.json``.
 
     python -m benchmarks.minkunet_step [--widths 0.25 0.5] [--threads 1 2] [--runs 3]
-    python -m benchmarks.minkunet_step --models minkunet salsanext polarnet --widths 0.25
+    python -m benchmarks.minkunet_step --models minkunet spvcnn salsanext polarnet \
+        --widths 0.25 --out benchmarks/results/backbone_step.json
     python -m benchmarks.minkunet_step --device cuda --widths 0.25 0.5 1.0   # a GPU machine
 """
 
@@ -39,8 +40,8 @@ from pcal.nn import build_network, kernels
 from pcal.train.data import Batch, collate, voxelize_scan
 
 RESULTS = Path(__file__).resolve().parent / "results" / "minkunet_step.json"
-#: The range-view and BEV backbones, at their default projections.
-BACKBONES = ("salsanext", "polarnet")
+#: The other networks, SalsaNext and PolarNet at their default projections.
+BACKBONES = ("spvcnn", "salsanext", "polarnet")
 SAMPLE = Path(__file__).resolve().parents[1] / "data_samples" / "kitti64" / "sequences" / "00"
 SCANS = {"real SemanticKITTI, 0.05 m": (REAL_SEQUENCE, 0.05),
          "simulated kitti64, 0.2 m": (SAMPLE, 0.2)}
@@ -125,8 +126,8 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=2)
     parser.add_argument("--models", nargs="+", default=["minkunet"],
                         choices=["minkunet", *BACKBONES],
-                        help="minkunet: pcal-compiled, pcal-torch and spconv; the backbones: "
-                             "pcal's one path")
+                        help="minkunet: pcal-compiled, pcal-torch and spconv; the others: "
+                             "pcal's active path")
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
                         help="cuda: one figure per width (no thread counts)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="the JSON results file")
@@ -156,7 +157,7 @@ def main() -> None:
                          for path in _pcal_paths(args.device) for t in threads}
             for network in (m for m in args.models if m in BACKBONES):
                 steps.update({_name(network, args.device, t):
-                              (pcal_step(batch, width, args.device, "torch", network), t)
+                              (pcal_step(batch, width, args.device, "compiled", network), t)
                               for t in threads})
             baseline = _name("spconv", args.device, 1 if args.device == "cpu" else threads[0])
             if missing is None and "minkunet" in args.models:

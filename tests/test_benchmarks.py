@@ -222,3 +222,15 @@ def test_table_4_gives_each_backbone_its_claims_classes_and_budget(tmp_path):
     assert "old" not in copied and "| SalsaNext | 50.0 [50.0, 50.0] | 36.0 [36.0, 36.0] |" \
         in copied
     assert "(MinkUNet)" not in copied.split(README_END)[0]  # not in the claims' columns
+
+
+def test_the_models_table_has_every_network_with_its_step():
+    from benchmarks.models_table import table
+    from pcal.nn import MODELS
+
+    steps = {"cells": [{"scan": "real SemanticKITTI, 0.05 m", "width": 0.25,
+                        "seconds": {"pcal-compiled 1 thr": 1.234, "salsanext 2 thr": 0.3}}]}
+    rows = table(steps).splitlines()[2:]
+    assert [row.split("`")[1] for row in rows] == list(MODELS)
+    assert rows[0].endswith("| 1.23 s / - |") and rows[2].endswith("| - / 0.30 s |")
+    assert "range image, 64 x 1024" in rows[2] and "480 x 360 x 32" in rows[3]
