@@ -154,18 +154,28 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> tile_pairs(const at::Tensor& src,
               "tile_pairs: bounds span the pairs");
   at::Tensor ptr = at::zeros({tiles * segments + 1}, s.options());
   int64_t* pp = ptr.data_ptr<int64_t>();
+  // a row's tile: a shift where the tile is a power of two (as pcal's are), else a division
+  const bool pow2 = (tile & (tile - 1)) == 0;
+  const int shift = pow2 ? __builtin_ctzll(static_cast<uint64_t>(tile)) : 0;
+  const auto tile_of = [=](int64_t row) { return pow2 ? row >> shift : row / tile; };
   // threads take whole segments: a segment's counts (t * S + g) are its own
   at::parallel_for(0, segments, 1, [&](int64_t first, int64_t last) {
-    std::vector<int64_t> seen(rows, -1);  // the last segment that wrote each row
+    std::vector<int32_t> seen(rows, -1);  // the last segment that wrote each row
     std::vector<int64_t> count(tiles);
     for (int64_t g = first; g < last; ++g) {
       std::fill(count.begin(), count.end(), 0);
+      bool valid = true;
       for (int64_t p = bp[g]; p < bp[g + 1]; ++p) {
-        TORCH_CHECK(dp[p] >= 0 && dp[p] < rows, "tile_pairs: a destination out of range");
-        TORCH_CHECK(seen[dp[p]] != g, "tile_pairs: two pairs of one row in one segment");
-        seen[dp[p]] = g;
-        ++count[dp[p] / tile];
+        const int64_t row = dp[p];
+        if (row < 0 || row >= rows || seen[row] == g) {
+          valid = false;
+          break;
+        }
+        seen[row] = static_cast<int32_t>(g);
+        ++count[tile_of(row)];
       }
+      TORCH_CHECK(valid, "tile_pairs: a destination out of range, or two pairs of one row in "
+                  "one segment");
       for (int64_t t = 0; t < tiles; ++t) pp[t * segments + g + 1] = count[t];
     }
   });
@@ -179,7 +189,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> tile_pairs(const at::Tensor& src,
     for (int64_t g = first; g < last; ++g) {
       for (int64_t t = 0; t < tiles; ++t) next[t] = pp[t * segments + g];
       for (int64_t p = bp[g]; p < bp[g + 1]; ++p) {
-        const int64_t at = next[dp[p] / tile]++;
+        const int64_t at = next[tile_of(dp[p])]++;
         so[at] = static_cast<int32_t>(sp[p]);
         dout[at] = static_cast<int32_t>(dp[p]);
       }

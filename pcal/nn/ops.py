@@ -91,9 +91,10 @@ class _CompiledPairConv(torch.autograd.Function):
 
 
 def _tile_rows(channels: int) -> int:
-    """The compiled kernel's rows a tile for sums of ``channels`` wide: 64 KB of them (a
-    tile's rows stay in the L2 cache while its offsets' weights pass over them)."""
-    return max(16, 16384 // channels)
+    """The compiled kernel's rows a tile for sums of ``channels`` wide: a power of two, up to
+    64 KB of them (a tile's rows stay in the L2 cache while its offsets' weights pass over
+    them; layers of close widths share one tiling of a plan's pairs)."""
+    return 1 << max(4, (16384 // channels).bit_length() - 1)
 
 
 def _compiled(feats: torch.Tensor) -> bool:
