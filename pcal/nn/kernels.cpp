@@ -214,7 +214,11 @@ at::Tensor neighbour_sum(const at::Tensor& feats, const at::Tensor& weight,
   TORCH_CHECK(ptr.numel() == tiles * segments + 1, "neighbour_sum: ptr does not match");
   const at::Tensor f = feats.contiguous(), w = weight.contiguous();
   const at::Tensor k = seg_k.to(at::kLong).contiguous(), pt = ptr.contiguous();
-  at::Tensor out = base ? base->contiguous().clone() : at::zeros({rows, co}, f.options());
+  // each tile's rows start from the base (or zero) in the thread that sums them: no pass
+  // over the whole output before
+  at::Tensor out = at::empty({rows, co}, f.options());
+  const at::Tensor b = base ? base->contiguous() : at::Tensor();
+  const float* bp = base ? b.data_ptr<float>() : nullptr;
   const float* fp = f.data_ptr<float>();
   const float* wp = w.data_ptr<float>();
   const int32_t* sp = src.data_ptr<int32_t>();
@@ -224,10 +228,17 @@ at::Tensor neighbour_sum(const at::Tensor& feats, const at::Tensor& weight,
   float* op = out.data_ptr<float>();
   const SegmentFn fn = segment_for(co);
   at::parallel_for(0, tiles, 1, [&](int64_t first, int64_t last) {
-    for (int64_t t = first; t < last; ++t)
+    for (int64_t t = first; t < last; ++t) {
+      const int64_t start = t * tile * co;
+      const int64_t size = (std::min(rows, (t + 1) * tile) - t * tile) * co;
+      if (bp)
+        std::copy(bp + start, bp + start + size, op + start);
+      else
+        std::fill(op + start, op + start + size, 0.0f);
       for (int64_t g = 0; g < segments; ++g)
         fn(fp, ci, wp + kp[g] * ci * co, co, sp, dp, pp[t * segments + g],
            pp[t * segments + g + 1], op);
+    }
   });
   return out;
 }
