@@ -1,5 +1,7 @@
 """Sparse convolutions against torch's dense conv3d / conv_transpose3d (values and gradients)."""
 
+import contextlib
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -121,6 +123,26 @@ def test_empty_and_single_voxel_inputs():
     assert coarse.coords.tolist() == [[0, -4, 4, 0]]
     up = UpConv3d(3, 2).double()(coarse)
     assert up.coords.tolist() == [[0, -3, 4, 1]] and up.feats.shape == (1, 2)
+
+
+@pytest.mark.parametrize("layer", [SubmanifoldConv3d(4, 8), DownConv3d(4, 8)])
+def test_the_weight_gradient_is_the_same_without_the_inputs_gradient(layer):
+    """The first layer's input points need no gradient, which the backward then skips (on
+    the compiled kernel where it is built, and on the torch path)."""
+    from pcal.nn import kernels
+
+    coords = random_voxels(2, 8, 0.3, seed=1)
+    feats = torch.randn(len(coords), 4)
+    for path in (kernels.torch_path, contextlib.nullcontext):
+        grads = []
+        for wants in (True, False):
+            x = feats.clone().requires_grad_(wants)
+            with path():
+                layer.weight.grad = None
+                layer(SparseTensor(coords, x)).feats.square().sum().backward()
+            assert (x.grad is not None) == wants
+            grads.append(layer.weight.grad)
+        assert torch.equal(*grads)
 
 
 def test_kernel_maps_are_cached_and_shared():

@@ -52,13 +52,15 @@ class _PairConv(torch.autograd.Function):
         plan = ctx.plan
         grad_out = grad_out.contiguous()
         grad_weight = torch.zeros_like(w)
-        grad_gathered = feats.new_empty(len(plan.inputs), feats.shape[1])
+        wanted = ctx.needs_input_grad[0]  # not for the first layer's input points
+        grad_gathered = feats.new_empty(len(plan.inputs) if wanted else 0, feats.shape[1])
         for k, (lo, hi) in zip(plan.offsets, plan.bounds):
             grad_products = F.embedding(plan.outputs[lo:hi], grad_out).to(feats.dtype)
             torch.mm(F.embedding(plan.inputs[lo:hi], feats).T, grad_products,
                      out=grad_weight[k])
-            torch.mm(grad_products, w[k].T, out=grad_gathered[lo:hi])
-        grad_feats = _sum_into(plan.to_inputs, grad_gathered, feats.dtype)
+            if wanted:
+                torch.mm(grad_products, w[k].T, out=grad_gathered[lo:hi])
+        grad_feats = _sum_into(plan.to_inputs, grad_gathered, feats.dtype) if wanted else None
         return grad_feats, grad_weight.to(ctx.weight_dtype), grad_out, None
 
 
@@ -81,10 +83,12 @@ class _CompiledPairConv(torch.autograd.Function):
         feats, weight = ctx.saved_tensors
         plan = ctx.plan
         grad_out = grad_out.contiguous()
-        tile = _tile_rows(weight.shape[1])
-        grad_feats = kernels.neighbour_sum(grad_out, weight.transpose(1, 2).contiguous(),
-                                           plan.tiles(False, tile), plan.segments[3], tile,
-                                           plan.n_in)
+        grad_feats = None
+        if ctx.needs_input_grad[0]:  # not for the first layer's input points
+            tile = _tile_rows(weight.shape[1])
+            grad_feats = kernels.neighbour_sum(grad_out, weight.transpose(1, 2).contiguous(),
+                                               plan.tiles(False, tile), plan.segments[3],
+                                               tile, plan.n_in)
         grad_weight = kernels.neighbour_weight_grad(feats, grad_out, plan.segments,
                                                     len(weight))
         return grad_feats, grad_weight, None
