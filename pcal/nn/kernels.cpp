@@ -243,21 +243,21 @@ at::Tensor neighbour_sum(const at::Tensor& feats, const at::Tensor& weight,
   return out;
 }
 
-// out[r] (CW vectors, rows r < valid) += sum over the n packed pairs of xs[p][r] * gs[p],
+// out[r] (CW vectors, rows r < valid) += sum over the n pairs of xs[p][c + r] * gs[p][col..],
 // the sums kept in registers over the pairs.
 template <int CW, int RC>
-inline void grad_block(const float* xs, int64_t xstride, const float* gs, int64_t co,
-                       int64_t n, float* out, int64_t valid) {
+inline void grad_block(const float* const* xs, int64_t c, const float* const* gs, int64_t col,
+                       int64_t co, int64_t n, float* out, int64_t valid) {
   __m256 acc[RC][CW];
 #pragma GCC unroll 8
   for (int r = 0; r < RC; ++r)
 #pragma GCC unroll 4
     for (int v = 0; v < CW; ++v) acc[r][v] = _mm256_setzero_ps();
   for (int64_t p = 0; p < n; ++p) {
-    const float* x = xs + p * xstride;
+    const float* x = xs[p] + c;
     __m256 gv[CW];
 #pragma GCC unroll 4
-    for (int v = 0; v < CW; ++v) gv[v] = _mm256_loadu_ps(gs + p * co + 8 * v);
+    for (int v = 0; v < CW; ++v) gv[v] = _mm256_loadu_ps(gs[p] + col + 8 * v);
 #pragma GCC unroll 8
     for (int r = 0; r < RC; ++r) {
       const __m256 b = _mm256_broadcast_ss(x + r);
@@ -276,25 +276,31 @@ inline void grad_block(const float* xs, int64_t xstride, const float* gs, int64_
   }
 }
 
-constexpr int64_t kPack = 64;  // pairs gathered into contiguous rows at a time
+constexpr int64_t kPack = 64;  // pairs whose rows stay in L1 over the blocks
 
 // The weight gradient of the pairs [lo, hi) of one offset into out (ci x co): kPack pairs at a
-// time gathered (their input rows padded to a multiple of RC with zeros), then RC x CW blocks.
+// time, RC x CW blocks over their rows, read in place (their input rows copied and padded to a
+// multiple of RC with zeros where ci is not one).
 template <int CW, int RC>
 void segment_grad(const float* feats, int64_t ci, const float* grad, int64_t co,
                   const int32_t* src, const int32_t* dst, int64_t lo, int64_t hi,
                   float* out) {
   const int64_t cip = (ci + RC - 1) / RC * RC;
-  std::vector<float> xs(kPack * cip, 0.0f), gs(kPack * co);
+  const bool padded = cip != ci;
+  std::vector<float> xs(padded ? kPack * cip : 0, 0.0f);
+  const float* xp[kPack];
+  const float* gp[kPack];
   for (int64_t start = lo; start < hi; start += kPack) {
     const int64_t n = std::min(hi, start + kPack) - start;
     for (int64_t p = 0; p < n; ++p) {
-      std::copy_n(feats + static_cast<int64_t>(src[start + p]) * ci, ci, xs.data() + p * cip);
-      std::copy_n(grad + static_cast<int64_t>(dst[start + p]) * co, co, gs.data() + p * co);
+      const float* x = feats + static_cast<int64_t>(src[start + p]) * ci;
+      if (padded) std::copy_n(x, ci, xs.data() + p * cip);
+      xp[p] = padded ? xs.data() + p * cip : x;
+      gp[p] = grad + static_cast<int64_t>(dst[start + p]) * co;
     }
     for (int64_t c = 0; c < cip; c += RC)
       for (int64_t col = 0; col < co; col += 8 * CW)
-        grad_block<CW, RC>(xs.data() + c, cip, gs.data() + col, co, n, out + c * co + col,
+        grad_block<CW, RC>(xp, c, gp, col, co, n, out + c * co + col,
                            std::min<int64_t>(RC, ci - c));
   }
 }
