@@ -166,14 +166,17 @@ def test_the_report_gives_intervals_shares_pairs_and_budgets(tmp_path):
     rows += [_result("al-vcd", s, 0.5 + 0.01 * s, labelled_share=0.002) for s in range(3)]
     rows += [_result("al-random", s, 0.4) for s in range(3)]
     rows += [_result("al-vcd@20", s, 0.6 + 0.01 * s) for s in range(3)]
+    rows += [_result("source-only", s, 0.3) for s in range(3)]  # made again since:
+    rows += [_result("asfda-vcd", s, 0.55, start_miou=0.25) for s in range(3)]  # from 0.25
     write_report(tmp_path, "made up", rows)
     text = (tmp_path / "report.md").read_text()
+    assert "| ASFDA-vcd - Source-only | 3 | 30.0 [30.0, 30.0] | yes |" in text
     assert "| AL-vcd | 3 | 51.0 [48.5, 53.5] | 84 [" in text
     assert "| AL-vcd - AL-random | 3 | 11.0 [8.5, 13.5] | yes |" in text
     assert "| AL-vcd | 3 | 5 [" in text  # 80% reached at 5 voxels per scan
     doc = json.loads((tmp_path / "results.json").read_text(), parse_constant=_strict)
     assert {c["cell"] for c in doc["cells"]} == {"target-only", "al-vcd", "al-random",
-                                                  "al-vcd@20"}
+                                                  "al-vcd@20", "source-only", "asfda-vcd"}
     assert (tmp_path / "cells.png").stat().st_size > 1000
     assert by_cell(rows)["al-vcd"][2].val_miou == 0.52
 

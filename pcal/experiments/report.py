@@ -20,6 +20,7 @@ from pcal.experiments.results import (
     interval,
     mious,
     share,
+    start_mious,
 )
 from pcal.fileio import atomic_path, atomic_write_text
 from pcal.stats import Interval
@@ -56,7 +57,9 @@ def cell_rows(table: Table) -> list[dict]:
 
 def paired_rows(table: Table) -> list[tuple[str, Interval]]:
     """Paired differences in points: VCD minus each other strategy of its setting, budget and
-    variant; ASFDA minus Source-only, ADA minus ASFDA, ASFDA minus AL per strategy."""
+    variant; ASFDA minus Source-only (the model each run started from, as its result
+    records it: Source-only may have been made again since), ADA minus ASFDA, ASFDA minus AL
+    per strategy."""
     pairs = []
     cells = cells_of(table)
     for cell in cells:
@@ -72,7 +75,10 @@ def paired_rows(table: Table) -> list[tuple[str, Interval]]:
             pairs.append((cell, Cell("asfda", cell.strategy, cell.budget)))
     rows = []
     for a, b in pairs:
-        value = difference(mious(table, a.name), mious(table, b.name))
+        reference = mious(table, b.name)
+        if b == a.start:  # the model each run started from as it was then, where recorded
+            reference = start_mious(table, a.name) or reference
+        value = difference(mious(table, a.name), reference)
         if value is not None:
             rows.append((f"{a.title} - {b.title}", value))
     return rows
