@@ -234,3 +234,23 @@ def test_the_models_table_has_every_network_with_its_step():
     assert [row.split("`")[1] for row in rows] == list(MODELS)
     assert rows[0].endswith("| 1.23 s / - |") and rows[2].endswith("| - / 0.30 s |")
     assert "range image, 64 x 1024" in rows[2] and "480 x 360 x 32" in rows[3]
+
+
+def test_table_4s_stages_train_each_backbone_on_the_base_data(fair):
+    made, _ = fair
+    table4 = {e.out.parents[1].name: e for e in made if e.out.parents[1].name in
+              ("minkunet", "salsanext", "polarnet") and e.seeds == (0,)}
+    base = next(e for e in made if e.out.parents[1].name == "base"
+                and e.out.parent.name == "synthetic-poss40" and e.seeds == (0,))
+    assert set(table4) == {"minkunet", "salsanext", "polarnet"}
+    for model, exp in table4.items():
+        assert exp.target == base.target  # the same simulated scans, paired by seed
+        cfg = exp.train_config(Run(0, Cell.parse("al-vcd@10")))
+        assert (cfg.model.name, cfg.model.width, cfg.data.voxel_size) == (model, 0.25, 0.2)
+        assert (cfg.selection.budget, cfg.selection.per_round, cfg.num_epochs) == (10, 2, 50)
+        assert exp.train_config(Run(0, Cell("target-only"))).num_epochs == 50
+    salsanext = table4["salsanext"].train_config(Run(0, Cell("target-only"))).model
+    assert (salsanext.range_rows, salsanext.range_cols, salsanext.fov_up) == (40, 1024, 7.0)
+    polarnet = table4["polarnet"].train_config(Run(0, Cell("target-only"))).model
+    assert (polarnet.polar_rho_cells, polarnet.polar_phi_cells, polarnet.polar_z_cells,
+            polarnet.polar_rho_max) == (120, 180, 16, 15.0)
