@@ -73,7 +73,7 @@ def test_the_wheel_holds_the_recipes_and_an_installed_pcal_finds_them(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     shipped = sorted(n for n in names if n.startswith("pcal/configs/"))
     in_tree = sorted(str(p.relative_to(REPO)) for p in (REPO / "pcal/configs").rglob("*.yaml"))
-    assert shipped == in_tree and len(shipped) == 44
+    assert shipped == in_tree and len(shipped) == 4 * 5 * 2 + 5 * 2  # official, backbones
     zipfile.ZipFile(wheel).extractall(tmp_path / "site")
     found = subprocess.run(
         [sys.executable, "-c", "import pcal; from pcal.experiments.recipes import "
@@ -82,7 +82,7 @@ def test_the_wheel_holds_the_recipes_and_an_installed_pcal_finds_them(tmp_path):
         capture_output=True, text=True)
     assert found.returncode == 0, found.stderr
     where, count = found.stdout.split()
-    assert where.startswith(str(tmp_path / "site")) and count == "44"
+    assert where.startswith(str(tmp_path / "site")) and count == str(len(shipped))
 
 
 def test_the_readme_is_a_manual_without_run_history():
