@@ -85,7 +85,7 @@ def backbone_claims(tables: dict[str, Table]) -> list[Claim]:
                                ordering(lead)))
         value, missed, largest = budget_for_level(table)
         found.append(Claim(f"AL-VCD voxels per scan for {LEVEL:.0f}% of Target-only"
-                           + (f" ({missed} seeds not within {largest})" if missed else ""),
+                           + _missed(missed, largest),
                            where, "range / BEV about 2x the voxel backbone's", value, MEASURE))
     return found
 
@@ -120,13 +120,20 @@ def summary(tables: dict[str, Table]) -> str:
              "|---|---|---|---|---|---|---|"]
     for scale, (_, table) in backbone_tables(tables).items():
         value, missed, largest = budget_for_level(table)
-        budget = fmt(value, 0) + (f" ({missed} seeds not within {largest})" if missed else "")
+        budget = fmt(value, 0) + _missed(missed, largest)
         lines.append(" | ".join([
             f"| {BACKBONES[scale]}", fmt(interval(mious(table, REFERENCE))),
             fmt(interval(mious(table, RANDOM))), fmt(interval(mious(table, VCD))),
             fmt(share(mious(table, VCD), mious(table, REFERENCE)), 0),
             fmt(difference(mious(table, VCD), mious(table, RANDOM))), budget]) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _missed(seeds: int, largest: int) -> str:
+    """How many seeds do not reach the level within the largest budget run."""
+    if not seeds:
+        return ""
+    return f" ({seeds} seed{'s' if seeds > 1 else ''} not within {largest})"
 
 
 def _mean(values: list[float | None]) -> str:
