@@ -177,3 +177,28 @@ def test_the_path_is_chosen_by_the_cpu_the_build_and_the_environment(monkeypatch
     monkeypatch.delenv(kernels.ENV)
     monkeypatch.setattr(kernels, "BUILD", tmp_path / "none")
     assert "not built" in kernels.status()[1]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([1, 2, 4]), st.sampled_from([1, 3, 5]),
+       st.floats(0.02, 0.6), st.integers(1, 3))
+def test_the_compiled_kernel_map_is_the_torch_searchs(seed, stride, kernel, density, batch):
+    """The same pairs in the same order: the layers downstream give the same bits."""
+    from pcal.nn.sparse import submanifold_pairs
+
+    g = torch.Generator().manual_seed(seed)
+    cells = torch.rand(batch, 9, 9, 9, generator=g) < density
+    coords = torch.nonzero(cells).to(torch.int64)
+    coords[:, 1:] = coords[:, 1:] * stride - 4 * stride  # negative coordinates too
+    coords = coords[torch.randperm(len(coords), generator=g)]
+    compiled = submanifold_pairs(coords, stride, kernel)
+    with kernels.torch_path():
+        reference = submanifold_pairs(coords, stride, kernel)
+    for a, b in zip(compiled.inputs + compiled.outputs, reference.inputs + reference.outputs):
+        assert torch.equal(a, b)
+
+
+def test_the_kernel_map_refuses_unsorted_keys():
+    keys, order = torch.tensor([3, 1, 2]), torch.arange(3)
+    with pytest.raises(RuntimeError, match="not sorted and unique"):
+        kernels.offset_pairs(keys, order, torch.tensor([1]))

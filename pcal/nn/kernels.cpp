@@ -3,6 +3,9 @@
 // A convolution's pairs (src j, dst i, offset k) say out[i] += feats[j] @ weight[k]. The
 // pairs come in segments, one per offset, as pcal's PairPlan holds them.
 //
+// offset_pairs(keys, order, deltas) finds a submanifold kernel map's pairs: per offset, the
+// voxels whose packed key plus the offset's is another voxel's key (see below).
+//
 // tile_pairs(src, dst, bounds, rows, tile) orders the pairs by tile of `tile` destination
 // rows, and within a tile by segment: ptr[t * S + s] .. ptr[t * S + s + 1] are the pairs of
 // tile t and segment s. One destination row has at most one pair per segment (checked).
@@ -196,6 +199,53 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> tile_pairs(const at::Tensor& src,
     }
   });
   return {src_out, dst_out, ptr};
+}
+
+// offset_pairs(keys, order, deltas): per key delta d (an offset's), the pairs of sorted positions
+// (i, j) with keys[j] == keys[i] + d, found in one merge of the sorted keys with the queries
+// keys[i] + d (sorted as well): outputs order[i] and inputs order[j] in the order of i, each
+// delta's after the one before, and the count of each delta's pairs.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> offset_pairs(const at::Tensor& keys,
+                                                            const at::Tensor& order,
+                                                            const at::Tensor& deltas) {
+  TORCH_CHECK(keys.scalar_type() == at::kLong && order.scalar_type() == at::kLong &&
+                  deltas.scalar_type() == at::kLong && keys.dim() == 1 &&
+                  keys.sizes() == order.sizes(),
+              "offset_pairs: int64 sorted keys (N,), their order (N,) and key deltas");
+  const at::Tensor k = keys.contiguous(), o = order.contiguous(), d = deltas.contiguous();
+  const int64_t n = k.numel(), offsets = d.numel();
+  const int64_t* kp = k.data_ptr<int64_t>();
+  const int64_t* op = o.data_ptr<int64_t>();
+  const int64_t* dp = d.data_ptr<int64_t>();
+  for (int64_t i = 1; i < n; ++i)
+    TORCH_CHECK(kp[i - 1] < kp[i], "offset_pairs: the keys are not sorted and unique");
+  std::vector<std::vector<int64_t>> outs(offsets), ins(offsets);
+  at::parallel_for(0, offsets, 1, [&](int64_t first, int64_t last) {
+    for (int64_t g = first; g < last; ++g) {
+      int64_t j = 0;
+      for (int64_t i = 0; i < n; ++i) {
+        const int64_t query = kp[i] + dp[g];
+        while (j < n && kp[j] < query) ++j;
+        if (j == n) break;  // every later query is past the last key
+        if (kp[j] == query) {
+          outs[g].push_back(op[i]);
+          ins[g].push_back(op[j]);
+        }
+      }
+    }
+  });
+  at::Tensor counts = at::empty({offsets}, k.options());
+  int64_t* cp = counts.data_ptr<int64_t>();
+  int64_t total = 0;
+  for (int64_t g = 0; g < offsets; ++g) total += cp[g] = static_cast<int64_t>(outs[g].size());
+  at::Tensor out_t = at::empty({total}, k.options()), in_t = at::empty({total}, k.options());
+  int64_t* outp = out_t.data_ptr<int64_t>();
+  int64_t* inp = in_t.data_ptr<int64_t>();
+  for (int64_t g = 0; g < offsets; ++g) {
+    outp = std::copy(outs[g].begin(), outs[g].end(), outp);
+    inp = std::copy(ins[g].begin(), ins[g].end(), inp);
+  }
+  return {out_t, in_t, counts};
 }
 
 at::Tensor neighbour_sum(const at::Tensor& feats, const at::Tensor& weight,
@@ -493,6 +543,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_backward(
 }  // namespace
 
 TORCH_LIBRARY(pcal, m) {
+  m.def("offset_pairs(Tensor keys, Tensor order, Tensor deltas) -> (Tensor, Tensor, Tensor)");
+  m.impl("offset_pairs", c10::DispatchKey::CPU, TORCH_FN(offset_pairs));
   m.def("tile_pairs(Tensor src, Tensor dst, Tensor bounds, int rows, int tile) -> "
         "(Tensor, Tensor, Tensor)");
   m.impl("tile_pairs", c10::DispatchKey::CPU, TORCH_FN(tile_pairs));

@@ -146,6 +146,15 @@ def loaded() -> bool:
     return True
 
 
+def offset_pairs(keys, order, deltas):
+    """Per key delta (an offset's), the voxels (``order`` of the sorted ``keys``) whose key
+    plus it is another voxel's: (outputs, inputs) concatenated in delta order, each delta's in
+    the order of the sorted keys, and the (D,) count of each delta's (see ``kernels.cpp``)."""
+    import torch
+
+    return torch.ops.pcal.offset_pairs(keys, order, deltas)
+
+
 def tile_pairs(src, dst, bounds, rows: int, tile: int):
     """The pairs (``src``, ``dst``, segments by ``bounds``) ordered by tile of ``tile``
     destination rows, then by segment: (src, dst) as int32 and the (tiles * S + 1,) start of

@@ -3,9 +3,9 @@
 A :class:`SparseTensor` holds voxel coordinates ``(N, 4)`` int64 = (batch, x, y, z) in units of
 the finest grid (at stride ``s`` every coordinate is a multiple of ``s``), features ``(N, C)`` and
 the stride. Kernel maps (which input voxel feeds which output voxel through which kernel offset)
-come from int64 keys, a sort and ``searchsorted``; they live in a :class:`KernelMaps` cache that
-every tensor of one forward pass shares, so each map is built once and reused by every layer at
-the same stride.
+come from int64 keys, a sort and a search of the sorted keys; they live in a
+:class:`KernelMaps` cache that every tensor of one forward pass shares, so each map is built
+once and reused by every layer at the same stride.
 """
 
 from __future__ import annotations
@@ -162,17 +162,39 @@ def submanifold_pairs(coords: torch.Tensor, stride: int, kernel: int) -> OffsetP
     """Pairs (input j, output i) with coord_j = coord_i + offset * stride, for every offset.
 
     Offsets o and -o give mirrored pairs, so only the half of the offsets after the centre are
-    looked up. Keys are sorted with z in the lowest bits, so the offsets (dx, dy, z0..z1) of one
-    column land on consecutive sorted positions: one ``searchsorted`` per column of offsets finds
-    the first, and each next one is a step and a comparison. The centre pairs each voxel with
-    itself.
+    looked up, in the sorted keys (the compiled kernel's merge where it runs, else
+    :func:`_half_pairs`). The centre pairs each voxel with itself.
     """
     device = coords.device
-    keys = pack(coords)
-    sorted_keys, order = torch.sort(keys)
-    n, last = len(keys), max(len(keys) - 1, 0)
+    sorted_keys, order = torch.sort(pack(coords))
     offsets = kernel_offsets(kernel).tolist()
     center = len(offsets) // 2
+    half = offsets[center + 1:]
+    if device.type == "cpu" and kernels.active():
+        shifts = torch.tensor([[0, *o] for o in half], dtype=torch.int64).reshape(-1, 4) * stride
+        outs, ins, counts = kernels.offset_pairs(sorted_keys, order,
+                                                 pack(shifts) - pack(torch.zeros_like(shifts)))
+        found = dict(enumerate(zip(outs.split(counts.tolist()), ins.split(counts.tolist())),
+                               center + 1))
+    else:
+        found = _half_pairs(sorted_keys, order, offsets, stride)
+    everyone = torch.arange(len(coords), device=device)
+    inputs, outputs = [everyone] * len(offsets), [everyone] * len(offsets)
+    for k, (out_i, in_j) in found.items():
+        inputs[k], outputs[k] = in_j, out_i
+        inputs[2 * center - k], outputs[2 * center - k] = out_i, in_j  # offset -o: mirrored
+    return OffsetPairs(inputs, outputs)
+
+
+def _half_pairs(sorted_keys: torch.Tensor, order: torch.Tensor, offsets: list[list[int]],
+                stride: int) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+    """Offset index -> (outputs, inputs) of the offsets after the centre, in torch. Keys are
+    sorted with z in the lowest bits, so the offsets (dx, dy, z0..z1) of one column land on
+    consecutive sorted positions: one ``searchsorted`` per column of offsets finds the first,
+    and each next one is a step and a comparison."""
+    device = sorted_keys.device
+    center = len(offsets) // 2
+    n, last = len(sorted_keys), max(len(sorted_keys) - 1, 0)
     origin = pack(torch.zeros(1, 4, dtype=torch.int64, device=device))
     found: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
     for column in sorted({(o[0], o[1]) for o in offsets[center + 1:]}):
@@ -188,12 +210,7 @@ def submanifold_pairs(coords: torch.Tensor, stride: int, kernel: int) -> OffsetP
             found[k] = (order[rows], order[pos[rows]])  # (output i, input j)
             pos = pos + hit
             query = query + stride
-    everyone = torch.arange(n, device=device)
-    inputs, outputs = [everyone] * len(offsets), [everyone] * len(offsets)
-    for k, (out_i, in_j) in found.items():
-        inputs[k], outputs[k] = in_j, out_i
-        inputs[2 * center - k], outputs[2 * center - k] = out_i, in_j  # offset -o: mirrored
-    return OffsetPairs(inputs, outputs)
+    return found
 
 
 def downsample(coords: torch.Tensor, stride: int) -> Downsample:
