@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pcal import threads
+from pcal.errors import BusyError
 from pcal.experiments import (
     Cell,
     Experiment,
@@ -276,8 +277,8 @@ def main() -> None:
         for task, stage, exp in chosen:
             if not pending(exp):
                 continue
-            make_task_data(exp.target.parent, task, preset.scales[stage.scale].sizes,
-                           exp.seeds[0])
+            make_data_waiting(exp.target.parent, task, preset.scales[stage.scale].sizes,
+                              exp.seeds[0])
             try:
                 run_experiment(exp, deadline=deadline,
                                on_event=lambda text, t=task: print(f"{t} {text}", flush=True))
@@ -290,6 +291,19 @@ def main() -> None:
     from benchmarks.label_claims import write_claims  # the table of what is done so far
 
     write_claims(results, None, planned)
+
+
+def make_data_waiting(folder: Path, task: str, sizes: SimulatedSizes, seed: int,
+                      wait_s: float = 30.0) -> None:
+    """:func:`make_task_data`, waiting while another process (a second lane on the same new
+    seed) makes the same data; once it has, they are there and kept."""
+    while True:
+        try:
+            make_task_data(folder, task, sizes, seed)
+            return
+        except BusyError as busy:
+            print(f"{busy}: waiting {wait_s:.0f} s", flush=True)
+            time.sleep(wait_s)
 
 
 def _only(exp: Experiment, wanted: set[Cell]) -> Experiment:

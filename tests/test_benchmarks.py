@@ -254,3 +254,19 @@ def test_table_4s_stages_train_each_backbone_on_the_base_data(fair):
     polarnet = table4["polarnet"].train_config(Run(0, Cell("target-only"))).model
     assert (polarnet.polar_rho_cells, polarnet.polar_phi_cells, polarnet.polar_z_cells,
             polarnet.polar_rho_max) == (120, 180, 16, 15.0)
+
+
+def test_a_lane_waits_while_another_makes_the_same_data(tmp_path, monkeypatch, capsys):
+    from pcal.errors import BusyError
+
+    calls = []
+
+    def busy_twice(*args):
+        calls.append(args)
+        if len(calls) < 3:
+            raise BusyError(tmp_path / "data", "in use by process 1; wait for it to finish")
+
+    monkeypatch.setattr(label_efficiency, "make_task_data", busy_twice)
+    monkeypatch.setattr(label_efficiency.time, "sleep", lambda s: None)
+    label_efficiency.make_data_waiting(tmp_path / "data", "synthetic->poss40", None, 2)
+    assert len(calls) == 3 and capsys.readouterr().out.count("waiting 30 s") == 2
