@@ -24,10 +24,12 @@ from pcal.experiments.results import (
     mious,
     share,
 )
+from pcal.nn import MODELS
 from pcal.stats import Interval
 
-#: The backbones (the Table 4 stages' scales) as the paper names them, the voxel one first.
-BACKBONES = {"minkunet": "MinkUNet", "salsanext": "SalsaNext", "polarnet": "PolarNet"}
+#: The backbones (the Table 4 stages' scales), the voxel one first; each is named by its
+#: network's class, as the paper names it.
+BACKBONES = ("minkunet", "salsanext", "polarnet")
 VOXEL_BACKBONE = "minkunet"
 REFERENCE, BUDGET, LEVEL = "target-only", 10, 85.0
 VCD, RANDOM = f"al-vcd@{BUDGET}", f"al-random@{BUDGET}"
@@ -43,7 +45,12 @@ def backbone_tables(tables: dict[str, Table]) -> dict[str, tuple[str, Table]]:
         scale, slug = key.split("/")
         if scale in BACKBONES:
             found[scale] = (slug.replace("-", "->", 1), table)
-    return dict(sorted(found.items(), key=lambda item: list(BACKBONES).index(item[0])))
+    return dict(sorted(found.items(), key=lambda item: BACKBONES.index(item[0])))
+
+
+def title(model: str) -> str:
+    """The network as the paper names it (its class: ``SalsaNext``)."""
+    return MODELS[model][1]
 
 
 def vcd_share(table: Table) -> dict[int, float]:
@@ -74,13 +81,13 @@ def backbone_claims(tables: dict[str, Table]) -> list[Claim]:
     backbones = backbone_tables(tables)
     voxel = backbones.get(VOXEL_BACKBONE, (None, {}))[1]
     for scale, (task, table) in backbones.items():
-        where = f"{task} ({BACKBONES[scale]})"
+        where = f"{task} ({title(scale)})"
         gain = difference(mious(table, VCD), mious(table, RANDOM))
         found.append(Claim(f"VCD above Random, AL, {BUDGET} voxels/scan (points)", where,
                            "> 0", gain, ordering(gain)))
         if scale != VOXEL_BACKBONE:
             lead = difference(vcd_share(voxel), vcd_share(table))
-            found.append(Claim(f"AL-VCD@{BUDGET} % of Target-only: {BACKBONES[VOXEL_BACKBONE]}"
+            found.append(Claim(f"AL-VCD@{BUDGET} % of Target-only: {title(VOXEL_BACKBONE)}"
                                " minus this backbone (points of %)", where, "> 0", lead,
                                ordering(lead)))
         value, missed, largest = budget_for_level(table)
@@ -107,7 +114,7 @@ def class_table(tables: dict[str, Table]) -> str:
                 continue
             row = [_mean([r.class_iou.get(c) for r in runs]) for c in classes]
             miou = _mean([r.val_miou for r in runs])
-            lines.append(f"| {BACKBONES[scale]} | {Cell.parse(name).title} | {len(runs)} | "
+            lines.append(f"| {title(scale)} | {Cell.parse(name).title} | {len(runs)} | "
                          + " | ".join(row) + f" | {miou} |")
     return "\n".join(lines) + "\n"
 
@@ -122,7 +129,7 @@ def summary(tables: dict[str, Table]) -> str:
         value, missed, largest = budget_for_level(table)
         budget = fmt(value, 0) + _missed(missed, largest)
         lines.append(" | ".join([
-            f"| {BACKBONES[scale]}", fmt(interval(mious(table, REFERENCE))),
+            f"| {title(scale)}", fmt(interval(mious(table, REFERENCE))),
             fmt(interval(mious(table, RANDOM))), fmt(interval(mious(table, VCD))),
             fmt(share(mious(table, VCD), mious(table, REFERENCE)), 0),
             fmt(difference(mious(table, VCD), mious(table, RANDOM))), budget]) + " |")

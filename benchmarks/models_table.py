@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from benchmarks.backbone_table import title
 from benchmarks.label_claims import copy_into_readme
 from pcal.nn import MODELS, build_network
 from pcal.train.config import ModelOptions
@@ -18,11 +19,6 @@ from pcal.train.config import ModelOptions
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = ROOT / "benchmarks" / "results" / "backbone_step.json"
 README_START, README_END = "<!-- models: start -->", "<!-- models: end -->"
-#: Each network's step in ``STEPS`` (MinkUNet: pcal's compiled path).
-TIMED = {"minkunet": "pcal-compiled", "spvcnn": "spvcnn", "salsanext": "salsanext",
-         "polarnet": "polarnet"}
-TITLES = {"minkunet": "MinkUNet", "spvcnn": "SPVCNN", "salsanext": "SalsaNext",
-          "polarnet": "PolarNet"}
 
 
 def inputs() -> dict[str, str]:
@@ -47,9 +43,10 @@ def table(steps: dict) -> str:
     lines = ["| `--model` | input | parameters, width 1 / 0.25 | training step, real scan, "
              "width 0.25, 1 / 2 threads |", "|---|---|---|---|"]
     for model in MODELS:
-        seconds = [cell["seconds"].get(f"{TIMED[model]} {t} thr") for t in (1, 2)]
+        timed_as = "pcal-compiled" if model == "minkunet" else model  # the benchmark's names
+        seconds = [cell["seconds"].get(f"{timed_as} {t} thr") for t in (1, 2)]
         timed = " / ".join("-" if s is None else f"{s:.2f} s" for s in seconds)
-        lines.append(f"| `{model}` ({TITLES[model]}) | {described[model]} | "
+        lines.append(f"| `{model}` ({title(model)}) | {described[model]} | "
                      f"{parameters(model, 1.0) / 1e6:.1f} M / {parameters(model, 0.25) / 1e6:.2f} M"
                      f" | {timed} |")
     return "\n".join(lines) + "\n"
