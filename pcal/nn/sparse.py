@@ -39,6 +39,12 @@ def unpack(keys: torch.Tensor) -> torch.Tensor:
                         (keys & _MASK) - _OFFSET], dim=1)
 
 
+def key_shift(shifts: torch.Tensor) -> torch.Tensor:
+    """(S, 4) coordinate shifts -> (S,) what each adds to a key: ``pack(c + shift)`` is
+    ``pack(c) + key_shift(shift)`` wherever both stay inside the packed range."""
+    return pack(shifts) - pack(torch.zeros_like(shifts))
+
+
 def kernel_offsets(kernel: int) -> torch.Tensor:
     """(kernel**3, 3) offsets in the order of a dense weight's (x, y, z) kernel axes."""
     r = range(-(kernel // 2), kernel // 2 + 1) if kernel % 2 else range(kernel)
@@ -172,8 +178,7 @@ def submanifold_pairs(coords: torch.Tensor, stride: int, kernel: int) -> OffsetP
     half = offsets[center + 1:]
     if device.type == "cpu" and kernels.active():
         shifts = torch.tensor([[0, *o] for o in half], dtype=torch.int64).reshape(-1, 4) * stride
-        outs, ins, counts = kernels.offset_pairs(sorted_keys, order,
-                                                 pack(shifts) - pack(torch.zeros_like(shifts)))
+        outs, ins, counts = kernels.offset_pairs(sorted_keys, order, key_shift(shifts))
         found = dict(enumerate(zip(outs.split(counts.tolist()), ins.split(counts.tolist())),
                                center + 1))
     else:
@@ -195,13 +200,12 @@ def _half_pairs(sorted_keys: torch.Tensor, order: torch.Tensor, offsets: list[li
     device = sorted_keys.device
     center = len(offsets) // 2
     n, last = len(sorted_keys), max(len(sorted_keys) - 1, 0)
-    origin = pack(torch.zeros(1, 4, dtype=torch.int64, device=device))
     found: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
     for column in sorted({(o[0], o[1]) for o in offsets[center + 1:]}):
         dzs = [o[2] for o in offsets[center + 1:] if (o[0], o[1]) == column]
         start = torch.tensor([[0, column[0] * stride, column[1] * stride, dzs[0] * stride]],
                              device=device)
-        query = sorted_keys + (pack(start) - origin)
+        query = sorted_keys + key_shift(start)
         pos = torch.searchsorted(sorted_keys, query) if n else query
         for dz in dzs:
             hit = sorted_keys[pos.clamp(max=last)] == query if n else query.bool()
