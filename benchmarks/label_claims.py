@@ -162,8 +162,8 @@ def write_claims(results: Path, readme: Path | None = None,
         claims += [*claims_of(task, table), *budget_claims(task, table),
                    *protocol_rows(task, table)]
     claims += many_scans_claims(found)
-    backbone_claims = backbone_table.backbone_claims(tables)
-    claims += backbone_claims
+    in_readme = [c for c in claims if c.verdict != MEASURE]  # Table 4 has its own block
+    claims += backbone_table.backbone_claims(tables)
     table_md = markdown(claims)
     atomic_write_text(results.with_suffix(".json"),
                       json.dumps([c.to_dict() for c in claims], indent=1))
@@ -177,9 +177,7 @@ def write_claims(results: Path, readme: Path | None = None,
                       + " (the paths agree within float32 rounding).\n\n" + table_md
                       + backbone_section(tables))
     if readme is not None:  # the claims, a column per task; the measures stay in the report
-        copy_into_readme(readme, by_task([c for c in claims if c.verdict != MEASURE
-                                          and c not in backbone_claims]),
-                         README_START, README_END)
+        copy_into_readme(readme, by_task(in_readme), README_START, README_END)
         if backbone_table.backbone_tables(tables):
             copy_into_readme(readme, backbone_table.summary(tables),
                              backbone_table.README_START, backbone_table.README_END)
