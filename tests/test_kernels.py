@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcal.nn import build_network, kernels, ops
-from pcal.nn.ops import BatchNorm, DownConv3d, SubmanifoldConv3d
+from pcal.nn.ops import BatchNorm, DownConv3d, SubmanifoldConv3d, UpConv3d
 from pcal.nn.sparse import SparseTensor
 
 pytestmark = pytest.mark.skipif(not kernels.loaded(), reason=kernels.status()[1])
@@ -22,7 +22,13 @@ pytestmark = pytest.mark.skipif(not kernels.loaded(), reason=kernels.status()[1]
 
 def _forward_backward(layer, coords, feats, seed=0):
     x = feats.detach().clone().requires_grad_()
-    out = layer(SparseTensor(coords, x)).feats
+    if isinstance(layer, UpConv3d):  # from the coarse voxels of ``coords`` back to them
+        fine = SparseTensor(coords, torch.zeros(len(coords), 1))
+        coarse = fine.downsample().coarse_coords
+        x = feats[:len(coarse)].detach().clone().requires_grad_()
+        out = layer(SparseTensor(coarse, x, 2, fine.maps)).feats
+    else:
+        out = layer(SparseTensor(coords, x)).feats
     r = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed))
     grads = torch.autograd.grad((out * r).sum(), (x, layer.weight))
     return out.detach(), grads
@@ -30,7 +36,7 @@ def _forward_backward(layer, coords, feats, seed=0):
 
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 10_000), st.sampled_from([1, 3, 8, 16]),
-       st.sampled_from([2, 8, 16, 24, 32, 40]), st.sampled_from(["sub3", "sub5", "down"]),
+       st.sampled_from([2, 8, 16, 24, 32, 40]), st.sampled_from(["sub3", "sub5", "down", "up"]),
        st.floats(0.05, 0.6))
 def test_the_kernel_equals_the_torch_path(seed, cin, cout, kind, density):
     g = torch.Generator().manual_seed(seed)
@@ -38,7 +44,8 @@ def test_the_kernel_equals_the_torch_path(seed, cin, cout, kind, density):
     coords = torch.nonzero(cells).to(torch.int64)
     feats = torch.randn(len(coords), cin, generator=g)
     torch.manual_seed(seed)
-    layer = (DownConv3d(cin, cout) if kind == "down" else
+    layers = {"down": DownConv3d, "up": UpConv3d}
+    layer = (layers[kind](cin, cout) if kind in layers else
              SubmanifoldConv3d(cin, cout, 3 if kind == "sub3" else 5))
     assert ops._compiled(feats)  # the compiled kernel runs here, the torch path below
     compiled = _forward_backward(layer, coords, feats, seed)
@@ -83,9 +90,9 @@ def test_a_minkunet_step_on_the_real_scan_matches(real):
         assert torch.nn.functional.cosine_similarity(a.double().flatten(), b.flatten(), 0) > 0.9999
 
 
-def _norm_step(norm, feats, grad):
+def _norm_step(norm, feats, grad, relu):
     x = feats.detach().clone().requires_grad_()
-    out = norm(SimpleNamespace(feats=x, with_feats=lambda f: f))
+    out = norm(SimpleNamespace(feats=x, with_feats=lambda f: f), relu=relu)
     grads = torch.autograd.grad((out * grad).sum(), (x, norm.weight, norm.bias))
     return out.detach(), grads, norm.running_mean.clone(), norm.running_var.clone()
 
@@ -115,10 +122,10 @@ def test_the_compiled_batch_norm_matches_torchs(seed, rows, channels, centre, mo
     reference, torch32 = copy.deepcopy(norm).double(), copy.deepcopy(norm)
     assert ops._compiled(feats)
     for _ in range(2):  # the running statistics over two batches
-        compiled = _norm_step(norm, feats, grad)
+        compiled = _norm_step(norm, feats, grad, False)
         with kernels.torch_path():
-            expected = _norm_step(reference, feats.double(), grad.double())
-            float32 = _norm_step(torch32, feats, grad)
+            expected = _norm_step(reference, feats.double(), grad.double(), False)
+            float32 = _norm_step(torch32, feats, grad, False)
     (out, grads, mean, var), (out_ref, grads_ref, mean_ref, var_ref) = compiled, expected
     assert _near(out, out_ref, float32[0], rtol=1e-4, atol=1e-4)
     for a, b, c in zip(grads, grads_ref, float32[1]):
@@ -126,6 +133,22 @@ def test_the_compiled_batch_norm_matches_torchs(seed, rows, channels, centre, mo
     assert _near(mean, mean_ref, float32[2], rtol=1e-5, atol=1e-4)
     assert _near(var, var_ref, float32[3], rtol=1e-4, atol=1e-4)
     assert norm.num_batches_tracked == reference.num_batches_tracked == 2
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 3000), st.sampled_from([1, 8, 24]))
+def test_the_fused_relu_is_the_batch_norm_then_a_relu(seed, rows, channels):
+    """The compiled batch norm with the ReLU fused gives the bits of the compiled batch norm
+    and torch's ReLU after it: output and gradients."""
+    g = torch.Generator().manual_seed(seed)
+    feats, grad = torch.randn(rows, channels, generator=g), torch.randn(rows, channels, generator=g)
+    norm = BatchNorm(channels)
+    fused = _norm_step(norm, feats, grad, True)
+    x = feats.clone().requires_grad_()
+    out = torch.relu(norm(SimpleNamespace(feats=x, with_feats=lambda f: f)))
+    unfused = out.detach(), torch.autograd.grad((out * grad).sum(), (x, norm.weight, norm.bias))
+    assert torch.equal(fused[0], unfused[0])
+    assert all(torch.equal(a, b) for a, b in zip(fused[1], unfused[1]))
 
 
 def test_the_kernel_gives_the_same_bits_on_one_and_two_threads(torch_threads):

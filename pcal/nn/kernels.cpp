@@ -24,7 +24,7 @@
 //
 // batch_norm_forward / batch_norm_backward: a batch norm in training over the voxels'
 // features (N, C), in passes over the rows (torch's CPU batch norm takes each channel apart,
-// striding over the rows).
+// striding over the rows), with the ReLU after it fused where asked.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -453,9 +453,11 @@ void check_norm(const at::Tensor& x, const at::Tensor& w, const char* op) {
               op, ": float32 x (N > 1, C) and a weight of C");
 }
 
-// (y, mean, invstd, var): var biased, as the running variance is updated from it.
+// (y, mean, invstd, var): var biased, as the running variance is updated from it; y is
+// max(y, 0) where relu.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_forward(
-    const at::Tensor& input, const at::Tensor& weight, const at::Tensor& bias, double eps) {
+    const at::Tensor& input, const at::Tensor& weight, const at::Tensor& bias, double eps,
+    bool relu) {
   check_norm(input, weight, "batch_norm_forward");
   const at::Tensor x = input.contiguous();
   const int64_t n = x.size(0), c = x.size(1);
@@ -491,28 +493,34 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_forward(
   at::parallel_for(0, n, kNormRows, [&](int64_t lo, int64_t hi) {
     for (int64_t r = lo; r < hi; ++r)
       for (int64_t j = 0; j < c; ++j) yp[r * c + j] = xp[r * c + j] * scale[j] + shift[j];
+    if (relu)
+      for (int64_t i = lo * c; i < hi * c; ++i) yp[i] = std::max(yp[i], 0.0f);
   });
   return {y, mean, invstd, var};
 }
 
-// (dx, dw, db) of batch_norm_forward's y.
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_backward(
-    const at::Tensor& grad, const at::Tensor& input, const at::Tensor& mean,
-    const at::Tensor& invstd, const at::Tensor& weight) {
-  check_norm(input, weight, "batch_norm_backward");
-  TORCH_CHECK(grad.sizes() == input.sizes() && grad.scalar_type() == at::kFloat,
-              "batch_norm_backward: a float32 gradient the shape of x");
-  const at::Tensor x = input.contiguous(), dy = grad.contiguous();
+// (dx, dw, db) of batch_norm_forward's y; with kRelu, of the y before a fused ReLU whose
+// output is rp: the gradient counts where rp > 0 only (read in both passes, no copy made).
+template <bool kRelu>
+std::tuple<at::Tensor, at::Tensor, at::Tensor> norm_backward(
+    const at::Tensor& x, const at::Tensor& dy, const float* __restrict__ rp,
+    const at::Tensor& mean, const at::Tensor& invstd, const at::Tensor& weight) {
   const int64_t n = x.size(0), c = x.size(1);
   const float* __restrict__ xp = x.data_ptr<float>();
   const float* __restrict__ gp = dy.data_ptr<float>();
+  const auto grad_at = [=](int64_t i) {
+    const float g = gp[i];
+    if constexpr (kRelu) return rp[i] > 0.0f ? g : 0.0f;
+    return g;
+  };
   const at::Tensor mc = mean.contiguous();
   const std::vector<float> m(mc.data_ptr<float>(), mc.data_ptr<float>() + c);
   const std::vector<double> sums = chunk_sums(n, c, [&](int64_t lo, int64_t hi, float* __restrict__ out) {
     for (int64_t r = lo; r < hi; ++r)
       for (int64_t j = 0; j < c; ++j) {
-        out[j] += gp[r * c + j];
-        out[c + j] += gp[r * c + j] * (xp[r * c + j] - m[j]);
+        const float g = grad_at(r * c + j);
+        out[j] += g;
+        out[c + j] += g * (xp[r * c + j] - m[j]);
       }
   });
   at::Tensor db = at::empty({c}, x.options()), dw = at::empty({c}, x.options());
@@ -535,9 +543,27 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_backward(
   at::parallel_for(0, n, kNormRows, [&](int64_t lo, int64_t hi) {
     for (int64_t r = lo; r < hi; ++r)
       for (int64_t j = 0; j < c; ++j)
-        dp[r * c + j] = a[j] * gp[r * c + j] + k[j] * (xp[r * c + j] - m[j]) + off[j];
+        dp[r * c + j] = a[j] * grad_at(r * c + j) + k[j] * (xp[r * c + j] - m[j]) + off[j];
   });
   return {dx, dw, db};
+}
+
+// (dx, dw, db) of batch_norm_forward's y; where `relu_out` (a fused ReLU's y) is given, of
+// the y before the ReLU.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_backward(
+    const at::Tensor& grad, const at::Tensor& input, const at::Tensor& mean,
+    const at::Tensor& invstd, const at::Tensor& weight,
+    const std::optional<at::Tensor>& relu_out) {
+  check_norm(input, weight, "batch_norm_backward");
+  TORCH_CHECK(grad.sizes() == input.sizes() && grad.scalar_type() == at::kFloat,
+              "batch_norm_backward: a float32 gradient the shape of x");
+  TORCH_CHECK(!relu_out || (relu_out->sizes() == input.sizes() &&
+                            relu_out->scalar_type() == at::kFloat),
+              "batch_norm_backward: a float32 ReLU output the shape of x");
+  const at::Tensor x = input.contiguous(), dy = grad.contiguous();
+  if (!relu_out) return norm_backward<false>(x, dy, nullptr, mean, invstd, weight);
+  const at::Tensor kept = relu_out->contiguous();
+  return norm_backward<true>(x, dy, kept.data_ptr<float>(), mean, invstd, weight);
 }
 
 }  // namespace
@@ -554,10 +580,10 @@ TORCH_LIBRARY(pcal, m) {
   m.def("neighbour_weight_grad(Tensor feats, Tensor grad, Tensor src, Tensor dst, "
         "Tensor bounds, Tensor seg_k, int offsets) -> Tensor");
   m.impl("neighbour_weight_grad", c10::DispatchKey::CPU, TORCH_FN(neighbour_weight_grad));
-  m.def("batch_norm_forward(Tensor x, Tensor weight, Tensor bias, float eps) -> "
+  m.def("batch_norm_forward(Tensor x, Tensor weight, Tensor bias, float eps, bool relu) -> "
         "(Tensor, Tensor, Tensor, Tensor)");
   m.impl("batch_norm_forward", c10::DispatchKey::CPU, TORCH_FN(batch_norm_forward));
   m.def("batch_norm_backward(Tensor grad, Tensor x, Tensor mean, Tensor invstd, "
-        "Tensor weight) -> (Tensor, Tensor, Tensor)");
+        "Tensor weight, Tensor? relu_out) -> (Tensor, Tensor, Tensor)");
   m.impl("batch_norm_backward", c10::DispatchKey::CPU, TORCH_FN(batch_norm_backward));
 }

@@ -181,19 +181,20 @@ def neighbour_weight_grad(feats, grad, segments, offsets: int):
     return torch.ops.pcal.neighbour_weight_grad(feats, grad, *segments, offsets)
 
 
-def batch_norm_forward(x, weight, bias, eps: float):
-    """A batch norm in training over the rows of ``x`` (N, C): (y, mean, invstd, biased
-    variance) (see ``kernels.cpp``)."""
+def batch_norm_forward(x, weight, bias, eps: float, relu: bool = False):
+    """A batch norm in training over the rows of ``x`` (N, C), and a ReLU after it where
+    ``relu``: (y, mean, invstd, biased variance) (see ``kernels.cpp``)."""
     import torch
 
-    return torch.ops.pcal.batch_norm_forward(x, weight, bias, eps)
+    return torch.ops.pcal.batch_norm_forward(x, weight, bias, eps, relu)
 
 
-def batch_norm_backward(grad, x, mean, invstd, weight):
-    """The gradients (of x, weight, bias) of :func:`batch_norm_forward`'s y."""
+def batch_norm_backward(grad, x, mean, invstd, weight, relu_out=None):
+    """The gradients (of x, weight, bias) of :func:`batch_norm_forward`'s y; ``relu_out``:
+    its y where it took the ReLU."""
     import torch
 
-    return torch.ops.pcal.batch_norm_backward(grad, x, mean, invstd, weight)
+    return torch.ops.pcal.batch_norm_backward(grad, x, mean, invstd, weight, relu_out)
 
 
 def main(argv: list[str]) -> int:

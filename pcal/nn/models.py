@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from pcal.nn.ops import BatchNorm, DownConv3d, ReLU, SubmanifoldConv3d, UpConv3d
+from pcal.nn.ops import BatchNorm, DownConv3d, ReLU, Sequential, SubmanifoldConv3d, UpConv3d
 from pcal.nn.sparse import SparseTensor
 
 #: Channels of stem, 4 down stages and 4 up stages at width 1.0.
@@ -59,8 +59,8 @@ def first_in_groups(group: torch.Tensor, keep: int, order: torch.Tensor) -> torc
     return kept
 
 
-def _conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(SubmanifoldConv3d(cin, cout, 3), BatchNorm(cout), ReLU(True))
+def _conv_bn_relu(cin: int, cout: int) -> Sequential:
+    return Sequential(SubmanifoldConv3d(cin, cout, 3), BatchNorm(cout), ReLU(True))
 
 
 class ResidualBlock(nn.Module):
@@ -68,17 +68,17 @@ class ResidualBlock(nn.Module):
 
     def __init__(self, cin: int, cout: int) -> None:
         super().__init__()
-        self.main = nn.Sequential(SubmanifoldConv3d(cin, cout, 3), BatchNorm(cout), ReLU(True),
-                                  SubmanifoldConv3d(cout, cout, 3), BatchNorm(cout))
+        self.main = Sequential(SubmanifoldConv3d(cin, cout, 3), BatchNorm(cout), ReLU(True),
+                               SubmanifoldConv3d(cout, cout, 3), BatchNorm(cout))
         self.shortcut = (nn.Identity() if cin == cout else
-                         nn.Sequential(SubmanifoldConv3d(cin, cout, 1), BatchNorm(cout)))
+                         Sequential(SubmanifoldConv3d(cin, cout, 1), BatchNorm(cout)))
         self.relu = ReLU(True)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         return self.relu(x.with_feats(self.main(x).feats + self.shortcut(x).feats))
 
 
-class _Down(nn.Sequential):
+class _Down(Sequential):
     def __init__(self, cin: int, cout: int) -> None:
         super().__init__(DownConv3d(cin, cin), BatchNorm(cin), ReLU(True),
                          ResidualBlock(cin, cout), ResidualBlock(cout, cout))
@@ -89,7 +89,7 @@ class _Up(nn.Module):
 
     def __init__(self, cin: int, cskip: int, cout: int) -> None:
         super().__init__()
-        self.up = nn.Sequential(UpConv3d(cin, cout), BatchNorm(cout), ReLU(True))
+        self.up = Sequential(UpConv3d(cin, cout), BatchNorm(cout), ReLU(True))
         self.blocks = nn.Sequential(ResidualBlock(cout + cskip, cout), ResidualBlock(cout, cout))
 
     def forward(self, x: SparseTensor, skip: SparseTensor) -> SparseTensor:

@@ -184,22 +184,25 @@ class UpConv3d(nn.Module):
         fine = x.stride // 2
         if fine < 1 or fine not in x.maps.downsample:
             raise ValueError(f"no finer voxels to go back to from stride {x.stride}")
-        pairs = x.maps.downsample[fine].pairs
-        # each fine voxel has exactly one parent: no sums, only a gather and a reorder
-        parts = [x.feats.index_select(0, parents) @ self.weight[k]
-                 for k, parents in enumerate(pairs.outputs)]
-        order = torch.cat(pairs.inputs)
-        out = torch.cat(parts).index_select(0, torch.argsort(order))
+        down = x.maps.downsample[fine]
+        if _compiled(x.feats):  # the down-sampling's pairs, each fine voxel's one sum
+            out = _convolve(x.feats, self.weight, down.transposed, len(down.parent))
+        else:  # each fine voxel has exactly one parent: a gather and a reorder
+            parts = [x.feats.index_select(0, parents) @ self.weight[k]
+                     for k, parents in enumerate(down.pairs.outputs)]
+            order = torch.cat(down.pairs.inputs)
+            out = torch.cat(parts).index_select(0, torch.argsort(order))
         return SparseTensor(x.maps.coords[fine], out, fine, x.maps)
 
 
 class _CompiledBatchNorm(torch.autograd.Function):
-    """A batch norm in training over the rows of (N, C) features, by the compiled kernel."""
+    """A batch norm in training over the rows of (N, C) features, and the ReLU after it
+    where asked, by the compiled kernel."""
 
     @staticmethod
-    def forward(ctx, feats, weight, bias, eps: float):
-        out, mean, invstd, var = kernels.batch_norm_forward(feats, weight, bias, eps)
-        ctx.save_for_backward(feats, mean, invstd, weight)
+    def forward(ctx, feats, weight, bias, eps: float, relu: bool):
+        out, mean, invstd, var = kernels.batch_norm_forward(feats, weight, bias, eps, relu)
+        ctx.save_for_backward(feats, mean, invstd, weight, out if relu else None)
         ctx.mark_non_differentiable(mean, var)
         return out, mean, var
 
@@ -207,19 +210,21 @@ class _CompiledBatchNorm(torch.autograd.Function):
     def backward(ctx, grad_out, _grad_mean, _grad_var):
         grad_feats, grad_weight, grad_bias = kernels.batch_norm_backward(
             grad_out.contiguous(), *ctx.saved_tensors)
-        return grad_feats, grad_weight, grad_bias, None
+        return grad_feats, grad_weight, grad_bias, None, None
 
 
 class BatchNorm(nn.BatchNorm1d):
-    """BatchNorm over the voxels' features; in training, by the compiled kernel where it
-    takes them (the running statistics updated as torch updates them)."""
+    """BatchNorm over the voxels' features, and a ReLU after it where ``relu``; in training,
+    by the compiled kernel where it takes them (the running statistics updated as torch
+    updates them)."""
 
-    def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+    def forward(self, x: SparseTensor, relu: bool = False) -> SparseTensor:  # type: ignore[override]
         feats = x.feats
         if not (self.training and self.affine and self.track_running_stats
                 and len(feats) > 1 and _compiled(feats)):
-            return x.with_feats(super().forward(feats))
-        out, mean, var = _CompiledBatchNorm.apply(feats, self.weight, self.bias, self.eps)
+            out = super().forward(feats)
+            return x.with_feats(torch.relu_(out) if relu else out)
+        out, mean, var = _CompiledBatchNorm.apply(feats, self.weight, self.bias, self.eps, relu)
         with torch.no_grad():
             self.num_batches_tracked.add_(1)
             factor = (1 / float(self.num_batches_tracked) if self.momentum is None
@@ -234,3 +239,19 @@ class ReLU(nn.ReLU):
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
         return x.with_feats(super().forward(x.feats))
+
+
+class Sequential(nn.Sequential):
+    """``nn.Sequential`` over sparse tensors that takes a :class:`BatchNorm` and the
+    :class:`ReLU` after it in one step (the compiled kernel's fused pass; the modules, and so
+    a checkpoint's keys, as unfused)."""
+
+    def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        layers = list(self)
+        i = 0
+        while i < len(layers):
+            fused = (isinstance(layers[i], BatchNorm) and i + 1 < len(layers)
+                     and isinstance(layers[i + 1], ReLU))
+            x = layers[i](x, relu=True) if fused else layers[i](x)
+            i += 2 if fused else 1
+        return x

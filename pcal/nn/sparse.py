@@ -154,6 +154,12 @@ class Downsample:
     parent: torch.Tensor
     pairs: OffsetPairs
 
+    @functools.cached_property
+    def transposed(self) -> OffsetPairs:
+        """The pairs from the coarse voxels back to the fine ones (a transposed
+        convolution's)."""
+        return OffsetPairs(self.pairs.outputs, self.pairs.inputs)
+
 
 @dataclass
 class KernelMaps:
