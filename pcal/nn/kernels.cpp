@@ -66,6 +66,12 @@ inline void rows_block(const float* const* x, float* const* a, const float* w, i
 
 constexpr int64_t kAhead = 16;  // pairs ahead whose input rows are prefetched
 
+// Every cache line of a row of `width` floats, on its way to the L1 cache.
+inline void prefetch_row(const float* row, int64_t width) {
+  for (int64_t i = 0; i < width; i += 16)
+    _mm_prefetch(reinterpret_cast<const char*>(row + i), _MM_HINT_T0);
+}
+
 // The pairs [p, p + n) (n < R) of one segment, a block of n rows, columns [col, col + 8 * CW).
 template <int CW, int R>
 void tail_block(const float* feats, int64_t ci, const float* w, int64_t co, const int32_t* src,
@@ -328,6 +334,7 @@ inline void grad_block(const float* const* xs, int64_t c, const float* const* gs
 
 constexpr int64_t kPack = 64;  // pairs whose rows stay in L1 over the blocks
 
+
 // The weight gradient of the pairs [lo, hi) of one offset into out (ci x co): kPack pairs at a
 // time, RC x CW blocks over their rows, read in place (their input rows copied and padded to a
 // multiple of RC with zeros where ci is not one).
@@ -337,11 +344,16 @@ void segment_grad(const float* feats, int64_t ci, const float* grad, int64_t co,
                   float* out) {
   const int64_t cip = (ci + RC - 1) / RC * RC;
   const bool padded = cip != ci;
+  const bool ahead = ci + co > 16;  // the next pack's rows fetched early (not worth it for 8 x 8)
   std::vector<float> xs(padded ? kPack * cip : 0, 0.0f);
   const float* xp[kPack];
   const float* gp[kPack];
   for (int64_t start = lo; start < hi; start += kPack) {
     const int64_t n = std::min(hi, start + kPack) - start;
+    for (int64_t p = start + kPack; ahead && p < std::min(hi, start + 2 * kPack); ++p) {
+      prefetch_row(feats + static_cast<int64_t>(src[p]) * ci, ci);  // the next pack's rows
+      prefetch_row(grad + static_cast<int64_t>(dst[p]) * co, co);
+    }
     for (int64_t p = 0; p < n; ++p) {
       const float* x = feats + static_cast<int64_t>(src[start + p]) * ci;
       if (padded) std::copy_n(x, ci, xs.data() + p * cip);
