@@ -11,12 +11,12 @@
 // tile t and segment s. One destination row has at most one pair per segment (checked).
 //
 // neighbour_sum(feats, weight, src, dst, ptr, seg_k, tile, base) is base + the pairs' sum:
-// threads take whole tiles (no two write one row), and a tile's rows stay in cache while its
-// segments pass over them. The pairs of one segment are taken R at a time: the weight's row
-// is loaded once for the R of them, and their sums stay in vector registers over the input
-// channels. A row's sum is taken in one order (segments, then channels) whatever the thread
-// count. The forward of a convolution is neighbour_sum over its outputs' tiles, the gradient
-// of its input is neighbour_sum over its inputs' tiles with the transposed weights.
+// each free thread takes the next whole tile (no two write one row), and a tile's rows stay in
+// cache while its segments pass over them. The pairs of one segment are taken R at a time: the
+// weight's row is loaded once for the R of them, and their sums stay in vector registers over
+// the input channels. A row's sum is taken in one order (segments, then channels) whatever
+// the thread count. The forward of a convolution is neighbour_sum over its outputs' tiles, the
+// gradient of its input is neighbour_sum over its inputs' tiles with the transposed weights.
 //
 // neighbour_weight_grad(feats, grad, src, dst, bounds, seg_k, offsets) is, per offset k, the
 // sum over its pairs of outer(feats[src], grad[dst]): threads take items of 4,096 pairs, each
@@ -37,6 +37,20 @@
 #include <vector>
 
 namespace {
+
+// body(i) for every i in [0, n) on torch's threads, each item taken by the next free thread (for
+// items of uneven work: a static split of a sum's tiles left one thread idle for up to a
+// quarter of a call). Nothing in body may throw.
+template <typename Body>
+void parallel_items(int64_t n, const Body& body) {
+  const int threads = at::get_num_threads();
+  if (n <= 1 || threads == 1 || at::in_parallel_region()) {
+    for (int64_t i = 0; i < n; ++i) body(i);
+    return;
+  }
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads)
+  for (int64_t i = 0; i < n; ++i) body(i);
+}
 
 // acc[r] (CW vectors from a[r]) += x[r][c] * w[c] over the channels c: R rows of one offset.
 template <int CW, int R>
@@ -283,18 +297,16 @@ at::Tensor neighbour_sum(const at::Tensor& feats, const at::Tensor& weight,
   const int64_t* kp = k.data_ptr<int64_t>();
   float* op = out.data_ptr<float>();
   const SegmentFn fn = segment_for(co);
-  at::parallel_for(0, tiles, 1, [&](int64_t first, int64_t last) {
-    for (int64_t t = first; t < last; ++t) {
-      const int64_t start = t * tile * co;
-      const int64_t size = (std::min(rows, (t + 1) * tile) - t * tile) * co;
-      if (bp)
-        std::copy(bp + start, bp + start + size, op + start);
-      else
-        std::fill(op + start, op + start + size, 0.0f);
-      for (int64_t g = 0; g < segments; ++g)
-        fn(fp, ci, wp + kp[g] * ci * co, co, sp, dp, pp[t * segments + g],
-           pp[t * segments + g + 1], op);
-    }
+  parallel_items(tiles, [&](int64_t t) {
+    const int64_t start = t * tile * co;
+    const int64_t size = (std::min(rows, (t + 1) * tile) - t * tile) * co;
+    if (bp)
+      std::copy(bp + start, bp + start + size, op + start);
+    else
+      std::fill(op + start, op + start + size, 0.0f);
+    for (int64_t g = 0; g < segments; ++g)
+      fn(fp, ci, wp + kp[g] * ci * co, co, sp, dp, pp[t * segments + g],
+         pp[t * segments + g + 1], op);
   });
   return out;
 }
