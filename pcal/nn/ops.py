@@ -153,11 +153,8 @@ class SubmanifoldConv3d(nn.Module):
         self.bias = nn.Parameter(torch.zeros(cout)) if bias else None
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        if self.kernel == 1:  # each voxel with itself only: one matmul, no kernel map
-            out = x.feats @ self.weight[0].to(x.feats.dtype)
-        else:
-            out = _convolve(x.feats, self.weight, x.submanifold_pairs(self.kernel),
-                            len(x.feats), centre=self.kernel**3 // 2)
+        out = _convolve(x.feats, self.weight, x.submanifold_pairs(self.kernel), len(x.feats),
+                        centre=self.kernel**3 // 2)
         if self.bias is not None:
             out = out + self.bias
         return x.with_feats(out)
