@@ -346,7 +346,6 @@ inline void grad_block(const float* const* xs, int64_t c, const float* const* gs
 
 constexpr int64_t kPack = 64;  // pairs whose rows stay in L1 over the blocks
 
-
 // The weight gradient of the pairs [lo, hi) of one offset into out (ci x co): kPack pairs at a
 // time, RC x CW blocks over their rows, read in place (their input rows copied and padded to a
 // multiple of RC with zeros where ci is not one).
