@@ -31,9 +31,11 @@ import argparse
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+from benchmarks.budget_curve import EXTENDED_BUDGET, LEVEL, curve_cells
 from pcal import threads
 from pcal.errors import BusyError
 from pcal.experiments import (
@@ -88,6 +90,12 @@ class Stage:
     cells: str
     seeds: tuple[int, ...] = (0, 1, 2)
     scale: str = "base"
+    #: A budget curve: its cells chosen as it goes (:func:`benchmarks.budget_curve.curve_cells`)
+    curve: bool = False
+
+    def needed(self, experiment: Experiment) -> Experiment:
+        """``experiment`` with the cells it needs now (a curve's, as far as it has run)."""
+        return curve_cells(experiment) if self.curve else experiment
 
 
 @dataclass(frozen=True)
@@ -161,11 +169,11 @@ PRESETS = {
         scales={"base": BASE, "many": MANY, "many-48": MANY_48, **BACKBONES},
         stages=(Stage("5 voxels per scan", ALL_TASKS, MAIN_CELLS),
                 Stage("fine-tuning rate", (PAIRED_TASK,), LR_CELLS),
-                Stage("budget curve", (PAIRED_TASK,), BUDGET_CELLS),
+                Stage("budget curve", (PAIRED_TASK,), BUDGET_CELLS, curve=True),
                 Stage("many scans, the 48-scan reference", (PAIRED_TASK,), MANY_CELLS,
                       scale="many-48"),
                 Stage("many scans", (PAIRED_TASK,), MANY_CELLS, scale="many"),
-                Stage("second budget curve", (SECOND_TASK,), BUDGET_CELLS),
+                Stage("second budget curve", (SECOND_TASK,), BUDGET_CELLS, curve=True),
                 *(Stage(f"Table 4, {model}", (TABLE4_TASK,), TABLE4_CELLS, scale=model)
                   for model in BACKBONES))),
     "tiny": Preset(
@@ -174,7 +182,8 @@ PRESETS = {
                                       long_epochs=14))},
         stages=(Stage("5 voxels per scan", (PAIRED_TASK,), "source-only,target-only,"
                       "target-only+long,al-vcd,asfda-vcd,ada-vcd", seeds=(0, 1)),
-                Stage("budget curve", (PAIRED_TASK,), "asfda-vcd@10", seeds=(0, 1)))),
+                Stage("budget curve", (PAIRED_TASK,), "asfda-vcd@10", seeds=(0, 1),
+                      curve=True))),
 }
 
 
@@ -208,7 +217,7 @@ def print_pending(chosen: list[tuple[str, Stage, Experiment]]) -> None:
     total, known = 0, 0.0
     for task, stage, exp in chosen:
         rate = step_seconds(exp.results) if exp.results is not None else None
-        for run in pending(exp):
+        for run in pending(stage.needed(exp)):
             total += 1
             seconds = estimate_seconds(exp, run, rate) if exp.target.is_dir() else None
             known += seconds or 0.0
@@ -216,6 +225,9 @@ def print_pending(chosen: list[tuple[str, Stage, Experiment]]) -> None:
             print(f"  {stage.name}: {task} {run.title}{guess}")
     print(f"{total} runs to do" + (f"; the estimated ones about {known / 3600:.1f} h"
                                    if known else ""))
+    if any(stage.curve for _, stage, _ in chosen):
+        print(f"  (a budget curve drops its cells past {LEVEL:.0f}% of Target-only and adds "
+              f"@{EXTENDED_BUDGET} where its highest budget stays below, as its runs finish)")
 
 
 def step_seconds(results: Path) -> float | None:
@@ -270,18 +282,18 @@ def main() -> None:
     if args.pending:
         print_pending(chosen)
         return
-    print(f"{sum(len(pending(e)) for _, _, e in chosen)} runs to do, threads "
+    print(f"{sum(len(pending(s.needed(e))) for _, s, e in chosen)} runs to do, threads "
           f"{threads.use(args.threads)}", flush=True)
     deadline = time.time() + 60 * args.minutes
     with on_sigterm(signal.default_int_handler):  # a kill unwinds as Ctrl-C does
         for task, stage, exp in chosen:
-            if not pending(exp):
+            if not pending(stage.needed(exp)):
                 continue
             make_data_waiting(exp.target.parent, task, preset.scales[stage.scale].sizes,
                               exp.seeds[0])
             try:
-                run_experiment(exp, deadline=deadline,
-                               on_event=lambda text, t=task: print(f"{t} {text}", flush=True))
+                run_stage_experiment(stage, exp, deadline,
+                                     lambda text, t=task: print(f"{t} {text}", flush=True))
             except OutOfTimeError as stop:
                 print(f"out of time ({args.minutes:.0f} min) in {stop}: run again to resume")
                 break
@@ -291,6 +303,21 @@ def main() -> None:
     from benchmarks.label_claims import write_claims  # the table of what is done so far
 
     write_claims(results, None, planned)
+
+
+def run_stage_experiment(stage: Stage, experiment: Experiment, deadline: float,
+                         on_event: Callable[[str], None]) -> None:
+    """:func:`run_experiment` of the runs ``stage`` needs; a curve's one cell at a time, each
+    chosen once the cells before it have their results."""
+    if not stage.curve:
+        run_experiment(experiment, deadline=deadline, on_event=on_event)
+        return
+    while True:
+        needed = stage.needed(experiment)
+        cell = next((r.cell for r in pending(needed) if r.cell in needed.cells), None)
+        if cell is None:
+            return
+        run_experiment(replace(needed, cells=(cell,)), deadline=deadline, on_event=on_event)
 
 
 def make_data_waiting(folder: Path, task: str, sizes: SimulatedSizes, seed: int,
@@ -307,8 +334,6 @@ def make_data_waiting(folder: Path, task: str, sizes: SimulatedSizes, seed: int,
 
 
 def _only(exp: Experiment, wanted: set[Cell]) -> Experiment:
-    from dataclasses import replace
-
     return replace(exp, cells=tuple(c for c in exp.cells if c in wanted))
 
 

@@ -6,10 +6,11 @@ import json
 import pytest
 
 from benchmarks import label_efficiency
+from benchmarks.budget_curve import curve_cells
 from benchmarks.claims import MEASURE
 from benchmarks.label_claims import README_END, README_START, write_claims
 from benchmarks.label_efficiency import PRESETS, experiments
-from pcal.experiments import Cell, Run, RunResult
+from pcal.experiments import Cell, Experiment, Run, RunResult, parse_cells
 from pcal.experiments.runner import planned_steps
 
 
@@ -104,6 +105,51 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
     assert "synthetic->kitti64 (many-48)" in text  # its own rows, at its own scale
     doc = json.loads((tmp_path / "results.json").read_text())
     assert {c["verdict"] for c in doc} >= {"reproduced", "not reproduced", "inconclusive"}
+
+
+def _curve(tmp_path, seed: int = 0) -> Experiment:
+    """The budget curve's stage of synthetic->kitti64 at ``seed``, its results in
+    ``tmp_path/results/base``."""
+    return Experiment("syn2kitti", target=tmp_path / "t", source=tmp_path / "s",
+                      out=tmp_path / "out", seeds=(seed,),
+                      cells=tuple(parse_cells(label_efficiency.BUDGET_CELLS)),
+                      results=tmp_path / "results" / "base" / "synthetic-kitti64")
+
+
+def test_a_budget_curve_stops_past_90_percent_and_goes_on_where_80_stays_below(tmp_path):
+    for cell, miou in (("target-only", 0.50), ("al-vcd", 0.30), ("al-vcd@20", 0.46),
+                       ("al-random", 0.20), ("al-random@80", 0.40), ("asfda-vcd", 0.45)):
+        _write(tmp_path / "results", "synthetic-kitti64", cell, 0, miou)
+    names = [c.name for c in curve_cells(_curve(tmp_path)).cells]
+    assert names == ["al-entropy", "asfda-entropy", "al-vcd@20", "al-random@20",
+                     "asfda-random@20", "al-random@80", "asfda-random@80", "al-random@160"]
+    # AL-VCD passed 90% at 20 (92%), ASFDA-VCD at 5 (exactly 90%): their higher budgets go;
+    # AL-Random stays at 80% with 80 voxels per scan: it goes on to 160
+    assert len(curve_cells(_curve(tmp_path, seed=1)).cells) == 10  # no Target-only: all
+
+
+def test_a_budget_curve_runs_one_cell_at_a_time_choosing_each_from_what_ran(tmp_path,
+                                                                           monkeypatch):
+    results = tmp_path / "results"
+    _write(results, "synthetic-kitti64", "target-only", 0, 0.50)
+    made = {"al-vcd@20": 0.46, "al-vcd@160": 0.5}  # the rest below 90%
+    ran = []
+
+    def fake_run(experiment, deadline, on_event):
+        (cell,) = experiment.cells
+        ran.append(cell.name)
+        miou = made.get(cell.name, 0.30)
+        RunResult(cell=cell.name, seed=0, val_miou=miou, curve=[miou], loss_curve=[1.0],
+                  epochs=1, steps=1, seconds=1.0, threads=[1],
+                  config=experiment.train_config(Run(0, cell)).to_dict()).write(
+            experiment.result_path(Run(0, cell)))
+
+    monkeypatch.setattr(label_efficiency, "run_experiment", fake_run)
+    stage = next(s for s in PRESETS["fair"].stages if s.name == "budget curve")
+    label_efficiency.run_stage_experiment(stage, _curve(tmp_path), 0.0, print)
+    assert ran == ["al-entropy", "asfda-entropy", "al-vcd@20", "al-random@20",
+                   "asfda-vcd@20", "asfda-random@20", "al-random@80", "asfda-vcd@80",
+                   "asfda-random@80", "al-random@160", "asfda-vcd@160", "asfda-random@160"]
 
 
 @pytest.mark.slow
