@@ -127,7 +127,8 @@ def parse(value: str) -> int | None:
 
 def use(value: str) -> int:
     """Set torch's thread count from ``--threads`` (``auto`` or a number): at once where torch
-    is loaded, else through ``OMP_NUM_THREADS`` for when it is; return the count."""
+    is loaded, else through ``OMP_NUM_THREADS`` for when it is; numpy's BLAS takes the same
+    count. Return the count."""
     count = parse(value)
     count = free_threads() if count is None else count
     default_limit()  # the user's OMP_NUM_THREADS, read before it is set below
@@ -135,4 +136,15 @@ def use(value: str) -> int:
         sys.modules["torch"].set_num_threads(count)
     else:
         os.environ["OMP_NUM_THREADS"] = str(count)
+    limit_blas(count)
     return count
+
+
+def limit_blas(count: int) -> None:
+    """Give numpy's BLAS (OpenBLAS, MKL: loaded with numpy) ``count`` threads. Its own pool
+    spins as torch's does: where the cores were busy, the (N, 3) x (3, 3) product that
+    rotates a scan took 48 ms on two threads and 1 ms on one."""
+    import numpy  # noqa: F401  (loads the BLAS that threadpoolctl finds)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(count, user_api="blas")

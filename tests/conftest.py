@@ -23,11 +23,14 @@ SPEC = REPO.parent / "shared" / "spec" / "class-maps.md"
 
 @pytest.fixture
 def torch_threads():
-    """For a test that sets torch's thread count: the count it had, restored after the test."""
+    """For a test that sets torch's (and numpy's BLAS) thread count: the counts they had,
+    restored after the test."""
     import torch
+    from threadpoolctl import threadpool_limits
 
     before = torch.get_num_threads()
-    yield
+    with threadpool_limits(user_api="blas"):  # restores the BLAS count on leaving
+        yield
     torch.set_num_threads(before)
 
 

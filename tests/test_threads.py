@@ -55,6 +55,14 @@ def test_use_sets_torch_threads(torch_threads):
     assert threads.parse("auto") is None
 
 
+def test_use_sets_numpys_blas_threads_too(torch_threads):
+    from threadpoolctl import threadpool_info
+
+    threads.use("1")
+    blas = [pool for pool in threadpool_info() if pool["user_api"] == "blas"]
+    assert blas and all(pool["num_threads"] == 1 for pool in blas)
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux's /proc")
 def test_a_busy_process_is_seen():
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
