@@ -8,8 +8,8 @@ seed gives no interval). A share claim is reproduced where its interval lies at 
 low end of the paper's range, not reproduced where it lies below, inconclusive where it holds
 it. A budget claim is reproduced where the
 budget that reaches 90% of Target-only may be the paper's 5 voxels per scan (the interval's
-low end at most 5), not reproduced where it lies above, inconclusive where fewer than two
-seeds reach 90% within the budgets run.
+low end at most 5) or its 0.1% of the points (1000x fewer labels), not reproduced where it
+lies above, inconclusive where fewer than two seeds reach 90% within the budgets run.
 """
 
 from __future__ import annotations
@@ -42,6 +42,8 @@ README_START, README_END = "<!-- label-efficiency claims: start -->", \
 #: The paper's Table 1: VCD with 5 voxels per scan as % of fully supervised.
 PAPER_SHARE = (79.0, 98.0)
 PAPER_BUDGET = 5
+#: "Near full supervision with 1000x fewer annotations": % of the points labelled.
+PAPER_POINTS = 0.1
 #: What the report says of the protocol (``benchmarks/label_efficiency.py`` sets it).
 PROTOCOL = """Protocol: the simulator's four tasks, 48 target train and 16 val scans each (the
 many-scans rows: 480 and 120), MinkUNet on the official recipe at CPU scale, 3 paired seeds. Every
@@ -91,17 +93,25 @@ def claims_of(task: str, table: Table) -> list[Claim]:
 
 
 def budget_claims(task: str, table: Table) -> list[Claim]:
-    """Voxels per scan to reach 90% of Target-only, per setting and strategy with a curve."""
+    """Per setting and strategy with a curve: the voxels per scan and the % of points
+    labelled that reach 90% of Target-only."""
     found = []
-    for name, _, by_level in budget_rows(table):
-        value, missed = by_level[90.0]
-        verdict = ("inconclusive (fewer than two seeds reach 90%)" if value is None or
-                   value.n < 2 else "reproduced" if value.low <= PAPER_BUDGET
-                   else "not reproduced")
-        found.append(Claim(f"voxels per scan for 90% of Target-only, {name}"
-                           + (f" ({missed} seeds never)" if missed else ""), task,
-                           f"{PAPER_BUDGET}", value, verdict))
+    for row in budget_rows(table):
+        (budget, missed), points = row.budgets[90.0], row.points[90.0]
+        never = f" ({missed} seeds never)" if missed else ""
+        found.append(Claim(f"voxels per scan for 90% of Target-only, {row.title}{never}",
+                           task, f"{PAPER_BUDGET}", budget, within(budget, PAPER_BUDGET)))
+        found.append(Claim(f"% of points labelled for 90% of Target-only, {row.title}{never}",
+                           task, f"{PAPER_POINTS} (1000x fewer)", points,
+                           within(points, PAPER_POINTS)))
     return found
+
+
+def within(value: Interval | None, paper: float) -> str:
+    """A budget claim's verdict: whether the budget that reaches 90% may be the paper's."""
+    if value is None or value.n < 2:
+        return "inconclusive (fewer than two seeds reach 90%)"
+    return "reproduced" if value.low <= paper else "not reproduced"
 
 
 def protocol_rows(task: str, table: Table) -> list[Claim]:

@@ -56,11 +56,27 @@ def test_the_fair_protocol_gives_active_cells_target_onlys_steps(fair, monkeypat
         "voxels", "online", "k+1")  # the official recipe underneath
 
 
-def _write(results, task, cell, seed, miou, start_miou=None):
+def _write(results, task, cell, seed, miou, start_miou=None, labelled_share=None):
     path = results / "base" / task / cell / f"seed{seed}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     RunResult(cell=cell, seed=seed, val_miou=miou, curve=[miou], loss_curve=[1.0], epochs=1,
-              steps=1, seconds=1.0, threads=[1], config={}, start_miou=start_miou).write(path)
+              steps=1, seconds=1.0, threads=[1], config={}, start_miou=start_miou,
+              labelled_share=labelled_share).write(path)
+
+
+def test_the_budget_claims_give_voxels_and_points_for_90_percent(tmp_path):
+    results = tmp_path / "results"
+    for seed in range(3):
+        _write(results, "synthetic-kitti64", "target-only", seed, 0.50)
+        for cell, miou, points in (("al-vcd", 0.30, 0.0004), ("al-vcd@20", 0.40, 0.0016),
+                                   ("al-vcd@80", 0.48 + 0.001 * seed, 0.0064)):
+            _write(results, "synthetic-kitti64", cell, seed, miou, labelled_share=points)
+    claims = {c.claim: c for c in write_claims(results)}
+    voxels = claims["voxels per scan for 90% of Target-only, AL-vcd"]
+    points = claims["% of points labelled for 90% of Target-only, AL-vcd"]
+    assert 20 < voxels.value.mean < 80 and voxels.verdict == "not reproduced"
+    assert 0.16 < points.value.mean < 0.64 and points.verdict == "not reproduced"
+    assert points.value.mean == pytest.approx(voxels.value.mean * 0.008, rel=1e-6)
 
 
 def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):

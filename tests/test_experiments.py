@@ -150,6 +150,9 @@ def test_shares_and_budgets_are_taken_seed_by_seed():
     assert budget_to_reach({5: 50.0, 20: 89.0}, 90.0) is None
     value, missed = budget_interval({0: {5: 80.0, 20: 100.0}, 1: {5: 50.0, 20: 60.0}}, 90.0)
     assert value.n == 1 and missed == 1 and 5 < value.mean < 20
+    points, _ = budget_interval({0: {5: 80.0, 20: 100.0}}, 90.0, {0: {5: 0.1, 20: 0.4}})
+    assert points.mean == pytest.approx(0.2)  # halfway in share: halfway in log points
+    assert budget_interval({0: {5: 80.0, 20: 100.0}}, 90.0, {0: {5: 0.1}})[0] is None
 
 
 def test_a_result_file_is_typed_and_written_whole(tmp_path):
@@ -165,7 +168,7 @@ def test_the_report_gives_intervals_shares_pairs_and_budgets(tmp_path):
     rows = [_result("target-only", s, 0.6 + 0.01 * s) for s in range(3)]
     rows += [_result("al-vcd", s, 0.5 + 0.01 * s, labelled_share=0.002) for s in range(3)]
     rows += [_result("al-random", s, 0.4) for s in range(3)]
-    rows += [_result("al-vcd@20", s, 0.6 + 0.01 * s) for s in range(3)]
+    rows += [_result("al-vcd@20", s, 0.6 + 0.01 * s, labelled_share=0.008) for s in range(3)]
     rows += [_result("source-only", s, 0.3) for s in range(3)]  # made again since:
     rows += [_result("asfda-vcd", s, 0.55, start_miou=0.25) for s in range(3)]  # from 0.25
     write_report(tmp_path, "made up", rows)
@@ -173,7 +176,9 @@ def test_the_report_gives_intervals_shares_pairs_and_budgets(tmp_path):
     assert "| ASFDA-vcd - Source-only | 3 | 30.0 [30.0, 30.0] | yes |" in text
     assert "| AL-vcd | 3 | 51.0 [48.5, 53.5] | 84 [" in text
     assert "| AL-vcd - AL-random | 3 | 11.0 [8.5, 13.5] | yes |" in text
-    assert "| AL-vcd | 3 | 5 [" in text  # 80% reached at 5 voxels per scan
+    assert "| AL-vcd | 3 | 5 [5, 5] | 0.200 [0.200, 0.200] | 9 [8, 9] | 0.343 [" in text
+    # 80% at 5 voxels per scan, 0.2% of the points; 90% between 5 and 20, its points
+    # interpolated as its budget is (between 0.2% and 0.8%)
     doc = json.loads((tmp_path / "results.json").read_text(), parse_constant=_strict)
     assert {c["cell"] for c in doc["cells"]} == {"target-only", "al-vcd", "al-random",
                                                   "al-vcd@20", "source-only", "asfda-vcd"}

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 from pcal.experiments.cells import Cell
@@ -84,23 +85,36 @@ def paired_rows(table: Table) -> list[tuple[str, Interval]]:
     return rows
 
 
-def budget_rows(table: Table) -> list[tuple[str, int, dict[float, tuple[Interval | None, int]]]]:
-    """Per (setting, strategy, variant) run at several budgets: its seeds and, per level of
-    :data:`LEVELS`, the voxels per scan to reach it (interval over seeds) and the seeds that
-    never do."""
+@dataclass(frozen=True)
+class BudgetRow:
+    """A (setting, strategy, variant) run at several budgets: its seeds and, per level of
+    :data:`LEVELS`, the voxels per scan to reach it (an interval over the seeds that do, and
+    how many never do within the budgets run) and the % of points labelled there."""
+
+    title: str
+    seeds: int
+    budgets: dict[float, tuple[Interval | None, int]]
+    points: dict[float, Interval | None]
+
+
+def budget_rows(table: Table) -> list[BudgetRow]:
+    """A :class:`BudgetRow` per (setting, strategy, variant) run at several budgets."""
     reference = mious(table, REFERENCE)
     curves: dict[Cell, dict[int, dict[int, float]]] = {}
+    labelled: dict[Cell, dict[int, dict[int, float]]] = {}
     for cell in cells_of(table):
         if cell.active:
             family = Cell(cell.setting, cell.strategy, None, cell.variant)
             for seed, value in share_by_seed(mious(table, cell.name), reference).items():
                 curves.setdefault(family, {}).setdefault(seed, {})[cell.budget] = value
-    rows = []
-    for family, by_seed in curves.items():
-        if max(len(c) for c in by_seed.values()) > 1:
-            rows.append((family.title, len(by_seed),
-                         {level: budget_interval(by_seed, level) for level in LEVELS}))
-    return rows
+                if (points := table[cell.name][seed].labelled_share) is not None:
+                    labelled.setdefault(family, {}).setdefault(seed, {})[cell.budget] = \
+                        100 * points
+    return [BudgetRow(family.title, len(by_seed),
+                      {level: budget_interval(by_seed, level) for level in LEVELS},
+                      {level: budget_interval(by_seed, level, labelled.get(family, {}))[0]
+                       for level in LEVELS})
+            for family, by_seed in curves.items() if max(len(c) for c in by_seed.values()) > 1]
 
 
 def share_by_seed(values: dict[int, float], reference: dict[int, float]) -> dict[int, float]:
@@ -144,14 +158,15 @@ def markdown(title: str, table: Table, rows: list[dict]) -> str:
                   for name, v in paired]
     budgets = budget_rows(table)
     if budgets:
-        lines += ["", "Voxels per scan to reach a share of Target-only (interpolated in log "
-                  "budget between the budgets run):", "",
-                  "| cell | seeds | " + " | ".join(f"{level:.0f}%" for level in LEVELS) + " |",
-                  "|---|---|" + "---|" * len(LEVELS)]
-        for name, seeds, by_level in budgets:
-            cells = [fmt(v, 0) + (f" ({missed} never)" if missed else "")
-                     for v, missed in by_level.values()]
-            lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + " |")
+        lines += ["", "Voxels per scan, and % of points labelled, to reach a share of "
+                  "Target-only (interpolated in log budget between the budgets run):", "",
+                  "| cell | seeds | " + " | ".join(f"{level:.0f}%: voxels/scan | points %"
+                                                   for level in LEVELS) + " |",
+                  "|---|---|" + "---|---|" * len(LEVELS)]
+        for row in budgets:
+            cells = [fmt(v, 0) + (f" ({missed} never)" if missed else "") + " | "
+                     + fmt(row.points[level], 3) for level, (v, missed) in row.budgets.items()]
+            lines.append(f"| {row.title} | {row.seeds} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

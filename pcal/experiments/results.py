@@ -109,10 +109,13 @@ def difference(a: Mapping[int, float], b: Mapping[int, float]) -> Interval | Non
     return paired_difference(a, b) if set(a) & set(b) else None
 
 
-def budget_to_reach(shares: Mapping[int, float], level: float) -> float | None:
+def budget_to_reach(shares: Mapping[int, float], level: float,
+                    values: Mapping[int, float] | None = None) -> float | None:
     """The budget (voxels per scan) where a curve of ``shares`` (budget -> % of a reference)
     first reaches ``level`` %, interpolated linearly in log budget between the budgets
-    around it; None where it never does.
+    around it; with ``values`` (budget -> a positive figure, such as the share of points
+    labelled), that figure there, interpolated in the same way. None where the curve never
+    reaches ``level`` (or ``values`` lacks a budget around it).
 
     Examples
     --------
@@ -120,22 +123,31 @@ def budget_to_reach(shares: Mapping[int, float], level: float) -> float | None:
     50.4
     >>> budget_to_reach({5: 95.0}, 90.0), budget_to_reach({5: 60.0}, 90.0)
     (5.0, None)
+    >>> round(budget_to_reach({5: 60.0, 20: 100.0}, 80.0, values={5: 0.1, 20: 0.4}), 2)
+    0.2
     """
+    values = {b: float(b) for b in shares} if values is None else values
     points = sorted(shares.items())
     if points and points[0][1] >= level:
-        return float(points[0][0])
+        return values.get(points[0][0])
     for (b0, s0), (b1, s1) in pairwise(points):
         if s0 < level <= s1:
+            if b0 not in values or b1 not in values:
+                return None
             t = (level - s0) / (s1 - s0)
-            return float(math.exp(math.log(b0) + t * (math.log(b1) - math.log(b0))))
+            low, high = math.log(values[b0]), math.log(values[b1])
+            return float(math.exp(low + t * (high - low)))
     return None
 
 
-def budget_interval(curves: Mapping[int, Mapping[int, float]], level: float
+def budget_interval(curves: Mapping[int, Mapping[int, float]], level: float,
+                    values: Mapping[int, Mapping[int, float]] | None = None
                     ) -> tuple[Interval | None, int]:
-    """:func:`budget_to_reach` seed by seed (``curves``: seed -> budget -> share) as an
-    interval over the seeds that reach ``level``, and how many seeds do not."""
-    reached = {s: b for s, c in curves.items() if (b := budget_to_reach(c, level)) is not None}
+    """:func:`budget_to_reach` seed by seed (``curves``: seed -> budget -> share; ``values``:
+    seed -> budget -> figure, as that function's) as an interval over the seeds that reach
+    ``level``, and how many seeds do not."""
+    reached = {s: b for s, c in curves.items() if (b := budget_to_reach(
+        c, level, None if values is None else values.get(s, {}))) is not None}
     return interval(reached), len(curves) - len(reached)
 
 
