@@ -182,6 +182,9 @@ def test_the_report_gives_intervals_shares_pairs_and_budgets(tmp_path):
     doc = json.loads((tmp_path / "results.json").read_text(), parse_constant=_strict)
     assert {c["cell"] for c in doc["cells"]} == {"target-only", "al-vcd", "al-random",
                                                   "al-vcd@20", "source-only", "asfda-vcd"}
+    (curve,) = doc["budgets"]
+    assert curve["cell"] == "AL-vcd" and curve["levels"]["80"]["points_percent"]["mean"] == \
+        pytest.approx(0.2)
     assert (tmp_path / "cells.png").stat().st_size > 1000
     assert by_cell(rows)["al-vcd"][2].val_miou == 0.52
 

@@ -1,6 +1,7 @@
 """An experiment's report: ``report.md`` (the cells' mIoU with 95% intervals over seeds and
-as % of Target-only, the paired differences, the budget to reach 80% and 90% of
-Target-only), ``results.json`` (every result and the same figures) and ``cells.png``.
+as % of Target-only, the paired differences, the voxels per scan and share of points that
+reach 80% and 90% of Target-only), ``results.json`` (every result and the same figures) and
+``cells.png``.
 """
 
 from __future__ import annotations
@@ -130,6 +131,7 @@ def write_report(out: Path, title: str, results: Iterable[RunResult]) -> Path:
     atomic_write_text(out / "results.json", json.dumps({
         "title": title, "cells": [_plain(row) for row in rows],
         "paired": {name: value.to_dict() for name, value in paired_rows(table)},
+        "budgets": [_budget_plain(row) for row in budget_rows(table)],
         "runs": [r.to_dict() for cell in table.values() for r in cell.values()]}, indent=1))
     if rows:
         plot_cells(rows, out / "cells.png", title)
@@ -190,6 +192,16 @@ def plot_cells(rows: list[dict], path: Path, title: str) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
+
+
+def _budget_plain(row: BudgetRow) -> dict:
+    def plain(value: Interval | None) -> dict | None:
+        return None if value is None else value.to_dict()
+
+    return {"cell": row.title, "seeds": row.seeds,
+            "levels": {f"{level:.0f}": {"voxels_per_scan": plain(budget), "never": never,
+                                         "points_percent": plain(row.points[level])}
+                       for level, (budget, never) in row.budgets.items()}}
 
 
 def _plain(row: dict) -> dict:
