@@ -9,7 +9,8 @@ with a Target-only run of the same optimizer steps (``target-only``) and one of 
 official rule's peak learning rate (:data:`FINETUNE_LR_FACTOR`); the official rule is the
 ablation ``+official-lr``. The stages run in the order that answers the most if stopped
 early: (1) every task's cells at 5 voxels per scan, (2) the fine-tuning rate's ablation and
-sensitivity, (3) the budget curve on synthetic->kitti64, (4, 5) the many-scans regime (480
+sensitivity, (3) the budget curve on synthetic->kitti64 (each curve stopping once past 90% of
+Target-only, :mod:`benchmarks.budget_curve`), (4, 5) the many-scans regime (480
 target train scans) and its 48-scan reference at the same scale, (6) the second task's
 budget curve, (7-9) the paper's Table 4: AL with MinkUNet, SalsaNext and PolarNet at 10
 voxels per scan on synthetic->poss40.
