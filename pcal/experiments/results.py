@@ -145,10 +145,13 @@ def budget_interval(curves: Mapping[int, Mapping[int, float]], level: float,
                     ) -> tuple[Interval | None, int]:
     """:func:`budget_to_reach` seed by seed (``curves``: seed -> budget -> share; ``values``:
     seed -> budget -> figure, as that function's) as an interval over the seeds that reach
-    ``level``, and how many seeds do not."""
+    ``level``, and how many seeds never do: those run at the largest budget of any (a seed
+    below ``level`` that has not run it yet is not counted)."""
     reached = {s: b for s, c in curves.items() if (b := budget_to_reach(
         c, level, None if values is None else values.get(s, {}))) is not None}
-    return interval(reached), len(curves) - len(reached)
+    largest = max((max(c) for c in curves.values() if c), default=None)
+    never = [s for s, c in curves.items() if s not in reached and largest in c]
+    return interval(reached), len(never)
 
 
 def gain_of_longer(table: Table, cell: str, longer: str) -> Interval | None:
