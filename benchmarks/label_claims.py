@@ -98,7 +98,7 @@ def budget_claims(task: str, table: Table) -> list[Claim]:
     found = []
     for row in budget_rows(table):
         (budget, missed), points = row.budgets[90.0], row.points[90.0]
-        never = f" ({missed} seeds never)" if missed else ""
+        never = f" ({missed} seed{'s' * (missed > 1)} never)" if missed else ""
         found.append(Claim(f"voxels per scan for 90% of Target-only, {row.title}{never}",
                            task, f"{PAPER_BUDGET}", budget, within(budget, PAPER_BUDGET)))
         found.append(Claim(f"% of points labelled for 90% of Target-only, {row.title}{never}",
