@@ -98,20 +98,22 @@ def budget_claims(task: str, table: Table) -> list[Claim]:
     found = []
     for row in budget_rows(table):
         (budget, missed), points = row.budgets[90.0], row.points[90.0]
-        never = f" ({missed} seed{'s' * (missed > 1)} never)" if missed else ""
-        found.append(Claim(f"voxels per scan for 90% of Target-only, {row.title}{never}",
-                           task, f"{PAPER_BUDGET}", budget, within(budget, PAPER_BUDGET)))
-        found.append(Claim(f"% of points labelled for 90% of Target-only, {row.title}{never}",
-                           task, f"{PAPER_POINTS} (1000x fewer)", points,
-                           within(points, PAPER_POINTS)))
+        found.append(Claim(f"voxels per scan for 90% of Target-only, {row.title}", task,
+                           f"{PAPER_BUDGET}", budget, within(budget, PAPER_BUDGET, missed)))
+        found.append(Claim(f"% of points labelled for 90% of Target-only, {row.title}", task,
+                           f"{PAPER_POINTS} (1000x fewer)", points,
+                           within(points, PAPER_POINTS, missed)))
     return found
 
 
-def within(value: Interval | None, paper: float) -> str:
-    """A budget claim's verdict: whether the budget that reaches 90% may be the paper's."""
+def within(value: Interval | None, paper: float, missed: int) -> str:
+    """A budget claim's verdict: whether the budget that reaches 90% may be the paper's;
+    with how many seeds never reach it within the budgets run."""
+    never = f"; {missed} seed{'s' * (missed > 1)} never" if missed else ""
     if value is None or value.n < 2:
-        return "inconclusive (fewer than two seeds reach 90%)"
-    return "reproduced" if value.low <= paper else "not reproduced"
+        return f"inconclusive (fewer than two seeds reach 90%{never})"
+    return ("reproduced" if value.low <= paper else "not reproduced") + \
+        (f" ({never[2:]})" if never else "")
 
 
 def protocol_rows(task: str, table: Table) -> list[Claim]:
@@ -212,7 +214,7 @@ def by_task(claims: list[Claim]) -> str:
     rows: dict[str, dict] = {}
     for c in claims:
         row = rows.setdefault(c.claim, {"paper": c.paper})
-        row[c.task] = "-" if c.value is None else f"{fmt(c.value)}: {c.verdict}"
+        row[c.task] = "-" if c.verdict == "not run yet" else f"{fmt(c.value)}: {c.verdict}"
     lines = ["| claim | paper | " + " | ".join(tasks) + " |",
              "|---|---|" + "---|" * len(tasks)]
     lines += [f"| {claim} | {row['paper']} | " + " | ".join(row.get(t, "-") for t in tasks)

@@ -71,7 +71,13 @@ def test_the_budget_claims_give_voxels_and_points_for_90_percent(tmp_path):
         for cell, miou, points in (("al-vcd", 0.30, 0.0004), ("al-vcd@20", 0.40, 0.0016),
                                    ("al-vcd@80", 0.48 + 0.001 * seed, 0.0064)):
             _write(results, "synthetic-kitti64", cell, seed, miou, labelled_share=points)
-    claims = {c.claim: c for c in write_claims(results)}
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{README_START}\n{README_END}\n")
+    _write(results, "synthetic-kitti64", "al-random", 0, 0.2, labelled_share=0.0004)
+    _write(results, "synthetic-kitti64", "al-random@20", 0, 0.3, labelled_share=0.0016)
+    claims = {c.claim: c for c in write_claims(results, readme)}
+    assert "| voxels per scan for 90% of Target-only, AL-random | 5 | -: inconclusive " \
+        "(fewer than two seeds reach 90%; 1 seed never) |" in readme.read_text()
     voxels = claims["voxels per scan for 90% of Target-only, AL-vcd"]
     points = claims["% of points labelled for 90% of Target-only, AL-vcd"]
     assert 20 < voxels.value.mean < 80 and voxels.verdict == "not reproduced"
