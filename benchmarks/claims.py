@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pcal.experiments.results import fmt
 from pcal.stats import Interval
 
 #: The verdict of a row that measures the protocol rather than testing a claim.
@@ -14,13 +15,20 @@ MEASURE = "a measure, no claim"
 
 @dataclass(frozen=True)
 class Claim:
-    """One row: what is claimed, where, the paper's figure, pcal's, and the verdict."""
+    """One row: what is claimed, where, the paper's figure, pcal's (shown to ``digits``
+    decimals), and the verdict."""
 
     claim: str
     task: str
     paper: str
     value: Interval | None
     verdict: str
+    digits: int = 1
+
+    @property
+    def figure(self) -> str:
+        """pcal's figure as the tables show it."""
+        return fmt(self.value, self.digits)
 
     def to_dict(self) -> dict:
         return {"claim": self.claim, "task": self.task, "paper": self.paper,

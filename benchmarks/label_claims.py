@@ -26,7 +26,6 @@ from pcal.experiments.results import (
     Table,
     by_cell,
     difference,
-    fmt,
     gain_of_longer,
     mious,
     start_mious,
@@ -102,7 +101,7 @@ def budget_claims(task: str, table: Table) -> list[Claim]:
                            f"{PAPER_BUDGET}", budget, within(budget, PAPER_BUDGET, missed)))
         found.append(Claim(f"% of points labelled for 90% of Target-only, {row.title}", task,
                            f"{PAPER_POINTS} (1000x fewer)", points,
-                           within(points, PAPER_POINTS, missed)))
+                           within(points, PAPER_POINTS, missed), digits=3))
     return found
 
 
@@ -214,7 +213,7 @@ def by_task(claims: list[Claim]) -> str:
     rows: dict[str, dict] = {}
     for c in claims:
         row = rows.setdefault(c.claim, {"paper": c.paper})
-        row[c.task] = "-" if c.verdict == "not run yet" else f"{fmt(c.value)}: {c.verdict}"
+        row[c.task] = "-" if c.verdict == "not run yet" else f"{c.figure}: {c.verdict}"
     lines = ["| claim | paper | " + " | ".join(tasks) + " |",
              "|---|---|" + "---|" * len(tasks)]
     lines += [f"| {claim} | {row['paper']} | " + " | ".join(row.get(t, "-") for t in tasks)
@@ -225,7 +224,7 @@ def by_task(claims: list[Claim]) -> str:
 def markdown(claims: list[Claim]) -> str:
     lines = ["| claim | task | paper | pcal [95% interval] | verdict |",
              "|---|---|---|---|---|"]
-    lines += [f"| {c.claim} | {c.task} | {c.paper} | {fmt(c.value)} | {c.verdict} |"
+    lines += [f"| {c.claim} | {c.task} | {c.paper} | {c.figure} | {c.verdict} |"
               for c in claims]
     return "\n".join(lines) + "\n"
 
