@@ -185,14 +185,33 @@ def write_claims(results: Path, readme: Path | None = None,
                       + PROTOCOL + "\n\n" + (__doc__ or "").split("\n\n", 1)[1] + "\n"
                       + f"{len(runs)} runs finished, {hours:.1f} core-hours; the sparse "
                       "convolution: " + ", ".join(f"{n} runs {p}" for p, n in paths.items())
-                      + " (the paths agree within float32 rounding).\n\n" + table_md
-                      + backbone_section(tables))
+                      + " (the paths agree within float32 rounding).\n\n"
+                      + start_models_note(found) + table_md + backbone_section(tables))
     if readme is not None:  # the claims, a column per task; the measures stay in the report
         copy_into_readme(readme, by_task(in_readme), README_START, README_END)
         if backbone_table.backbone_tables(tables):
             copy_into_readme(readme, backbone_table.summary(tables),
                              backbone_table.README_START, backbone_table.README_END)
     return claims
+
+
+def start_models_note(tables: dict[str, Table]) -> str:
+    """A paragraph naming each task and seed whose ASFDA / ADA runs started from Source-only
+    models of different val mIoU (its run folder lost and the model made again between
+    them), so that their paired rows compare runs from two start models; "" where none."""
+    mixed = []
+    for key, table in tables.items():
+        for seed in sorted({s for cell in table.values() for s in cell}):
+            starts = sorted({round(100 * r.start_miou, 1) for cell in table.values()
+                             if (r := cell.get(seed)) is not None and r.start_miou is not None})
+            if len(starts) > 1:
+                mixed.append(f"{key} seed {seed} ({' and '.join(map(str, starts))})")
+    if not mixed:
+        return ""
+    return ("Start models: the ASFDA / ADA runs of " + "; ".join(mixed) + " started from "
+            "Source-only models of these val mIoU (its run folder was lost and the model made "
+            "again between them), so their paired rows at that seed compare two start "
+            "models.\n\n")
 
 
 def backbone_section(tables: dict[str, Table]) -> str:

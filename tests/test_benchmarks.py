@@ -129,6 +129,18 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
     assert {c["verdict"] for c in doc} >= {"reproduced", "not reproduced", "inconclusive"}
 
 
+def test_the_report_names_a_seed_whose_runs_started_from_two_source_models(tmp_path):
+    from benchmarks.label_claims import load_tables, start_models_note
+
+    results = tmp_path / "results"
+    for cell, start in (("asfda-vcd", 0.256), ("ada-vcd", 0.256), ("asfda-vcd@20", 0.245)):
+        _write(results, "synthetic-kitti64", cell, 0, 0.3, start_miou=start)
+        _write(results, "synthetic-kitti64", cell, 1, 0.3, start_miou=0.27)
+    note = start_models_note(load_tables(results))
+    assert "base/synthetic-kitti64 seed 0 (24.5 and 25.6)" in note and "seed 1" not in note
+    assert start_models_note({}) == ""
+
+
 def _curve(tmp_path, seed: int = 0) -> Experiment:
     """The budget curve's stage of synthetic->kitti64 at ``seed``, its results in
     ``tmp_path/results/base``."""
