@@ -7,9 +7,10 @@ lies above 0, *not reproduced* where it lies below, *inconclusive* where it hold
 seed gives no interval). A share claim is reproduced where its interval lies at or above the
 low end of the paper's range, not reproduced where it lies below, inconclusive where it holds
 it. A budget claim is reproduced where the
-budget that reaches 90% of Target-only may be the paper's 5 voxels per scan (the interval's
-low end at most 5) or its 0.1% of the points (1000x fewer labels), not reproduced where it
-lies above, inconclusive where fewer than two seeds reach 90% within the budgets run.
+interval of the budget that reaches 90% of Target-only lies at or below the paper's 5 voxels
+per scan (every seed there at 5) or its 0.1% of the points (1000x fewer labels), not
+reproduced where it lies above, inconclusive where it holds the paper's figure or fewer than
+two seeds reach 90% within the budgets run.
 """
 
 from __future__ import annotations
@@ -111,8 +112,9 @@ def within(value: Interval | None, paper: float, missed: int) -> str:
     never = f"; {missed} seed{'s' * (missed > 1)} never" if missed else ""
     if value is None or value.n < 2:
         return f"inconclusive (fewer than two seeds reach 90%{never})"
-    return ("reproduced" if value.low <= paper else "not reproduced") + \
-        (f" ({never[2:]})" if never else "")
+    verdict = ("reproduced" if value.high <= paper else "not reproduced" if value.low > paper
+               else "inconclusive")
+    return verdict + (f" ({never[2:]})" if never else "")
 
 
 def protocol_rows(task: str, table: Table) -> list[Claim]:

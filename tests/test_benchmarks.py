@@ -85,6 +85,16 @@ def test_the_budget_claims_give_voxels_and_points_for_90_percent(tmp_path):
     assert points.value.mean == pytest.approx(voxels.value.mean * 0.008, rel=1e-6)
 
 
+def test_a_budget_claim_is_reproduced_only_where_its_interval_lies_at_the_papers_budget():
+    from benchmarks.label_claims import within
+    from pcal.stats import Interval
+
+    assert within(Interval(5.0, 5.0, 5.0, 3), 5, 0) == "reproduced"  # every seed at 5
+    assert within(Interval(7.2, -20.4, 34.7, 2), 5, 0) == "inconclusive"  # holds 5
+    assert within(Interval(30.0, 20.0, 40.0, 3), 5, 1) == "not reproduced (1 seed never)"
+    assert within(Interval(5.0, 5.0, 5.0, 1), 5, 2).startswith("inconclusive (fewer than two")
+
+
 def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
     results = tmp_path / "results"
     figures = {"source-only": 0.30, "target-only": 0.60, "target-only+long": 0.62,
