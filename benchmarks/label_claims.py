@@ -107,8 +107,8 @@ def budget_claims(task: str, table: Table) -> list[Claim]:
 
 
 def within(value: Interval | None, paper: float, missed: int) -> str:
-    """A budget claim's verdict: whether the budget that reaches 90% may be the paper's;
-    with how many seeds never reach it within the budgets run."""
+    """A budget claim's verdict: whether the interval of the budget that reaches 90% lies at
+    or below the paper's figure; with how many seeds never reach it within the budgets run."""
     never = f"; {missed} seed{'s' * (missed > 1)} never" if missed else ""
     if value is None or value.n < 2:
         return f"inconclusive (fewer than two seeds reach 90%{never})"
