@@ -24,6 +24,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+from threadpoolctl import threadpool_limits
+
 from benchmarks.epoch_throughput import SCALE
 from pcal.datasets.classmaps import TASKS
 from pcal.datasets.convert import convert
@@ -66,9 +69,6 @@ def busy_process():
 def augment_ms(points, blas_threads: int | None, runs: int = 50) -> float:
     """Median milliseconds of :func:`augment` of ``points`` with numpy's BLAS on
     ``blas_threads`` (None: its own count)."""
-    import numpy as np
-    from threadpoolctl import threadpool_limits
-
     rng = np.random.default_rng(0)
     times = []
     with threadpool_limits(blas_threads, user_api="blas"):

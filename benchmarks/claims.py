@@ -11,6 +11,8 @@ from pcal.stats import Interval
 
 #: The verdict of a row that measures the protocol rather than testing a claim.
 MEASURE = "a measure, no claim"
+#: The verdict of a claim none of whose runs is there yet.
+NOT_RUN = "not run yet"
 
 
 @dataclass(frozen=True)
@@ -39,7 +41,7 @@ class Claim:
 def ordering(value: Interval | None) -> str:
     """The verdict of "A above B" from the paired interval of A - B."""
     if value is None:
-        return "not run yet"
+        return NOT_RUN
     if value.n < 2 or math.isnan(value.low):
         return "inconclusive (one seed)"
     if value.low > 0:
@@ -50,7 +52,7 @@ def ordering(value: Interval | None) -> str:
 def reaches(value: Interval | None, low: float) -> str:
     """The verdict of "at least ``low``" from the interval of a share."""
     if value is None:
-        return "not run yet"
+        return NOT_RUN
     if value.n < 2 or math.isnan(value.low):
         return "inconclusive (one seed)"
     if value.low >= low:

@@ -20,7 +20,7 @@ from collections import Counter
 from pathlib import Path
 
 from benchmarks import backbone_table
-from benchmarks.claims import MEASURE, Claim, ordering, reaches
+from benchmarks.claims import MEASURE, NOT_RUN, Claim, ordering, reaches
 from pcal.experiments.report import budget_rows, cell_rows, share_by_seed
 from pcal.experiments.results import (
     RunResult,
@@ -109,12 +109,12 @@ def budget_claims(task: str, table: Table) -> list[Claim]:
 def within(value: Interval | None, paper: float, missed: int) -> str:
     """A budget claim's verdict: whether the interval of the budget that reaches 90% lies at
     or below the paper's figure; with how many seeds never reach it within the budgets run."""
-    never = f"; {missed} seed{'s' * (missed > 1)} never" if missed else ""
+    never = f"{missed} seed{'s' * (missed > 1)} never" if missed else ""
     if value is None or value.n < 2:
-        return f"inconclusive (fewer than two seeds reach 90%{never})"
+        return "inconclusive (fewer than two seeds reach 90%" + (f"; {never})" if never else ")")
     verdict = ("reproduced" if value.high <= paper else "not reproduced" if value.low > paper
                else "inconclusive")
-    return verdict + (f" ({never[2:]})" if never else "")
+    return f"{verdict} ({never})" if never else verdict
 
 
 def protocol_rows(task: str, table: Table) -> list[Claim]:
@@ -234,7 +234,7 @@ def by_task(claims: list[Claim]) -> str:
     rows: dict[str, dict] = {}
     for c in claims:
         row = rows.setdefault(c.claim, {"paper": c.paper})
-        row[c.task] = "-" if c.verdict == "not run yet" else f"{c.figure}: {c.verdict}"
+        row[c.task] = "-" if c.verdict == NOT_RUN else f"{c.figure}: {c.verdict}"
     lines = ["| claim | paper | " + " | ".join(tasks) + " |",
              "|---|---|" + "---|" * len(tasks)]
     lines += [f"| {claim} | {row['paper']} | " + " | ".join(row.get(t, "-") for t in tasks)

@@ -195,14 +195,16 @@ def plot_cells(rows: list[dict], path: Path, title: str) -> None:
 
 
 def _budget_plain(row: BudgetRow) -> dict:
-    def plain(value: Interval | None) -> dict | None:
-        return None if value is None else value.to_dict()
-
     return {"cell": row.title, "seeds": row.seeds,
-            "levels": {f"{level:.0f}": {"voxels_per_scan": plain(budget), "never": never,
-                                         "points_percent": plain(row.points[level])}
+            "levels": {f"{level:.0f}": {"voxels_per_scan": _json(budget), "never": never,
+                                         "points_percent": _json(row.points[level])}
                        for level, (budget, never) in row.budgets.items()}}
 
 
 def _plain(row: dict) -> dict:
-    return {k: (v.to_dict() if isinstance(v, Interval) else v) for k, v in row.items()}
+    return {k: _json(v) for k, v in row.items()}
+
+
+def _json(value):
+    """An :class:`Interval` as plain data; anything else as it is."""
+    return value.to_dict() if isinstance(value, Interval) else value
