@@ -76,8 +76,8 @@ MAIN_CELLS = ("source-only,target-only,asfda-vcd,al-vcd,ada-vcd,asfda-random,al-
 #: synthetic->kitti64's further cells: the official rule's ablation and the fine-tuning
 #: rate's sensitivity (a third and three times the chosen factor).
 LR_CELLS = "asfda-vcd+official-lr,ada-vcd+official-lr,asfda-vcd+lr-low,asfda-vcd+lr-high"
-MANY_CELLS = ("source-only,target-only,al-vcd,al-random,asfda-vcd,asfda-random,ada-vcd,"
-              "ada-random")
+#: The many-scans regime's cells, in the same order (the claims' VCD cells first).
+MANY_CELLS = "source-only,target-only,asfda-vcd,al-vcd,ada-vcd,asfda-random,al-random,ada-random"
 BUDGET_CELLS = ("al-entropy,asfda-entropy,al-vcd@20,al-random@20,asfda-vcd@20,"
                 "asfda-random@20,al-vcd@80,al-random@80,asfda-vcd@80,asfda-random@80")
 
