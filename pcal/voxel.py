@@ -261,6 +261,19 @@ def point_cap(voxels: VoxelMap, setting: int | str) -> int | None:
     return int(min(kth_fullest, CAP_LIMIT))
 
 
+def first_point_index(voxels: VoxelMap) -> np.ndarray:
+    """(V,) the index of each voxel's first point in the scan's order (one pass, no sort).
+
+    Examples
+    --------
+    >>> first_point_index(voxelize(np.array([[1.0, 0, 0], [0.1, 0, 0], [1.2, 0, 0]]), 1.0))
+    array([1, 0])
+    """
+    first = np.full(voxels.num_voxels, len(voxels.inverse), dtype=np.int64)
+    np.minimum.at(first, voxels.inverse, np.arange(len(voxels.inverse)))
+    return first
+
+
 def first_points(voxels: VoxelMap, cap: int | None) -> np.ndarray:
     """(N,) bool: each voxel's first ``cap`` points in the scan's order (all for None)."""
     if cap is None:

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from pcal.datasets import kitti
-from pcal.voxel import open3d_voxel_grid, pack, unpack, voxelize
+from pcal.voxel import first_point_index, first_points, open3d_voxel_grid, pack, unpack, voxelize
 
 coordinates = st.floats(-50, 50, allow_nan=False, width=32)
 clouds = arrays(np.float32, st.tuples(st.integers(1, 200), st.just(3)), elements=coordinates)
@@ -111,6 +111,15 @@ def test_equals_numpy_unique_at_any_extent(spread):
     keys, inverse = np.unique(pack(np.floor(xyz.astype(np.float64) / 0.25)), return_inverse=True)
     assert np.array_equal(vm.keys, keys) and np.array_equal(vm.inverse, inverse)
     assert np.array_equal(vm.counts, np.bincount(inverse))
+
+
+@settings(max_examples=40, deadline=None)
+@given(xyz=clouds, size=sizes)
+def test_first_point_index_is_each_voxels_earliest_point(xyz, size):
+    vm = voxelize(xyz, size)
+    first = first_point_index(vm)
+    assert np.array_equal(first, np.unique(vm.inverse, return_index=True)[1])
+    assert np.array_equal(np.sort(first), np.flatnonzero(first_points(vm, 1)))
 
 
 def test_points_beyond_the_packed_range_are_refused():

@@ -10,7 +10,7 @@ import torch
 from pcal.datasets.unified import UnifiedDataset
 from pcal.nn.models import VoxelInput
 from pcal.select.store import LabelStore
-from pcal.voxel import first_points, voxelize
+from pcal.voxel import first_point_index, voxelize
 
 
 def augment(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -53,13 +53,13 @@ def voxelize_scan(scan_id: str, points: np.ndarray, labels: np.ndarray | None,
     [[0.10000000149011612, 1.0], [1.5, 0.5]]
     """
     vm = voxelize(points[:, :3], voxel_size)
+    first = first_point_index(vm)
     if features == "first":
-        feats = np.asarray(points, dtype=np.float32)[np.unique(vm.inverse, return_index=True)[1]]
+        feats = np.asarray(points, dtype=np.float32)[first]
     else:
         feats = vm.mean(points).astype(np.float32)
     return Sample(scan_id, vm.coords, feats, vm.inverse,
-                  np.ascontiguousarray(points, dtype=np.float32), labels,
-                  np.flatnonzero(first_points(vm, 1)))
+                  np.ascontiguousarray(points, dtype=np.float32), labels, np.sort(first))
 
 
 class ScanDataset(torch.utils.data.Dataset):
