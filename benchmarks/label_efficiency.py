@@ -52,6 +52,7 @@ from pcal.experiments.runner import (
     pending,
     run_experiment,
     seconds_per_step,
+    time_a_step,
 )
 from pcal.experiments.simulated import (
     SIMULATED_TASKS,
@@ -213,16 +214,20 @@ def experiments(preset_name: str, work: Path, results: Path, device: str,
 
 
 def print_pending(chosen: list[tuple[str, Stage, Experiment]]) -> None:
-    """The runs still to do, each with the minutes to expect (from the finished runs of its
-    task and scale, seconds per optimizer step) where there are any."""
+    """The runs still to do, each with the minutes to expect where its data is made: from
+    the finished runs of its task and scale (seconds per optimizer step), else from a
+    training step timed now (validation and data loading not counted)."""
     total, known = 0, 0.0
     for task, stage, exp in chosen:
-        rate = step_seconds(exp.results) if exp.results is not None else None
-        for run in pending(stage.needed(exp)):
+        todo = pending(stage.needed(exp))
+        rate, how = step_seconds(exp.results) if exp.results is not None else None, ""
+        if rate is None and todo and exp.target.is_dir():
+            rate, how = time_a_step(exp.train_config(todo[0])), ", from a timed step"
+        for run in todo:
             total += 1
             seconds = estimate_seconds(exp, run, rate) if exp.target.is_dir() else None
             known += seconds or 0.0
-            guess = "" if seconds is None else f" (about {seconds / 60:.0f} min)"
+            guess = "" if seconds is None else f" (about {seconds / 60:.0f} min{how})"
             print(f"  {stage.name}: {task} {run.title}{guess}")
     print(f"{total} runs to do" + (f"; the estimated ones about {known / 3600:.1f} h"
                                    if known else ""))

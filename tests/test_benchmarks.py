@@ -210,7 +210,8 @@ def test_a_campaign_stopped_out_of_time_resumes_and_skips_what_is_done(tmp_path,
 
     assert "out of time" in invoke("--minutes", "0")  # after Source-only's first epoch
     assert not list((tmp_path / "results").rglob("seed0.json"))
-    assert "2 runs to do" in invoke("--pending")
+    planned = invoke("--pending")  # no run finished yet: the minutes from a timed step
+    assert "2 runs to do" in planned and "min, from a timed step)" in planned
     invoke()
     made = sorted(p.parent.name for p in (tmp_path / "results").rglob("seed0.json"))
     assert made == ["asfda-vcd", "source-only"]
