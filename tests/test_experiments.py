@@ -152,6 +152,8 @@ def test_shares_and_budgets_are_taken_seed_by_seed():
     assert value.n == 1 and missed == 1 and 5 < value.mean < 20
     assert budget_interval({0: {5: 50.0, 20: 60.0}, 1: {5: 50.0}}, 90.0)[1] == 1  # seed 1:
     # not run at 20 yet
+    value, _ = budget_interval({0: {5: 95.0, 20: 100.0}, 1: {20: 95.0}}, 90.0)
+    assert value.n == 1 and value.mean == 5.0  # seed 1 has not run 5 yet: left out
     points, _ = budget_interval({0: {5: 80.0, 20: 100.0}}, 90.0, {0: {5: 0.1, 20: 0.4}})
     assert points.mean == pytest.approx(0.2)  # halfway in share: halfway in log points
     assert budget_interval({0: {5: 80.0, 20: 100.0}}, 90.0, {0: {5: 0.1}})[0] is None

@@ -146,8 +146,11 @@ def budget_interval(curves: Mapping[int, Mapping[int, float]], level: float,
     """:func:`budget_to_reach` seed by seed (``curves``: seed -> budget -> share; ``values``:
     seed -> budget -> figure, as that function's) as an interval over the seeds that reach
     ``level``, and how many seeds never do: those run at the largest budget of any (a seed
-    below ``level`` that has not run it yet is not counted)."""
-    reached = {s: b for s, c in curves.items() if (b := budget_to_reach(
+    below ``level`` that has not run it yet is not counted). A seed that has not run the
+    smallest budget of any is left out of the interval: where it first reaches ``level`` is
+    not known yet."""
+    smallest = min((min(c) for c in curves.values() if c), default=None)
+    reached = {s: b for s, c in curves.items() if smallest in c and (b := budget_to_reach(
         c, level, None if values is None else values.get(s, {}))) is not None}
     largest = max((max(c) for c in curves.values() if c), default=None)
     never = [s for s, c in curves.items() if s not in reached and largest in c]
