@@ -220,7 +220,8 @@ def print_pending(chosen: list[tuple[str, Stage, Experiment]]) -> None:
     total, known = 0, 0.0
     for task, stage, exp in chosen:
         todo = pending(stage.needed(exp))
-        rate, how = step_seconds(exp.results) if exp.results is not None else None, ""
+        rate = step_seconds(exp.results) if exp.results is not None else None
+        how = ""
         if rate is None and todo and exp.target.is_dir():
             rate, how = time_a_step(exp.train_config(todo[0])), ", from a timed step"
         for run in todo:
