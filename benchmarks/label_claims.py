@@ -42,6 +42,8 @@ README_START, README_END = "<!-- label-efficiency claims: start -->", \
 #: The paper's Table 1: VCD with 5 voxels per scan as % of fully supervised.
 PAPER_SHARE = (79.0, 98.0)
 PAPER_BUDGET = 5
+#: The budget curve's larger budgets (voxels per scan), where VCD meets Random again.
+CURVE_BUDGETS = (20, 80, 160)
 #: "Near full supervision with 1000x fewer annotations": % of the points labelled.
 PAPER_POINTS = 0.1
 #: What the report says of the protocol (``benchmarks/label_efficiency.py`` sets it).
@@ -84,6 +86,12 @@ def claims_of(task: str, table: Table) -> list[Claim]:
         value = diff(f"{setting}-vcd", f"{setting}-random")
         found.append(Claim(f"VCD above Random, {setting.upper()}, 5 voxels/scan (points)", task,
                            "> 0", value, ordering(value)))
+    for budget in CURVE_BUDGETS:  # the budget curve's, where both strategies ran it
+        for setting in ("al", "asfda"):
+            value = diff(f"{setting}-vcd@{budget}", f"{setting}-random@{budget}")
+            if value is not None:
+                found.append(Claim(f"VCD above Random, {setting.upper()}, {budget} voxels/scan "
+                                   "(points)", task, "> 0", value, ordering(value)))
     for setting in ("al", "asfda", "ada"):
         value = rows.get(f"{setting}-vcd", {}).get("of_target_only")
         found.append(Claim(f"{setting.upper()}-VCD, % of Target-only (equal steps)", task,

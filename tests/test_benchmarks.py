@@ -83,6 +83,9 @@ def test_the_budget_claims_give_voxels_and_points_for_90_percent(tmp_path):
     assert 20 < voxels.value.mean < 80 and voxels.verdict == "not reproduced"
     assert 0.16 < points.value.mean < 0.64 and points.verdict == "not reproduced"
     assert points.value.mean == pytest.approx(voxels.value.mean * 0.008, rel=1e-6)
+    at_20 = claims["VCD above Random, AL, 20 voxels/scan (points)"]  # seed 0 has both
+    assert at_20.value.n == 1 and at_20.value.mean == pytest.approx(10.0)
+    assert "VCD above Random, AL, 80 voxels/scan (points)" not in claims  # Random: no @80
 
 
 def test_a_budget_claim_is_reproduced_only_where_its_interval_lies_at_the_papers_budget():
