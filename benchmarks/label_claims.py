@@ -21,6 +21,7 @@ from pathlib import Path
 
 from benchmarks import backbone_table
 from benchmarks.claims import MEASURE, NOT_RUN, Claim, ordering, reaches
+from pcal.experiments.cells import BUDGET, Cell
 from pcal.experiments.report import budget_rows, cell_rows, share_by_seed
 from pcal.experiments.results import (
     RunResult,
@@ -42,8 +43,6 @@ README_START, README_END = "<!-- label-efficiency claims: start -->", \
 #: The paper's Table 1: VCD with 5 voxels per scan as % of fully supervised.
 PAPER_SHARE = (79.0, 98.0)
 PAPER_BUDGET = 5
-#: The budget curve's larger budgets (voxels per scan), where VCD meets Random again.
-CURVE_BUDGETS = (20, 80, 160)
 #: "Near full supervision with 1000x fewer annotations": % of the points labelled.
 PAPER_POINTS = 0.1
 #: What the report says of the protocol (``benchmarks/label_efficiency.py`` sets it).
@@ -82,14 +81,11 @@ def claims_of(task: str, table: Table) -> list[Claim]:
                         ("asfda-vcd", "al-vcd", "ASFDA above AL")):
         value = diff(a, b)
         found.append(Claim(f"{claim} (VCD, points)", task, "> 0", value, ordering(value)))
-    for setting in ("al", "asfda", "ada"):
-        value = diff(f"{setting}-vcd", f"{setting}-random")
-        found.append(Claim(f"VCD above Random, {setting.upper()}, 5 voxels/scan (points)", task,
-                           "> 0", value, ordering(value)))
-    for budget in CURVE_BUDGETS:  # the budget curve's, where both strategies ran it
-        for setting in ("al", "asfda"):
-            value = diff(f"{setting}-vcd@{budget}", f"{setting}-random@{budget}")
-            if value is not None:
+    # at 5 voxels per scan always; at a budget curve's others where both strategies ran them
+    for budget in sorted({BUDGET} | {c.budget for c in map(Cell.parse, table) if c.strategy}):
+        for setting in ("al", "asfda", "ada"):
+            value = diff(*(Cell(setting, strategy, budget).name for strategy in ("vcd", "random")))
+            if budget == BUDGET or value is not None:
                 found.append(Claim(f"VCD above Random, {setting.upper()}, {budget} voxels/scan "
                                    "(points)", task, "> 0", value, ordering(value)))
     for setting in ("al", "asfda", "ada"):

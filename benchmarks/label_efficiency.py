@@ -219,14 +219,14 @@ def print_pending(chosen: list[tuple[str, Stage, Experiment]]) -> None:
     training step timed now (validation and data loading not counted)."""
     total, known = 0, 0.0
     for task, stage, exp in chosen:
-        todo = pending(stage.needed(exp))
+        todo, made = pending(stage.needed(exp)), exp.target.is_dir()
         rate = step_seconds(exp.results) if exp.results is not None else None
         how = ""
-        if rate is None and todo and exp.target.is_dir():
+        if rate is None and todo and made:
             rate, how = time_a_step(exp.train_config(todo[0])), ", from a timed step"
         for run in todo:
             total += 1
-            seconds = estimate_seconds(exp, run, rate) if exp.target.is_dir() else None
+            seconds = estimate_seconds(exp, run, rate) if made else None
             known += seconds or 0.0
             guess = "" if seconds is None else f" (about {seconds / 60:.0f} min{how})"
             print(f"  {stage.name}: {task} {run.title}{guess}")
