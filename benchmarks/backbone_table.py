@@ -33,8 +33,10 @@ BACKBONES = ("minkunet", "salsanext", "polarnet")
 VOXEL_BACKBONE = "minkunet"
 REFERENCE, BUDGET, LEVEL = "target-only", 10, 85.0
 VCD, RANDOM = f"al-vcd@{BUDGET}", f"al-random@{BUDGET}"
+#: AL-VCD at twice the budget: the paper's range / BEV backbones need about this for 85%.
+VCD_DOUBLE = f"al-vcd@{2 * BUDGET}"
 #: The rows of the per-class table, in the paper's order.
-ROWS = (REFERENCE, RANDOM, VCD, f"al-vcd@{2 * BUDGET}")
+ROWS = (REFERENCE, RANDOM, VCD, VCD_DOUBLE)
 README_START, README_END = "<!-- table 4: start -->", "<!-- table 4: end -->"
 
 
@@ -121,10 +123,12 @@ def class_table(tables: dict[str, Table]) -> str:
 
 def summary(tables: dict[str, Table]) -> str:
     """A row per backbone: Target-only, AL-Random and AL-VCD at :data:`BUDGET` (val mIoU %),
-    AL-VCD as % of Target-only, VCD - Random, and the budget for 85% of Target-only."""
-    lines = [f"| backbone | Target-only | AL-Random@{BUDGET} | AL-VCD@{BUDGET} | AL-VCD % of "
-             f"Target-only | VCD - Random | voxels/scan for {LEVEL:.0f}% |",
-             "|---|---|---|---|---|---|---|"]
+    AL-VCD at that budget and at twice it as % of Target-only, VCD - Random, and the budget
+    for 85% of Target-only."""
+    lines = [f"| backbone | Target-only | AL-Random@{BUDGET} | AL-VCD@{BUDGET} | AL-VCD@{BUDGET} "
+             f"% of Target-only | AL-VCD@{2 * BUDGET} % of Target-only | VCD - Random | "
+             f"voxels/scan for {LEVEL:.0f}% |",
+             "|---|---|---|---|---|---|---|---|"]
     for scale, (_, table) in backbone_tables(tables).items():
         value, missed, largest = budget_for_level(table)
         budget = fmt(value, 0) + _missed(missed, largest)
@@ -132,6 +136,7 @@ def summary(tables: dict[str, Table]) -> str:
             f"| {title(scale)}", fmt(interval(mious(table, REFERENCE))),
             fmt(interval(mious(table, RANDOM))), fmt(interval(mious(table, VCD))),
             fmt(share(mious(table, VCD), mious(table, REFERENCE)), 0),
+            fmt(share(mious(table, VCD_DOUBLE), mious(table, REFERENCE)), 0),
             fmt(difference(mious(table, VCD), mious(table, RANDOM))), budget]) + " |")
     return "\n".join(lines) + "\n"
 

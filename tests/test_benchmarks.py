@@ -315,6 +315,7 @@ def test_table_4_gives_each_backbone_its_claims_classes_and_budget(tmp_path):
     copied = readme.read_text()
     assert "old" not in copied and "| SalsaNext | 50.0 [50.0, 50.0] | 36.0 [36.0, 36.0] |" \
         in copied
+    assert "| 88 [88, 88] |" in copied.split("| SalsaNext |")[1]  # AL-VCD@20: 0.44 / 0.50
     assert "(MinkUNet)" not in copied.split(README_END)[0]  # not in the claims' columns
 
 
