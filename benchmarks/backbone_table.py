@@ -132,12 +132,12 @@ def summary(tables: dict[str, Table]) -> str:
     for scale, (_, table) in backbone_tables(tables).items():
         value, missed, largest = budget_for_level(table)
         budget = fmt(value, 0) + _missed(missed, largest)
+        reference, random, vcd = (mious(table, c) for c in (REFERENCE, RANDOM, VCD))
         lines.append(" | ".join([
-            f"| {title(scale)}", fmt(interval(mious(table, REFERENCE))),
-            fmt(interval(mious(table, RANDOM))), fmt(interval(mious(table, VCD))),
-            fmt(share(mious(table, VCD), mious(table, REFERENCE)), 0),
-            fmt(share(mious(table, VCD_DOUBLE), mious(table, REFERENCE)), 0),
-            fmt(difference(mious(table, VCD), mious(table, RANDOM))), budget]) + " |")
+            f"| {title(scale)}", fmt(interval(reference)), fmt(interval(random)),
+            fmt(interval(vcd)), fmt(share(vcd, reference), 0),
+            fmt(share(mious(table, VCD_DOUBLE), reference), 0),
+            fmt(difference(vcd, random)), budget]) + " |")
     return "\n".join(lines) + "\n"
 
 
