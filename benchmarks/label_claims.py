@@ -16,6 +16,7 @@ two seeds reach 90% within the budgets run.
 from __future__ import annotations
 
 import json
+import textwrap
 from collections import Counter
 from pathlib import Path
 
@@ -192,13 +193,43 @@ def write_claims(results: Path, readme: Path | None = None,
                       + f"{len(runs)} runs finished, {hours:.1f} core-hours; the sparse "
                       "convolution: " + ", ".join(f"{n} runs {p}" for p, n in paths.items())
                       + " (the paths agree within float32 rounding).\n\n"
-                      + start_models_note(found) + table_md + backbone_section(tables))
+                      + verdict_summary(claims) + "\n" + start_models_note(found) + table_md
+                      + backbone_section(tables))
     if readme is not None:  # the claims, a column per task; the measures stay in the report
-        copy_into_readme(readme, by_task(in_readme), README_START, README_END)
+        copy_into_readme(readme, verdict_summary(in_readme) + "\n" + by_task(in_readme),
+                         README_START, README_END)
         if backbone_table.backbone_tables(tables):
             copy_into_readme(readme, backbone_table.summary(tables),
                              backbone_table.README_START, backbone_table.README_END)
     return claims
+
+
+def verdict_summary(claims: list[Claim]) -> str:
+    """A paragraph that counts the verdicts of the claims with runs (a claim on one task
+    counts once) and names the claims reproduced and not reproduced, each with on how many of
+    the tasks that ran it."""
+    tested = [c for c in claims if c.verdict not in (NOT_RUN, MEASURE)]
+    if not tested:
+        return "No claim has its runs yet.\n"
+    kinds = [(_short(c.claim), c.verdict.split(" (")[0]) for c in tested]
+    verdicts = Counter(kind for _, kind in kinds)
+    ran = Counter(claim for claim, _ in kinds)
+    text = (f"Of {len(tested)} tests (a claim on one task), at this scale: reproduced "
+            f"{verdicts['reproduced']}, not reproduced {verdicts['not reproduced']}, "
+            f"inconclusive {verdicts['inconclusive']} (the 95% interval holds the threshold, or "
+            "too few seeds give one).")
+    for verdict, counted in (("reproduced", "on k of the n tasks that ran it"),
+                             ("not reproduced", "k of n")):
+        held = Counter(claim for claim, kind in kinds if kind == verdict)
+        named = [f"{claim} ({held[claim]} of {n})" for claim, n in ran.items() if held[claim]]
+        if named:
+            text += f" {verdict.capitalize()} ({counted}): " + "; ".join(named) + "."
+    return textwrap.fill(text, 95, break_on_hyphens=False) + "\n"
+
+
+def _short(claim: str) -> str:
+    """A claim's name without its unit, as the summary names it."""
+    return claim.rsplit(" (", 1)[0]
 
 
 def start_models_note(tables: dict[str, Table]) -> str:

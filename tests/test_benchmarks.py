@@ -119,7 +119,7 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
                 RunResult(cell=cell, seed=seed, val_miou=miou, curve=[miou], loss_curve=[1.0],
                           epochs=1, steps=1, seconds=1.0, threads=[1], config={}).write(path)
     readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{README_START}\nold\n{README_END}\nafter\n")
+    readme.write_text(f"intro\n{README_START}\nstale claims\n{README_END}\nafter\n")
     write_claims(results, readme, ("base/synthetic-kitti64", "base/synthetic-poss40"))
     text = (tmp_path / "results.md").read_text()
     assert "| ASFDA above Source-only (VCD, points) | synthetic->kitti64 | > 0 | 20.0 [20.0, " \
@@ -127,17 +127,21 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
     assert "| VCD above Random, AL, 5 voxels/scan (points) | synthetic->kitti64 | > 0 | 1.0 " \
            "[-4.0, 6.0] | inconclusive |" in text
     assert "| AL-VCD, % of Target-only (equal steps) | synthetic->kitti64 | 79-98% |" in text
-    assert "not reproduced |" in text.split("AL-VCD, % of Target-only")[1].splitlines()[0]
+    assert "not reproduced |" in text.split("| AL-VCD, % of Target-only")[1].splitlines()[0]
     assert "ASFDA-VCD: fine-tuning rate minus the official rule (points)" in text
     copied = readme.read_text()
     assert copied.startswith("intro\n") and copied.endswith(f"{README_END}\nafter\n")
-    assert "old" not in copied and "| ADA above ASFDA (VCD, points) | > 0 | 5.0 [5.0, 5.0]: " \
-        "reproduced | - |" in copied  # a column per task: poss40's not run yet
+    assert "stale claims" not in copied  # a column per task: poss40's not run yet
+    assert "| ADA above ASFDA (VCD, points) | > 0 | 5.0 [5.0, 5.0]: reproduced | - |" in copied
     assert "| ASFDA above Source-only (VCD, points) | synthetic->poss40 | > 0 | - | not run " \
            "yet |" in text
     assert "| AL-VCD % of Target-only: 480 minus 48 target scans (points of %) | " \
            "synthetic->kitti64 | > 0 | 30.0 [30.0, 30.0] | reproduced |" in text
     assert "synthetic->kitti64 (many-48)" in text  # its own rows, at its own scale
+    summary = " ".join(copied.split("| claim |")[0].split())  # the verdicts counted
+    assert "Of 12 tests (a claim on one task), at this scale: reproduced 9, not reproduced 2, " \
+           "inconclusive 1" in summary
+    assert "Not reproduced (k of n): AL-VCD, % of Target-only (2 of 3)." in summary
     doc = json.loads((tmp_path / "results.json").read_text())
     assert {c["verdict"] for c in doc} >= {"reproduced", "not reproduced", "inconclusive"}
 
