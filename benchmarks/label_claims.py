@@ -23,7 +23,7 @@ from pathlib import Path
 from benchmarks import backbone_table
 from benchmarks.claims import MEASURE, NOT_RUN, Claim, ordering, reaches
 from pcal.experiments.cells import BUDGET, Cell
-from pcal.experiments.report import budget_rows, cell_rows, share_by_seed
+from pcal.experiments.report import CELLS_INTRO, budget_rows, cell_rows, cell_table, share_by_seed
 from pcal.experiments.results import (
     RunResult,
     Table,
@@ -58,6 +58,13 @@ re-warming it to the from-scratch peak on a few hundred labelled voxels undoes w
 (the earlier protocol's first fine-tuning epoch lost a median 16-18 points); a tenth is the
 usual factor for fine-tuning a trained network. The official rule is the `+official-lr`
 ablation, and a third and three times the factor are the sensitivity rows."""
+def task_name(key: str) -> str:
+    """A task folder's name in the tables: ``many/synthetic-kitti64`` -> ``synthetic->kitti64
+    (many)``, the base scale without its name."""
+    sizes, slug = key.split("/")
+    return _TASKS.get(slug, slug) + ("" if sizes == "base" else f" ({sizes})")
+
+
 def load_tables(results: Path) -> dict[str, Table]:
     """task folder (e.g. ``base/synthetic-kitti64``) -> its results by cell."""
     tables: dict[str, list[RunResult]] = {}
@@ -173,12 +180,10 @@ def write_claims(results: Path, readme: Path | None = None,
     tables = {key: found.get(key, {}) for key in dict.fromkeys([*planned, *found])}
     claims = []
     for key, table in tables.items():
-        sizes, slug = key.split("/")
-        if sizes in backbone_table.BACKBONES:
-            continue
-        task = _TASKS.get(slug, slug) + ("" if sizes == "base" else f" ({sizes})")
-        claims += [*claims_of(task, table), *budget_claims(task, table),
-                   *protocol_rows(task, table)]
+        if key.split("/")[0] not in backbone_table.BACKBONES:
+            task = task_name(key)
+            claims += [*claims_of(task, table), *budget_claims(task, table),
+                       *protocol_rows(task, table)]
     claims += many_scans_claims(found)
     in_readme = [c for c in claims if c.verdict != MEASURE]  # Table 4 has its own block
     claims += backbone_table.backbone_claims(tables)
@@ -194,7 +199,7 @@ def write_claims(results: Path, readme: Path | None = None,
                       "convolution: " + ", ".join(f"{n} runs {p}" for p, n in paths.items())
                       + " (the paths agree within float32 rounding).\n\n"
                       + verdict_summary(claims) + "\n" + start_models_note(found) + table_md
-                      + backbone_section(tables))
+                      + cells_section(found) + backbone_section(tables))
     if readme is not None:  # the claims, a column per task; the measures stay in the report
         copy_into_readme(readme, verdict_summary(in_readme) + "\n" + by_task(in_readme),
                          README_START, README_END)
@@ -249,6 +254,16 @@ def start_models_note(tables: dict[str, Table]) -> str:
             "Source-only models of these val mIoU (its run folder was lost and the model made "
             "again between them), so their paired rows at that seed compare two start "
             "models.\n\n")
+
+
+def cells_section(tables: dict[str, Table]) -> str:
+    """The report's section of every cell of each task (Table 4's have their own): its mIoU
+    and % of the equal-step Target-only and of the one twice as long."""
+    parts = [f"\n## The cells, task by task\n\n{CELLS_INTRO}\n"]
+    parts += [f"\n### {task_name(key)}\n\n" + "\n".join(cell_table(cell_rows(table))) + "\n"
+              for key, table in tables.items()
+              if key.split("/")[0] not in backbone_table.BACKBONES]
+    return "".join(parts) if len(parts) > 1 else ""
 
 
 def backbone_section(tables: dict[str, Table]) -> str:

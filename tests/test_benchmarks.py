@@ -138,6 +138,8 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
     assert "| AL-VCD % of Target-only: 480 minus 48 target scans (points of %) | " \
            "synthetic->kitti64 | > 0 | 30.0 [30.0, 30.0] | reproduced |" in text
     assert "synthetic->kitti64 (many-48)" in text  # its own rows, at its own scale
+    cells = text.split("## The cells, task by task")[1].split("### synthetic->kitti64\n")[1]
+    assert "| Target-only | 3 | 61.0 [58.5, 63.5] | 100 [100, 100] | 97 [97, 97] | - |" in cells
     summary = " ".join(copied.split("| claim |")[0].split())  # the verdicts counted
     assert "Of 12 tests (a claim on one task), at this scale: reproduced 9, not reproduced 2, " \
            "inconclusive 1" in summary

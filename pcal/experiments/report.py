@@ -140,18 +140,28 @@ def write_report(out: Path, title: str, results: Iterable[RunResult]) -> Path:
     return report
 
 
-def markdown(title: str, table: Table, rows: list[dict]) -> str:
-    """The report's Markdown."""
-    lines = [f"# {title}", "", "Val mIoU (%) of each cell's last model, the mean over seeds "
-             "with its 95% Student-t interval; % of Target-only seed by seed (the runs of one "
-             "seed share data and start model).", "",
-             "| cell | seeds | val mIoU % | % of Target-only | % of Target-only+long | "
+#: What the cells' table shows.
+CELLS_INTRO = ("Val mIoU (%) of each cell's last model, the mean over seeds with its 95% "
+               "Student-t interval; % of Target-only seed by seed (the runs of one seed share "
+               "data and start model).")
+
+
+def cell_table(rows: list[dict]) -> list[str]:
+    """The lines of the cells' table (from :func:`cell_rows`): seeds, mIoU, % of Target-only
+    and of its longer run, share of points labelled."""
+    lines = ["| cell | seeds | val mIoU % | % of Target-only | % of Target-only+long | "
              "labelled points % |", "|---|---|---|---|---|---|"]
     for row in rows:
         labelled = "-" if row["labelled_share"] is None else f"{row['labelled_share']:.3f}"
         lines.append(f"| {row['title']} | {len(row['seeds'])} | {fmt(row['miou'])} | "
                      f"{fmt(row['of_target_only'], 0)} | {fmt(row['of_long_target_only'], 0)} "
                      f"| {labelled} |")
+    return lines
+
+
+def markdown(title: str, table: Table, rows: list[dict]) -> str:
+    """The report's Markdown."""
+    lines = [f"# {title}", "", CELLS_INTRO, "", *cell_table(rows)]
     paired = paired_rows(table)
     if paired:
         lines += ["", "Paired differences (points, seed by seed):", "",
