@@ -58,6 +58,8 @@ re-warming it to the from-scratch peak on a few hundred labelled voxels undoes w
 (the earlier protocol's first fine-tuning epoch lost a median 16-18 points); a tenth is the
 usual factor for fine-tuning a trained network. The official rule is the `+official-lr`
 ablation, and a third and three times the factor are the sensitivity rows."""
+
+
 def task_name(key: str) -> str:
     """A task folder's name in the tables: ``many/synthetic-kitti64`` -> ``synthetic->kitti64
     (many)``, the base scale without its name."""

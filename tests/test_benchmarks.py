@@ -131,7 +131,8 @@ def test_the_claims_table_gives_each_claim_a_verdict(tmp_path):
     assert "ASFDA-VCD: fine-tuning rate minus the official rule (points)" in text
     copied = readme.read_text()
     assert copied.startswith("intro\n") and copied.endswith(f"{README_END}\nafter\n")
-    assert "stale claims" not in copied  # a column per task: poss40's not run yet
+    assert "stale claims" not in copied
+    # a column per task: poss40's not run yet
     assert "| ADA above ASFDA (VCD, points) | > 0 | 5.0 [5.0, 5.0]: reproduced | - |" in copied
     assert "| ASFDA above Source-only (VCD, points) | synthetic->poss40 | > 0 | - | not run " \
            "yet |" in text
