@@ -67,6 +67,12 @@ def task_name(key: str) -> str:
     return _TASKS.get(slug, slug) + ("" if sizes == "base" else f" ({sizes})")
 
 
+def task_tables(tables: dict[str, Table]) -> dict[str, Table]:
+    """The task folders outside Table 4's backbone stages (those have their own section)."""
+    return {key: table for key, table in tables.items()
+            if key.split("/")[0] not in backbone_table.BACKBONES}
+
+
 def load_tables(results: Path) -> dict[str, Table]:
     """task folder (e.g. ``base/synthetic-kitti64``) -> its results by cell."""
     tables: dict[str, list[RunResult]] = {}
@@ -181,11 +187,10 @@ def write_claims(results: Path, readme: Path | None = None,
     found = load_tables(results)
     tables = {key: found.get(key, {}) for key in dict.fromkeys([*planned, *found])}
     claims = []
-    for key, table in tables.items():
-        if key.split("/")[0] not in backbone_table.BACKBONES:
-            task = task_name(key)
-            claims += [*claims_of(task, table), *budget_claims(task, table),
-                       *protocol_rows(task, table)]
+    for key, table in task_tables(tables).items():
+        task = task_name(key)
+        claims += [*claims_of(task, table), *budget_claims(task, table),
+                   *protocol_rows(task, table)]
     claims += many_scans_claims(found)
     in_readme = [c for c in claims if c.verdict != MEASURE]  # Table 4 has its own block
     claims += backbone_table.backbone_claims(tables)
@@ -263,8 +268,7 @@ def cells_section(tables: dict[str, Table]) -> str:
     and % of the equal-step Target-only and of the one twice as long."""
     parts = [f"\n## The cells, task by task\n\n{CELLS_INTRO}\n"]
     parts += [f"\n### {task_name(key)}\n\n" + "\n".join(cell_table(cell_rows(table))) + "\n"
-              for key, table in tables.items()
-              if key.split("/")[0] not in backbone_table.BACKBONES]
+              for key, table in task_tables(tables).items()]
     return "".join(parts) if len(parts) > 1 else ""
 
 
